@@ -1,0 +1,203 @@
+"""Options of every stage: one dataclass per stage, one field per knob with its default.
+
+Each field's ``help`` metadata is its one-line documentation, used by the CLI's ``--help``
+and by ``configs/default.yaml``. ``check()`` rejects nonsense before any work starts.
+
+    opts = load_config(Path("configs/calibrated.yaml"))   # {"detect": DetectOptions, ...}
+    opts["match"].ratio = 0.75                           # flags override the file
+    save_config(opts, ws.config_path)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .workspace import SfmError
+
+CAMERA_MODELS = {  # COLMAP's name -> its parameter names, in COLMAP's order
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+
+
+def opt(default: Any, help: str) -> Any:
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class CameraOptions:
+    camera_model: str = opt("SIMPLE_RADIAL", "COLMAP camera model of the cameras")
+    camera_params: str = opt("", "known intrinsics, comma-separated in COLMAP's order")
+    intrinsics: str = opt("", "file with a 3x3 K (rows on lines) or a COLMAP cameras.txt")
+    single_camera: bool | None = opt(
+        None, "share one camera between all images (default: when sizes and EXIF agree)")
+    default_focal_factor: float = opt(1.2, "focal prior as a factor of the larger image side")
+
+    def check(self) -> None:
+        if self.camera_model not in CAMERA_MODELS:
+            raise SfmError(f"unknown camera model {self.camera_model!r}; "
+                           f"known: {', '.join(CAMERA_MODELS)}")
+        if self.camera_params:
+            values = parse_camera_params(self.camera_params)
+            expected = CAMERA_MODELS[self.camera_model]
+            if len(values) != len(expected):
+                raise SfmError(
+                    f"--camera-params has {len(values)} values but {self.camera_model} takes "
+                    f"{len(expected)}: {', '.join(expected)}")
+            if values[0] <= 0 or (self.camera_model in ("PINHOLE", "OPENCV") and values[1] <= 0):
+                raise SfmError(f"--camera-params: the focal length must be positive, "
+                               f"got {self.camera_params}")
+        if self.intrinsics and not Path(self.intrinsics).is_file():
+            raise SfmError(f"--intrinsics {self.intrinsics}: no such file")
+        if self.default_focal_factor <= 0:
+            raise SfmError("default_focal_factor must be positive")
+
+
+def parse_camera_params(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
+    except ValueError as err:
+        raise SfmError(f"--camera-params {text!r} is not a comma-separated list of numbers") \
+            from err
+
+
+@dataclass
+class DetectOptions:
+    max_image_size: int = opt(3200, "images are resized so their larger side is at most this")
+    max_num_features: int = opt(8192, "keep at most this many keypoints per image (largest)")
+    peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
+    edge_threshold: float = opt(10.0, "SIFT edge threshold")
+    jobs: int = opt(0, "worker processes for detection (0: the number of cores)")
+
+    def check(self) -> None:
+        if self.max_image_size < 16:
+            raise SfmError("max_image_size must be at least 16")
+        if self.max_num_features < 8:
+            raise SfmError("max_num_features must be at least 8")
+        if self.jobs < 0:
+            raise SfmError("jobs must be >= 0")
+
+
+@dataclass
+class MatchOptions:
+    pairs: str = opt("exhaustive", "exhaustive, sequential, or a text file of 'name0 name1' lines")
+    overlap: int = opt(10, "sequential pairs: match each image with the next N")
+    ratio: float = opt(0.8, "Lowe's ratio test threshold")
+    mutual: bool = opt(True, "keep only mutual nearest neighbours")
+    max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
+    confidence: float = opt(0.9999, "RANSAC confidence")
+    min_inliers: int = opt(15, "pairs with fewer verified inliers are dropped")
+    jobs: int = opt(0, "worker processes for verification (0: the number of cores)")
+
+    def check(self) -> None:
+        if not 0 < self.ratio <= 1:
+            raise SfmError("ratio must be in (0, 1]")
+        if self.pairs not in ("exhaustive", "sequential") and not Path(self.pairs).is_file():
+            raise SfmError(f"--pairs {self.pairs}: neither exhaustive, sequential nor a file")
+        if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
+            raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
+
+
+@dataclass
+class MapperOptions:
+    seed: int = opt(0, "random seed of every RANSAC, so that a run is reproducible")
+    init_min_inliers: int = opt(100, "initial pair: at least this many E inliers")
+    init_min_tri_angle: float = opt(4.0, "initial pair: median triangulation angle (deg)")
+    init_max_h_ratio: float = opt(0.8, "initial pair: at most this fraction of H inliers")
+    min_tri_angle: float = opt(1.5, "points need at least this triangulation angle (deg)")
+    max_reproj_error: float = opt(4.0, "observations with a larger error (px) are rejected")
+    abs_pose_max_error: float = opt(8.0, "PnP RANSAC inlier threshold (px)")
+    abs_pose_min_inliers: int = opt(30, "an image needs this many PnP inliers to register")
+    abs_pose_min_inlier_ratio: float = opt(0.25, "and this fraction of its 2D-3D matches")
+    local_ba_images: int = opt(6, "local bundle adjustment: the new image and N-1 neighbours")
+    global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
+    refine_intrinsics: bool = opt(False, "refine known intrinsics too (priors are always)")
+    min_model_size: int = opt(3, "keep further models with at least this many images")
+    max_models: int = opt(10, "stop seeding new models after this many")
+
+    def check(self) -> None:
+        if self.min_tri_angle < 0 or self.max_reproj_error <= 0 or self.abs_pose_max_error <= 0:
+            raise SfmError("angles must be >= 0 and errors > 0")
+        if self.abs_pose_min_inliers < 4 or self.local_ba_images < 2:
+            raise SfmError("abs_pose_min_inliers >= 4 and local_ba_images >= 2 are required")
+
+
+@dataclass
+class BundleOptions:
+    loss: str = opt("cauchy", "robust loss: trivial, huber, soft_l1 or cauchy")
+    loss_scale: float = opt(1.0, "scale of the robust loss in pixels")
+    max_iterations: int = opt(100, "Levenberg-Marquardt iterations at most")
+    max_reproj_error: float = opt(4.0, "after the first pass, drop observations above (px)")
+    min_tri_angle: float = opt(1.5, "after the first pass, drop points below (deg)")
+    refine_focal: bool = opt(True, "refine focal lengths (for cameras whose K is a prior)")
+    refine_principal_point: bool = opt(False, "refine principal points")
+    refine_distortion: bool = opt(True, "refine distortion parameters")
+    refine_intrinsics: bool = opt(False, "refine known intrinsics too")
+
+    def check(self) -> None:
+        if self.loss not in ("trivial", "huber", "soft_l1", "cauchy"):
+            raise SfmError(f"unknown loss {self.loss!r}")
+        if self.loss_scale <= 0 or self.max_iterations < 1:
+            raise SfmError("loss_scale > 0 and max_iterations >= 1 are required")
+
+
+SECTIONS: dict[str, type] = {
+    "camera": CameraOptions,
+    "detect": DetectOptions,
+    "match": MatchOptions,
+    "mapper": MapperOptions,
+    "bundle_adjust": BundleOptions,
+}
+
+
+def default_options() -> dict[str, Any]:
+    return {name: cls() for name, cls in SECTIONS.items()}
+
+
+def load_config(path: Path | None) -> dict[str, Any]:
+    """Options from a YAML file (sections as in configs/default.yaml), defaults elsewhere."""
+    opts = default_options()
+    if path is None:
+        return opts
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise SfmError(f"{path}: cannot read the config: {err}") from err
+    if not isinstance(data, dict):
+        raise SfmError(f"{path}: a config is a mapping of sections")
+    for section, values in data.items():
+        if section not in SECTIONS:
+            raise SfmError(f"{path}: unknown section {section!r}; known: {', '.join(SECTIONS)}")
+        names = {f.name for f in dataclasses.fields(SECTIONS[section])}
+        for key, value in (values or {}).items():
+            if key not in names:
+                raise SfmError(f"{path}: unknown option {section}.{key}")
+            setattr(opts[section], key, value)
+    return opts
+
+
+def as_dict(opts: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {name: dataclasses.asdict(o) for name, o in opts.items()}
+
+
+def save_config(opts: dict[str, Any], path: Path) -> None:
+    from .workspace import Workspace
+
+    with Workspace(path.parent).atomic_path(path) as tmp:
+        tmp.write_text(yaml.safe_dump(as_dict(opts), sort_keys=False))
+
+
+def check_all(opts: dict[str, Any]) -> None:
+    for o in opts.values():
+        o.check()
