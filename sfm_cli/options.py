@@ -201,3 +201,17 @@ def save_config(opts: dict[str, Any], path: Path) -> None:
 def check_all(opts: dict[str, Any]) -> None:
     for o in opts.values():
         o.check()
+
+
+def default_config_text() -> str:
+    """configs/default.yaml: every option with its default and its one-line help."""
+    lines = ["# Every option of sfm-cli with its default. Pass a file like this one with",
+             "# --config FILE (any subset of it); command-line flags override the file.", ""]
+    for section, cls in SECTIONS.items():
+        lines.append(f"{section}:")
+        for f in dataclasses.fields(cls):
+            value = yaml.safe_dump(f.default, default_flow_style=True).strip()
+            value = value.removesuffix("\n...").removesuffix(" ...")
+            lines.append(f"  {f.name}: {value}  # {f.metadata['help']}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,30 @@
+# The two commands a fresh machine needs: `make demo` and `make test` (each sets up first).
+VENV := .venv
+PY := $(VENV)/bin/python
+SFM := $(VENV)/bin/sfm
+DEMO_WS := work/demo
+
+.PHONY: setup demo test lint accuracy clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml scripts/setup.sh
+	scripts/setup.sh
+	touch $@
+
+demo: setup
+	$(SFM) run sample_data/images -w $(DEMO_WS) --intrinsics sample_data/K.txt
+	$(SFM) info -w $(DEMO_WS)
+
+test: setup
+	$(PY) -m pytest -q
+	$(VENV)/bin/ruff check sfm_cli tests scripts
+
+lint: setup
+	$(VENV)/bin/ruff check sfm_cli tests scripts
+
+accuracy: setup
+	$(PY) scripts/accuracy.py
+
+clean:
+	rm -rf work

@@ -1,0 +1,53 @@
+# Every option of sfm-cli with its default. Pass a file like this one with
+# --config FILE (any subset of it); command-line flags override the file.
+
+camera:
+  camera_model: SIMPLE_RADIAL  # COLMAP camera model of the cameras
+  camera_params: ''  # known intrinsics, comma-separated in COLMAP's order
+  intrinsics: ''  # file with a 3x3 K (rows on lines) or a COLMAP cameras.txt
+  single_camera: null  # share one camera between all images (default: when sizes and EXIF agree)
+  default_focal_factor: 1.2  # focal prior as a factor of the larger image side
+
+detect:
+  max_image_size: 3200  # images are resized so their larger side is at most this
+  max_num_features: 8192  # keep at most this many keypoints per image (largest)
+  peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
+  edge_threshold: 10.0  # SIFT edge threshold
+  jobs: 0  # worker processes for detection (0: the number of cores)
+
+match:
+  pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines
+  overlap: 10  # sequential pairs: match each image with the next N
+  ratio: 0.8  # Lowe's ratio test threshold
+  mutual: true  # keep only mutual nearest neighbours
+  max_error: 4.0  # RANSAC inlier threshold in pixels
+  confidence: 0.9999  # RANSAC confidence
+  min_inliers: 15  # pairs with fewer verified inliers are dropped
+  jobs: 0  # worker processes for verification (0: the number of cores)
+
+mapper:
+  seed: 0  # random seed of every RANSAC, so that a run is reproducible
+  init_min_inliers: 100  # initial pair: at least this many E inliers
+  init_min_tri_angle: 4.0  # initial pair: median triangulation angle (deg)
+  init_max_h_ratio: 0.8  # initial pair: at most this fraction of H inliers
+  min_tri_angle: 1.5  # points need at least this triangulation angle (deg)
+  max_reproj_error: 4.0  # observations with a larger error (px) are rejected
+  abs_pose_max_error: 8.0  # PnP RANSAC inlier threshold (px)
+  abs_pose_min_inliers: 30  # an image needs this many PnP inliers to register
+  abs_pose_min_inlier_ratio: 0.25  # and this fraction of its 2D-3D matches
+  local_ba_images: 6  # local bundle adjustment: the new image and N-1 neighbours
+  global_ba_growth: 0.1  # global bundle adjustment when the model grew by this
+  refine_intrinsics: false  # refine known intrinsics too (priors are always)
+  min_model_size: 3  # keep further models with at least this many images
+  max_models: 10  # stop seeding new models after this many
+
+bundle_adjust:
+  loss: cauchy  # robust loss: trivial, huber, soft_l1 or cauchy
+  loss_scale: 1.0  # scale of the robust loss in pixels
+  max_iterations: 100  # Levenberg-Marquardt iterations at most
+  max_reproj_error: 4.0  # after the first pass, drop observations above (px)
+  min_tri_angle: 1.5  # after the first pass, drop points below (deg)
+  refine_focal: true  # refine focal lengths (for cameras whose K is a prior)
+  refine_principal_point: false  # refine principal points
+  refine_distortion: true  # refine distortion parameters
+  refine_intrinsics: false  # refine known intrinsics too

@@ -1,0 +1,5 @@
+"""``python -m sfm_cli`` is the ``sfm`` command."""
+
+from .cli import app
+
+app(prog_name="sfm")

@@ -1,0 +1,69 @@
+"""Absolute pose (2D-3D): PnP inside RANSAC from OpenCV, then our nonlinear refinement.
+
+Points are world coordinates X (N, 3); observations are normalised image points y (N, 2);
+the pose is world-to-camera (R, t). Thresholds are in normalised units (pixels / focal).
+
+    R, t, inliers = estimate_pose_ransac(X, y, threshold=8.0 / focal, seed=0)
+    R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / focal)
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .rotation import angle_axis_to_rotmat, skew
+
+
+def estimate_pose_ransac(X: np.ndarray, y: np.ndarray, threshold: float, seed: int,
+                         confidence: float = 0.9999, max_iterations: int = 10000,
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """P3P minimal samples in USAC (MAGSAC scoring); None when no pose is found."""
+    if len(X) < 6:
+        return None
+    cv2.setRNGSeed(seed)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        X.astype(np.float64), y.astype(np.float64), np.eye(3), None,
+        iterationsCount=max_iterations, reprojectionError=threshold, confidence=confidence,
+        flags=cv2.USAC_MAGSAC)
+    if not ok or inliers is None or len(inliers) < 4:
+        return None
+    mask = np.zeros(len(X), dtype=bool)
+    mask[inliers.ravel()] = True
+    R = cv2.Rodrigues(rvec)[0]
+    return R, tvec.ravel(), mask
+
+
+def pose_residuals(R: np.ndarray, t: np.ndarray, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Normalised reprojection residuals (N, 2); points behind the camera get a large one."""
+    Xc = X @ R.T + t
+    z = np.where(Xc[:, 2] > 1e-9, Xc[:, 2], 1e-9)
+    return Xc[:, :2] / z[:, None] - y
+
+
+def refine_pose(R: np.ndarray, t: np.ndarray, X: np.ndarray, y: np.ndarray, huber: float,
+                iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton with Huber weights on the reprojection error, over (rotation, t).
+
+    The rotation is updated on the left, ``R <- exp([w]x) R``, so ``dXc/dw = -[R X]x``.
+    """
+    for _ in range(iterations):
+        RX = X @ R.T
+        Xc = RX + t
+        z = np.where(Xc[:, 2] > 1e-9, Xc[:, 2], 1e-9)
+        r = Xc[:, :2] / z[:, None] - y
+        J_proj = np.zeros((len(X), 2, 3))
+        J_proj[:, 0, 0] = 1 / z
+        J_proj[:, 1, 1] = 1 / z
+        J_proj[:, :, 2] = -Xc[:, :2] / (z**2)[:, None]
+        J = np.concatenate([J_proj @ -skew(RX), J_proj], axis=2)  # (N, 2, 6)
+        norm = np.linalg.norm(r, axis=1)
+        w = np.where(norm <= huber, 1.0, huber / np.maximum(norm, 1e-300))
+        H = np.einsum("n,nki,nkj->ij", w, J, J) + 1e-12 * np.eye(6)
+        g = np.einsum("n,nki,nk->i", w, J, r)
+        step = -np.linalg.solve(H, g)
+        R = angle_axis_to_rotmat(step[:3]) @ R
+        t = t + step[3:]
+        if np.linalg.norm(step) < 1e-12:
+            break
+    return R, t

@@ -1,0 +1,266 @@
+"""COLMAP's camera models: projection, undistortion and analytic Jacobians, vectorised.
+
+The formulas are COLMAP's (src/colmap/sensor/models.h). A camera-frame point (x, y, z) has
+normalized coordinates u = x / z, v = y / z; the distortion moves them to
+
+    ud = u + u (k1 r2 + k2 r2^2) + 2 p1 u v + p2 (r2 + 2 u^2)
+    vd = v + v (k1 r2 + k2 r2^2) + 2 p2 u v + p1 (r2 + 2 v^2),     r2 = u^2 + v^2,
+
+and the pixel is (fx ud + cx, fy vd + cy) in COLMAP's pixel convention. SIMPLE_RADIAL has
+k1 = k only, RADIAL k1 and k2, OPENCV all four; the pinhole models none. Parameters are in
+COLMAP's order (see ``sfm_cli.options.CAMERA_MODELS``) and may be given once, shape (P,), or
+per point, shape (N, P).
+
+    params = default_params("SIMPLE_RADIAL", focal=1200.0, width=1600, height=1200)
+    xy = project("SIMPLE_RADIAL", params, points_cam)                 # (N, 2) pixels
+    uv = pixel_to_normalized("SIMPLE_RADIAL", params, xy)             # (N, 2): x/z, y/z
+    xy, J_point, J_params = project_jacobians("SIMPLE_RADIAL", params, points_cam)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a model keeps its parameters, as indices into its parameter vector."""
+
+    num_params: int
+    focal: tuple[int, ...]  # one shared f, or fx, fy
+    principal_point: tuple[int, int]
+    distortion: tuple[int, ...]
+    # For each distortion index, which generic coefficient (0: k1, 1: k2, 2: p1, 3: p2) it is.
+    coefficient: tuple[int, ...]
+
+
+_LAYOUTS = {
+    "SIMPLE_PINHOLE": _Layout(3, (0,), (1, 2), (), ()),
+    "PINHOLE": _Layout(4, (0, 1), (2, 3), (), ()),
+    "SIMPLE_RADIAL": _Layout(4, (0,), (1, 2), (3,), (0,)),
+    "RADIAL": _Layout(5, (0,), (1, 2), (3, 4), (0, 1)),
+    "OPENCV": _Layout(8, (0, 1), (2, 3), (4, 5, 6, 7), (0, 1, 2, 3)),
+}
+
+# Undistortion stops when no normalized coordinate moves by more than this (about 1e-10 px
+# at a focal length of 1000), or after _UNDISTORT_MAX_ITERATIONS Newton steps.
+_UNDISTORT_STEP_TOLERANCE = 1e-13
+_UNDISTORT_MAX_ITERATIONS = 100
+
+
+def _layout(model: str) -> _Layout:
+    try:
+        return _LAYOUTS[model]
+    except KeyError:
+        raise ValueError(f"unknown camera model {model!r}; known: {', '.join(_LAYOUTS)}") \
+            from None
+
+
+def _params(model: str, params: np.ndarray) -> tuple[_Layout, np.ndarray]:
+    layout = _layout(model)
+    params = np.asarray(params, dtype=np.float64)
+    if params.shape[-1] != layout.num_params:
+        raise ValueError(f"{model} takes {layout.num_params} parameters, got {params.shape[-1]}")
+    return layout, params
+
+
+# --- parameter bookkeeping -------------------------------------------------------------------
+
+def num_params(model: str) -> int:
+    return _layout(model).num_params
+
+
+def focal_indices(model: str) -> tuple[int, ...]:
+    return _layout(model).focal
+
+
+def principal_point_indices(model: str) -> tuple[int, ...]:
+    return _layout(model).principal_point
+
+
+def distortion_indices(model: str) -> tuple[int, ...]:
+    return _layout(model).distortion
+
+
+def focal_length(model: str, params: np.ndarray) -> float | np.ndarray:
+    """The mean focal length in pixels (per row for per-point parameters)."""
+    layout, params = _params(model, params)
+    f = np.mean(params[..., list(layout.focal)], axis=-1)
+    return float(f) if f.ndim == 0 else f
+
+
+def default_params(model: str, focal: float, width: float, height: float) -> np.ndarray:
+    """The focal length given, the principal point at the image centre, no distortion."""
+    layout = _layout(model)
+    params = np.zeros(layout.num_params)
+    params[list(layout.focal)] = focal
+    params[list(layout.principal_point)] = (0.5 * width, 0.5 * height)
+    return params
+
+
+def from_K(model: str, K: np.ndarray) -> np.ndarray:
+    """Parameters from a 3x3 calibration matrix, no distortion (one-focal models: the mean)."""
+    K = np.asarray(K, dtype=np.float64)
+    layout = _layout(model)
+    params = np.zeros(layout.num_params)
+    fx, fy = K[0, 0], K[1, 1]
+    params[list(layout.focal)] = (fx, fy) if len(layout.focal) == 2 else 0.5 * (fx + fy)
+    params[list(layout.principal_point)] = (K[0, 2], K[1, 2])
+    return params
+
+
+def to_K(model: str, params: np.ndarray) -> np.ndarray:
+    """The 3x3 calibration matrix (distortion left out)."""
+    layout, params = _params(model, params)
+    fx, fy = params[layout.focal[0]], params[layout.focal[-1]]
+    cx, cy = params[list(layout.principal_point)]
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+# --- distortion on normalized coordinates ----------------------------------------------------
+
+def _coefficients(layout: _Layout, params: np.ndarray) -> list:
+    """(k1, k2, p1, p2), each a scalar or an (N,) array; 0.0 where the model has none."""
+    coeffs: list = [0.0, 0.0, 0.0, 0.0]
+    for index, slot in zip(layout.distortion, layout.coefficient):
+        coeffs[slot] = params[..., index]
+    return coeffs
+
+
+def _distort(layout: _Layout, coeffs: list, u: np.ndarray, v: np.ndarray):
+    if not layout.distortion:
+        return u, v
+    k1, k2, p1, p2 = coeffs
+    u2, v2, uv = u * u, v * v, u * v
+    r2 = u2 + v2
+    radial = k1 * r2 + k2 * (r2 * r2)
+    ud = u + u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2)
+    vd = v + v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2)
+    return ud, vd
+
+
+def _distortion_jacobian(coeffs: list, u: np.ndarray, v: np.ndarray):
+    """d(ud, vd)/d(u, v) as its four entries (d00, d01, d10, d11)."""
+    k1, k2, p1, p2 = coeffs
+    r2 = u * u + v * v
+    radial = k1 * r2 + k2 * (r2 * r2)
+    dradial = 2.0 * (k1 + 2.0 * k2 * r2)  # d radial / d(u, v) = dradial * (u, v)
+    cross = dradial * u * v
+    d00 = 1.0 + radial + dradial * u * u + 2.0 * p1 * v + 6.0 * p2 * u
+    d11 = 1.0 + radial + dradial * v * v + 2.0 * p2 * u + 6.0 * p1 * v
+    d01 = cross + 2.0 * p1 * u + 2.0 * p2 * v
+    d10 = cross + 2.0 * p2 * v + 2.0 * p1 * u
+    return d00, d01, d10, d11
+
+
+def _coefficient_jacobian(slot: int, u: np.ndarray, v: np.ndarray):
+    """d(ud, vd)/d(coefficient) of the generic coefficient ``slot`` (k1, k2, p1, p2)."""
+    r2 = u * u + v * v
+    if slot == 0:
+        return u * r2, v * r2
+    if slot == 1:
+        return u * r2 * r2, v * r2 * r2
+    if slot == 2:
+        return 2.0 * u * v, r2 + 2.0 * v * v
+    return r2 + 2.0 * u * u, 2.0 * u * v
+
+
+def _undistort(layout: _Layout, coeffs: list, ud: np.ndarray, vd: np.ndarray):
+    """Newton's method on distort(u, v) = (ud, vd), started at the distorted point."""
+    u, v = ud.copy(), vd.copy()
+    if not layout.distortion:
+        return u, v
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(_UNDISTORT_MAX_ITERATIONS):
+            fu, fv = _distort(layout, coeffs, u, v)
+            eu, ev = fu - ud, fv - vd
+            d00, d01, d10, d11 = _distortion_jacobian(coeffs, u, v)
+            det = d00 * d11 - d01 * d10
+            step_u = (d11 * eu - d01 * ev) / det
+            step_v = (d00 * ev - d10 * eu) / det
+            u -= step_u
+            v -= step_v
+            # Points past the fold of a strong distortion may not converge (nor exist):
+            # they end up non-finite and must not hold the others back.
+            step = np.maximum(np.abs(step_u), np.abs(step_v))
+            if not np.any(step[np.isfinite(step)] > _UNDISTORT_STEP_TOLERANCE):
+                break
+    return u, v
+
+
+# --- public projection -----------------------------------------------------------------------
+
+def normalized_to_pixel(model: str, params: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Normalized coordinates (N, 2) (x/z, y/z) to pixels (N, 2): distortion, then K."""
+    layout, params = _params(model, params)
+    uv = np.asarray(uv, dtype=np.float64)
+    ud, vd = _distort(layout, _coefficients(layout, params), uv[:, 0], uv[:, 1])
+    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
+    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
+    return np.stack([fx * ud + cx, fy * vd + cy], axis=-1)
+
+
+def pixel_to_normalized(model: str, params: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) to undistorted normalized coordinates (N, 2), the inverse of the above."""
+    layout, params = _params(model, params)
+    xy = np.asarray(xy, dtype=np.float64)
+    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
+    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
+    ud, vd = (xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy
+    u, v = _undistort(layout, _coefficients(layout, params), ud, vd)
+    return np.stack([u, v], axis=-1)
+
+
+def project(model: str, params: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3) to pixels (N, 2). Points need z > 0 to mean anything."""
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    uv = points_cam[:, :2] / points_cam[:, 2:3]
+    return normalized_to_pixel(model, params, uv)
+
+
+def project_jacobians(
+    model: str, params: np.ndarray, points_cam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (N, 2) with their Jacobians w.r.t. the camera-frame point (N, 2, 3) and the
+    parameters (N, 2, P), all analytic."""
+    layout, params = _params(model, params)
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    n = len(points_cam)
+    inv_z = 1.0 / points_cam[:, 2]
+    u, v = points_cam[:, 0] * inv_z, points_cam[:, 1] * inv_z
+    coeffs = _coefficients(layout, params)
+    ud, vd = _distort(layout, coeffs, u, v)
+    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
+    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
+    xy = np.stack([fx * ud + cx, fy * vd + cy], axis=-1)
+
+    if layout.distortion:
+        d00, d01, d10, d11 = _distortion_jacobian(coeffs, u, v)
+    else:
+        d00, d01, d10, d11 = 1.0, 0.0, 0.0, 1.0
+    # d(u, v)/d(x, y, z) = [[1, 0, -u], [0, 1, -v]] / z, folded into the rows below.
+    J_point = np.empty((n, 2, 3))
+    sx, sy = fx * inv_z, fy * inv_z
+    J_point[:, 0, 0] = sx * d00
+    J_point[:, 0, 1] = sx * d01
+    J_point[:, 0, 2] = -sx * (d00 * u + d01 * v)
+    J_point[:, 1, 0] = sy * d10
+    J_point[:, 1, 1] = sy * d11
+    J_point[:, 1, 2] = -sy * (d10 * u + d11 * v)
+
+    J_params = np.zeros((n, 2, layout.num_params))
+    if len(layout.focal) == 1:
+        J_params[:, 0, layout.focal[0]] = ud
+        J_params[:, 1, layout.focal[0]] = vd
+    else:
+        J_params[:, 0, layout.focal[0]] = ud
+        J_params[:, 1, layout.focal[1]] = vd
+    J_params[:, 0, layout.principal_point[0]] = 1.0
+    J_params[:, 1, layout.principal_point[1]] = 1.0
+    for index, slot in zip(layout.distortion, layout.coefficient):
+        du, dv = _coefficient_jacobian(slot, u, v)
+        J_params[:, 0, index] = fx * du
+        J_params[:, 1, index] = fy * dv
+    return xy, J_point, J_params

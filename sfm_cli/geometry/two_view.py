@@ -1,0 +1,131 @@
+"""Two-view geometry: the essential matrix, its four poses and the cheirality test.
+
+Convention: the relative pose (R, t) maps camera-0 coordinates to camera-1 coordinates,
+``x1 = R x0 + t``, so with camera 0 at the origin camera 1 has the world-to-camera pose
+(R, t). The essential matrix is ``E = [t]x R`` and satisfies ``y1^T E y0 = 0`` for normalised
+image points y (z = 1).
+
+    E, inliers = estimate_essential(y0, y1, threshold=2.0 / focal, seed=0)
+    R, t, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
+    R, t = refine_relative_pose(R, t, y0[inliers][in_front], y1[inliers][in_front])
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .rotation import angle_axis_to_rotmat, skew
+from .triangulation import triangulate_two_view
+
+
+def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return skew(np.asarray(t, dtype=np.float64)) @ R
+
+
+def decompose_essential(E: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The four (R, t) candidates of an essential matrix; t has unit length."""
+    U, _, Vt = np.linalg.svd(E)
+    # An SVD may return reflections; E is only defined up to sign, so flip to rotations.
+    if np.linalg.det(U) < 0:
+        U = -U
+    if np.linalg.det(Vt) < 0:
+        Vt = -Vt
+    W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R1 = U @ W @ Vt
+    R2 = U @ W.T @ Vt
+    t = U[:, 2] / np.linalg.norm(U[:, 2])
+    return [(R1, t), (R1, -t), (R2, t), (R2, -t)]
+
+
+def cheirality_mask(R: np.ndarray, t: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                    max_depth: float = 1000.0) -> np.ndarray:
+    """Which correspondences triangulate in front of both cameras (and not at infinity).
+
+    ``max_depth`` is relative to the unit baseline: points farther away are too close to
+    parallel rays to decide which side they lie on.
+    """
+    X = triangulate_two_view(np.eye(3), np.zeros(3), R, t, y0, y1)
+    z0 = X[:, 2]
+    z1 = (X @ R.T + t)[:, 2]
+    return (z0 > 0) & (z1 > 0) & (z0 < max_depth) & (z1 < max_depth)
+
+
+def pose_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidate pose with most points in front of both cameras, and that mask."""
+    best = None
+    for R, t in decompose_essential(E):
+        mask = cheirality_mask(R, t, y0, y1)
+        if best is None or mask.sum() > best[2].sum():
+            best = (R, t, mask)
+    assert best is not None
+    return best
+
+
+def estimate_essential(y0: np.ndarray, y1: np.ndarray, threshold: float, seed: int,
+                       confidence: float = 0.9999) -> tuple[np.ndarray | None, np.ndarray]:
+    """E by 5-point USAC-MAGSAC on normalised points; ``threshold`` in normalised units.
+
+    Returns (E, inlier mask); E is None when RANSAC found no model.
+    """
+    n = len(y0)
+    if n < 5:
+        return None, np.zeros(n, dtype=bool)
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(
+        y0.astype(np.float64), y1.astype(np.float64), np.eye(3),
+        method=cv2.USAC_MAGSAC, prob=confidence, threshold=threshold, maxIters=10000)
+    if E is None or E.shape[0] < 3:
+        return None, np.zeros(n, dtype=bool)
+    # findEssentialMat may stack several solutions; the first is the one its inliers belong to.
+    return E[:3], mask.ravel().astype(bool)
+
+
+def sampson_error(E: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """First-order geometric error of each correspondence (normalised units)."""
+    h0 = np.column_stack([y0, np.ones(len(y0))])
+    h1 = np.column_stack([y1, np.ones(len(y1))])
+    Ey0 = h0 @ E.T
+    Ety1 = h1 @ E
+    num = np.einsum("ij,ij->i", h1, Ey0) ** 2
+    den = Ey0[:, 0] ** 2 + Ey0[:, 1] ** 2 + Ety1[:, 0] ** 2 + Ety1[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def refine_relative_pose(R: np.ndarray, t: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                         huber: float = 1e-3, iterations: int = 10
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton with Huber weights on the Sampson error over the 5 degrees of freedom
+    of a relative pose: R <- exp([w]x) R, and t moved in the tangent plane of the unit
+    sphere. The Jacobian is by central differences: 5 columns, cheap next to RANSAC."""
+    t = t / np.linalg.norm(t)
+
+    def apply(step: np.ndarray, R: np.ndarray, t: np.ndarray, basis: np.ndarray):
+        t_new = t + basis @ step[3:]
+        return angle_axis_to_rotmat(step[:3]) @ R, t_new / np.linalg.norm(t_new)
+
+    def residual(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return sampson_error(essential_from_pose(R, t), y0, y1)
+
+    for _ in range(iterations):
+        # Two unit vectors orthogonal to t span the directions t can move in.
+        basis = np.linalg.svd(t[None, :])[2][1:].T
+        r = residual(R, t)
+        eps = 1e-7
+        J = np.empty((len(r), 5))
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = eps
+            J[:, k] = (residual(*apply(d, R, t, basis)) - residual(*apply(-d, R, t, basis))) \
+                / (2 * eps)
+        w = np.where(r <= huber, 1.0, huber / np.maximum(r, 1e-300))
+        H = (J * w[:, None]).T @ J + 1e-12 * np.eye(5)
+        step = -np.linalg.solve(H, (J * w[:, None]).T @ r)
+        R_new, t_new = apply(step, R, t, basis)
+        if np.sum(w * residual(R_new, t_new) ** 2) > np.sum(w * r**2):
+            break
+        R, t = R_new, t_new
+        if np.linalg.norm(step) < 1e-10:
+            break
+    return R, t

@@ -1,0 +1,222 @@
+"""Image files: listing, decoding, EXIF focal length priors and content hashes.
+
+    names = list_images(Path("images"))          # ["a/0001.jpg", "b.png", ...], sorted
+    rgb = read_image(Path("images") / names[0])  # (H, W, 3) uint8 RGB or (H, W) uint8 gray
+    focal = read_exif_focal(path, w, h)          # pixels, or None
+    exif = read_exif(path, w, h)                 # ExifInfo(focal_px, make, model)
+    digest = file_hash(path)                     # sha256 hex of the file content
+
+Pixels are returned as stored in the file: the EXIF orientation tag is NOT applied (COLMAP
+does not apply it either, so keypoints, cameras and COLMAP's files agree).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..workspace import SfmError
+
+IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"})
+
+# EXIF tags (numbers from the EXIF 2.3 specification).
+_TAG_MAKE = 0x010F
+_TAG_MODEL = 0x0110
+_TAG_EXIF_IFD = 0x8769
+_TAG_FOCAL_LENGTH = 0x920A
+_TAG_FOCAL_35MM = 0xA405
+_TAG_FOCAL_PLANE_X_RES = 0xA20E
+_TAG_FOCAL_PLANE_UNIT = 0xA210
+_TAG_PIXEL_X_DIM = 0xA002
+_TAG_PIXEL_Y_DIM = 0xA003
+# FocalPlaneResolutionUnit -> millimetres per unit (1 "no unit" is read as inch, the default).
+_UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+
+
+def list_images(folder: Path) -> list[str]:
+    """Image files under ``folder`` (recursive) as sorted relative posix paths.
+
+    Extensions jpg, jpeg, png, tif, tiff and bmp, in any case. Hidden files and folders
+    (a name starting with '.') are left out.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise SfmError(f"image folder {folder} does not exist")
+    if not folder.is_dir():
+        raise SfmError(f"image folder {folder} is not a folder")
+    names = []
+    for path in folder.rglob("*"):
+        rel = path.relative_to(folder)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        if path.suffix.lower() in IMAGE_EXTENSIONS and path.is_file():
+            names.append(rel.as_posix())
+    if not names:
+        raise SfmError(f"image folder {folder} has no images "
+                       f"({', '.join(sorted(e[1:] for e in IMAGE_EXTENSIONS))})")
+    return sorted(names)
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Decode an image: (H, W, 3) uint8 RGB or (H, W) uint8 gray, pixels as stored.
+
+    16-bit images are scaled to 8 bits, float images from [0, 1], alpha is dropped and
+    palettes are expanded. Raises SfmError naming the file when it cannot be decoded.
+    """
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as err:
+        raise SfmError(f"{path}: cannot read the file: {err.strerror or err}") from err
+    return decode_image(data, path)
+
+
+def decode_image(data: np.ndarray | bytes, path: Path | str = "<memory>") -> np.ndarray:
+    """Like :func:`read_image` for the bytes of a file already read (``path`` names it)."""
+    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, bytes) else data
+    if buf.size == 0:
+        raise SfmError(f"{path}: the file is empty")
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    except cv2.error as err:
+        raise SfmError(f"{path}: cannot decode the image: {err}") from err
+    if img is None or img.size == 0:
+        raise SfmError(f"{path}: not an image, truncated or in an unsupported format")
+    img = _to_uint8(img, path)
+    if img.ndim == 3:
+        channels = img.shape[2]
+        if channels == 1:
+            img = img[:, :, 0]
+        elif channels == 2:  # gray + alpha
+            img = img[:, :, 0]
+        elif channels == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        elif channels == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        else:
+            raise SfmError(f"{path}: images with {channels} channels are not supported")
+    elif img.ndim != 2:
+        raise SfmError(f"{path}: unsupported image layout {img.shape}")
+    return np.ascontiguousarray(img)
+
+
+def _to_uint8(img: np.ndarray, path: Path | str) -> np.ndarray:
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        return ((img.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+    if img.dtype == np.int8:
+        return (img.astype(np.int16) + 128).astype(np.uint8)
+    if img.dtype == np.int16:
+        return ((img.astype(np.int32) + 32768) * 255 // 65535).astype(np.uint8)
+    if img.dtype in (np.float16, np.float32, np.float64):
+        f = np.nan_to_num(img.astype(np.float32))
+        if f.size and float(f.max()) > 1.0:  # not a [0, 1] image: stretch its range
+            lo, hi = float(f.min()), float(f.max())
+            f = (f - lo) / max(hi - lo, 1e-12)
+        return np.clip(np.rint(f * 255.0), 0, 255).astype(np.uint8)
+    raise SfmError(f"{path}: unsupported pixel type {img.dtype}")
+
+
+def file_hash(path: Path) -> str:
+    """sha256 (hex) of the file content."""
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except OSError as err:
+        raise SfmError(f"{path}: cannot read the file: {err.strerror or err}") from err
+    return digest.hexdigest()
+
+
+@dataclass
+class ExifInfo:
+    focal_px: float | None  # focal length prior in pixels of the image as stored
+    make: str
+    model: str
+
+    @property
+    def make_model(self) -> str:
+        return f"{self.make} {self.model}".strip()
+
+
+def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
+    """EXIF make, model and the focal prior in pixels; empty/None where the file has none.
+
+    The focal length comes from, in order: FocalLengthIn35mmFilm (``f35 / 36 * max(w, h)``);
+    FocalLength in mm with FocalPlaneXResolution and FocalPlaneResolutionUnit (rescaled when
+    PixelXDimension says the image was resized); otherwise None. Values outside
+    [0.1, 20] x max(w, h) are ignored as nonsense.
+    """
+    from PIL import Image
+
+    try:
+        src = io.BytesIO(source) if isinstance(source, bytes) else source
+        with Image.open(src) as im:
+            exif = im.getexif()
+    except Exception:  # not readable by Pillow, or a malformed EXIF block: no prior
+        return ExifInfo(None, "", "")
+    make = _clean_text(exif.get(_TAG_MAKE))
+    model = _clean_text(exif.get(_TAG_MODEL))
+    try:
+        sub = exif.get_ifd(_TAG_EXIF_IFD)
+    except Exception:
+        sub = {}
+    tags = {**dict(exif), **dict(sub)}
+    return ExifInfo(_focal_from_tags(tags, width, height), make, model)
+
+
+def read_exif_focal(path: Path, width: int, height: int) -> float | None:
+    """Focal length prior in pixels from EXIF, or None (see :func:`read_exif`)."""
+    return read_exif(path, width, height).focal_px
+
+
+def _focal_from_tags(tags: dict, width: int, height: int) -> float | None:
+    size = max(width, height)
+    if size <= 0:
+        return None
+    focal = None
+    f35 = _number(tags.get(_TAG_FOCAL_35MM))
+    if f35 is not None and f35 > 0:
+        focal = f35 / 36.0 * size
+    else:
+        f_mm = _number(tags.get(_TAG_FOCAL_LENGTH))
+        res = _number(tags.get(_TAG_FOCAL_PLANE_X_RES))
+        unit = _number(tags.get(_TAG_FOCAL_PLANE_UNIT))
+        unit_mm = _UNIT_MM.get(int(unit) if unit is not None else 2)
+        if f_mm and res and f_mm > 0 and res > 0 and unit_mm:
+            focal = f_mm * res / unit_mm  # pixels of the sensor as the camera wrote them
+            px = _number(tags.get(_TAG_PIXEL_X_DIM))
+            py = _number(tags.get(_TAG_PIXEL_Y_DIM))
+            if px and py and px > 0 and py > 0:
+                focal *= size / max(px, py)
+    if focal is None or not math.isfinite(focal) or not 0.1 * size <= focal <= 20 * size:
+        return None
+    return float(focal)
+
+
+def _number(value: object) -> float | None:
+    if value is None:
+        return None
+    try:
+        if isinstance(value, tuple) and len(value) == 2:  # (numerator, denominator)
+            return float(value[0]) / float(value[1]) if float(value[1]) else None
+        f = float(value)  # IFDRational, int, float
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _clean_text(value: object) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    return str(value).replace("\x00", "").strip()

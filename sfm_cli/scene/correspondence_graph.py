@@ -1,0 +1,77 @@
+"""What the mapper knows before any pose: images, camera priors, verified pairs and tracks.
+
+Loaded from ``features.h5`` and ``matches.h5``; images are indexed 0..I-1 in sorted name
+order, and written to models with ``image_id = index + 1`` so ids are stable across stages.
+
+    graph = load_correspondence_graph(ws)
+    graph.pairs[0].images, graph.pairs[0].inliers     # (i, j), (L, 2) keypoint indices
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..io.features import read_features
+from ..io.matches import read_matches
+from ..workspace import SfmError, Workspace
+from .reconstruction import Camera
+from .tracks import Tracks, build_tracks
+
+
+@dataclass
+class VerifiedPair:
+    images: tuple[int, int]
+    inliers: np.ndarray  # (L, 2) keypoint indices into images[0], images[1]
+    config: str
+    num_h_inliers: int
+    median_tri_angle_deg: float
+
+
+@dataclass
+class CorrespondenceGraph:
+    names: list[str]
+    image_camera: np.ndarray          # (I,) camera id of each image
+    keypoints: list[np.ndarray]       # per image (N, 2) pixels
+    colors: list[np.ndarray]          # per image (N, 3) uint8
+    cameras: dict[int, Camera]        # priors
+    known_intrinsics: dict[int, bool]  # camera id -> K was given by the user
+    pairs: list[VerifiedPair]
+    tracks: Tracks
+
+    @property
+    def num_images(self) -> int:
+        return len(self.names)
+
+    def image_id(self, index: int) -> int:
+        return index + 1
+
+
+def load_correspondence_graph(ws: Workspace, min_inliers: int = 15) -> CorrespondenceGraph:
+    features = read_features(ws.require(ws.features_path, "detect"))
+    matches = read_matches(ws.require(ws.matches_path, "match"))
+    names = sorted(features.images)
+    index = {name: i for i, name in enumerate(names)}
+    cameras = {cid: Camera(cid, c.model, c.width, c.height, np.asarray(c.params, np.float64))
+               for cid, c in features.cameras.items()}
+    known = {cid: bool(c.known) for cid, c in features.cameras.items()}
+    image_camera = np.array([features.images[n].camera_id for n in names], dtype=np.int64)
+    keypoints = [np.asarray(features.images[n].keypoints[:, :2], np.float64) for n in names]
+    colors = [np.asarray(features.images[n].colors, np.uint8) for n in names]
+
+    pairs = []
+    for (n0, n1), m in sorted(matches.items()):
+        if n0 not in index or n1 not in index:
+            raise SfmError(f"{ws.matches_path}: pair {n0} {n1} names an image missing from "
+                           f"{ws.features_path}: run `sfm match` again")
+        if m.model == "none" or len(m.inliers) < min_inliers:
+            continue
+        pairs.append(VerifiedPair((index[n0], index[n1]), np.asarray(m.inliers, np.int64),
+                                  m.config, int(m.num_h_inliers),
+                                  float(m.median_tri_angle_deg)))
+    tracks = build_tracks(np.array([len(k) for k in keypoints], np.int64),
+                          np.array([p.images for p in pairs], np.int64).reshape(-1, 2),
+                          [p.inliers for p in pairs])
+    return CorrespondenceGraph(names, image_camera, keypoints, colors, cameras, known,
+                               pairs, tracks)

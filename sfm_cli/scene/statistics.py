@@ -1,0 +1,29 @@
+"""Statistics of a reconstruction, computed from the model itself (not from its files)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry.camera_models import project
+from .reconstruction import Reconstruction
+
+
+def observation_errors(rec: Reconstruction) -> np.ndarray:
+    """Pixel reprojection error of every observation (inf behind the camera)."""
+    err = np.full(rec.num_observations, np.inf)
+    for image_id, im in rec.images.items():
+        sel = np.flatnonzero(rec.obs_image == image_id)
+        if len(sel) == 0:
+            continue
+        Xc = rec.xyz[rec.obs_point[sel]] @ im.R.T + im.t
+        front = Xc[:, 2] > 0
+        cam = rec.cameras[im.camera_id]
+        uv = project(cam.model, cam.params, Xc[front])
+        err[sel[front]] = np.linalg.norm(uv - im.keypoints[rec.obs_keypoint[sel[front]]], axis=1)
+    return err
+
+
+def mean_reprojection_error(rec: Reconstruction) -> float:
+    """Mean over observations, as COLMAP reports it; nan for a model without points."""
+    err = observation_errors(rec)
+    return float(err.mean()) if len(err) else float("nan")

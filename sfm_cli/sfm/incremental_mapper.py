@@ -1,0 +1,495 @@
+"""The incremental mapper: the steps of incremental SfM, each a method named after it.
+
+The loop that sequences the steps lives in the stages (bootstrap, triangulate, register);
+the mapper holds the state they share. Points are tracks of the correspondence graph: a
+track is triangulated or not, and its elements in registered images are its observations
+unless they were rejected as outliers.
+
+    mapper = IncrementalMapper(graph, options, ba_options)
+    for i, j in mapper.find_initial_pairs():
+        if mapper.register_initial_pair(i, j):
+            break
+    for image in mapper.find_next_images():
+        if mapper.register_next_image(image):
+            mapper.triangulate_image(image)
+            mapper.adjust_local_bundle(image)
+    mapper.adjust_global_bundle()
+    rec = mapper.to_reconstruction()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..geometry import camera_models
+from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
+from ..geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust
+from ..geometry.triangulation import (
+    max_triangulation_angle,
+    point_depths,
+    refine_points,
+    triangulate_dlt,
+)
+from ..geometry.two_view import estimate_essential, pose_from_essential
+from ..options import BundleOptions, MapperOptions
+from ..scene.correspondence_graph import CorrespondenceGraph
+from ..scene.reconstruction import Camera, Image, Reconstruction
+
+
+@dataclass
+class MapperStats:
+    """Counts and bundle adjustment summaries, for the stage reports."""
+
+    initial_pair: tuple[str, str] | None = None
+    pnp_failures: dict[str, int] = field(default_factory=dict)
+    local_ba: int = 0
+    global_ba: list[dict[str, Any]] = field(default_factory=list)
+
+
+class IncrementalMapper:
+    def __init__(self, graph: CorrespondenceGraph, options: MapperOptions,
+                 ba_options: BundleOptions, allowed_images: np.ndarray | None = None):
+        self.graph = graph
+        self.options = options
+        self.ba_options = ba_options
+        n = graph.num_images
+        self.allowed = np.ones(n, bool) if allowed_images is None else allowed_images.copy()
+        self.registered = np.zeros(n, dtype=bool)
+        self.R = np.tile(np.eye(3), (n, 1, 1))
+        self.t = np.zeros((n, 3))
+        self.cameras = {cid: Camera(c.camera_id, c.model, c.width, c.height, c.params.copy())
+                        for cid, c in graph.cameras.items()}
+        tr = graph.tracks
+        self.elem_xy = np.zeros((len(tr.elem_kp), 2))
+        for i in range(n):
+            sel = tr.elem_image == i
+            self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
+        self.elem_camera = graph.image_camera[tr.elem_image]
+        self.elem_valid = np.ones(len(tr.elem_kp), dtype=bool)
+        self.xyz = np.zeros((tr.num_tracks, 3))
+        self.triangulated = np.zeros(tr.num_tracks, dtype=bool)
+        self.gauge: tuple[int, int] | None = None
+        self.num_reg_at_last_global_ba = 0
+        self.stats = MapperStats()
+        self._normalize_elements()
+
+    # --- state helpers --------------------------------------------------------------------
+    def _normalize_elements(self) -> None:
+        """Normalised (undistorted) coordinates of every element under current intrinsics."""
+        self.elem_y = np.zeros_like(self.elem_xy)
+        for cid, cam in self.cameras.items():
+            sel = self.elem_camera == cid
+            if sel.any():
+                self.elem_y[sel] = camera_models.pixel_to_normalized(
+                    cam.model, cam.params, self.elem_xy[sel])
+
+    def observations(self) -> np.ndarray:
+        """Indices of the elements that are observations of triangulated points."""
+        tr = self.graph.tracks
+        return np.flatnonzero(self.triangulated[tr.elem_track] & self.registered[tr.elem_image]
+                              & self.elem_valid)
+
+    def reprojection_errors(self, elems: np.ndarray) -> np.ndarray:
+        """Pixel reprojection error of the given elements (their tracks must have xyz)."""
+        tr = self.graph.tracks
+        img = tr.elem_image[elems]
+        Xc = np.einsum("mij,mj->mi", self.R[img], self.xyz[tr.elem_track[elems]]) + self.t[img]
+        err = np.full(len(elems), np.inf)
+        front = Xc[:, 2] > 1e-9
+        for cid, cam in self.cameras.items():
+            sel = front & (self.elem_camera[elems] == cid)
+            if sel.any():
+                uv = camera_models.project(cam.model, cam.params, Xc[sel])
+                err[sel] = np.linalg.norm(uv - self.elem_xy[elems[sel]], axis=1)
+        return err
+
+    def focal(self, image: int) -> float:
+        cam = self.cameras[int(self.graph.image_camera[image])]
+        return float(camera_models.focal_length(cam.model, cam.params))
+
+    def centers(self) -> np.ndarray:
+        return -np.einsum("nji,nj->ni", self.R, self.t)
+
+    @property
+    def num_registered(self) -> int:
+        return int(self.registered.sum())
+
+    # --- initial pair ---------------------------------------------------------------------
+    def find_initial_pairs(self) -> list[tuple[int, int]]:
+        """Candidate initial pairs, best first: many inliers, not explained by a homography,
+        enough triangulation angle, calibrated cameras preferred."""
+        o = self.options
+        candidates = []
+        for p in self.graph.pairs:
+            i, j = p.images
+            if not (self.allowed[i] and self.allowed[j]) or self.registered[[i, j]].any():
+                continue
+            n = len(p.inliers)
+            if n < o.init_min_inliers or p.num_h_inliers > o.init_max_h_ratio * n:
+                continue
+            angle = p.median_tri_angle_deg
+            if np.isfinite(angle) and angle < o.init_min_tri_angle:
+                continue
+            calibrated = all(self.graph.known_intrinsics[int(self.graph.image_camera[k])]
+                             for k in (i, j))
+            # Angle helps up to ~15 deg; beyond that matches, not geometry, limit accuracy.
+            quality = n * min(angle if np.isfinite(angle) else o.init_min_tri_angle, 15.0)
+            candidates.append((not calibrated, -quality, i, j))
+        return [(i, j) for *_, i, j in sorted(candidates)]
+
+    def register_initial_pair(self, i: int, j: int) -> bool:
+        """E-RANSAC, the cheirality test among the four poses, two-view triangulation and
+        two-view bundle adjustment. Leaves the mapper unchanged when the pair fails."""
+        pair = next(p for p in self.graph.pairs if p.images == (i, j))
+        tr = self.graph.tracks
+        # The normalised coordinates of the matched keypoints, through the element table.
+        y0 = self._normalized_keypoints(i, pair.inliers[:, 0])
+        y1 = self._normalized_keypoints(j, pair.inliers[:, 1])
+        threshold = self.options.abs_pose_max_error / 2 / np.sqrt(self.focal(i) * self.focal(j))
+        E, inliers = estimate_essential(y0, y1, threshold, seed=self.options.seed)
+        if E is None or inliers.sum() < self.options.init_min_inliers:
+            return False
+        R, t, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
+        if in_front.sum() < self.options.init_min_inliers:
+            return False
+        self.R[i], self.t[i] = np.eye(3), np.zeros(3)
+        self.R[j], self.t[j] = R, t
+        self.registered[[i, j]] = True
+        self.gauge = (i, j)
+        self.triangulate_tracks(np.flatnonzero(self._tracks_in_images([i, j])))
+        self.adjust_global_bundle()
+        ok = self.triangulated.sum() >= self.options.init_min_inliers // 2
+        if ok:
+            angles = self._track_angles(np.flatnonzero(self.triangulated))
+            ok = np.median(angles) >= self.options.init_min_tri_angle / 2
+        if not ok:
+            self.registered[[i, j]] = False
+            self.triangulated[:] = False
+            self.elem_valid[np.isin(tr.elem_image, [i, j])] = True
+            self.gauge = None
+            return False
+        self.stats.initial_pair = (self.graph.names[i], self.graph.names[j])
+        return True
+
+    def _normalized_keypoints(self, image: int, kps: np.ndarray) -> np.ndarray:
+        cam = self.cameras[int(self.graph.image_camera[image])]
+        return camera_models.pixel_to_normalized(cam.model, cam.params,
+                                                 self.graph.keypoints[image][kps])
+
+    def _tracks_in_images(self, images: list[int]) -> np.ndarray:
+        """Per track, whether it has at least two valid elements among ``images``."""
+        tr = self.graph.tracks
+        sel = np.isin(tr.elem_image, images) & self.elem_valid
+        return np.bincount(tr.elem_track[sel], minlength=tr.num_tracks) >= 2
+
+    # --- triangulation --------------------------------------------------------------------
+    def triangulate_tracks(self, tracks: np.ndarray) -> int:
+        """Triangulate the given (untriangulated) tracks from their valid elements in
+        registered images: DLT, refinement, then the depth, error and angle checks. An
+        element with a large error is rejected and the point re-triangulated once."""
+        tr = self.graph.tracks
+        o = self.options
+        todo = np.zeros(tr.num_tracks, dtype=bool)
+        todo[tracks] = True
+        todo &= ~self.triangulated
+        for _ in range(2):
+            elems = np.flatnonzero(todo[tr.elem_track] & self.registered[tr.elem_image]
+                                   & self.elem_valid)
+            counts = np.bincount(tr.elem_track[elems], minlength=tr.num_tracks)
+            todo &= counts >= 2
+            elems = elems[todo[tr.elem_track[elems]]]
+            if len(elems) == 0:
+                return 0
+            track_ids, local = np.unique(tr.elem_track[elems], return_inverse=True)
+            img = tr.elem_image[elems]
+            X = triangulate_dlt(local, self.R[img], self.t[img], self.elem_y[elems],
+                                len(track_ids))
+            X = refine_points(X, local, self.R[img], self.t[img], self.elem_y[elems])
+            self.xyz[track_ids] = X
+            err = self.reprojection_errors(elems)
+            bad = ~(err <= o.max_reproj_error)
+            if not bad.any():
+                break
+            # Reject the bad elements and retry their points with the rest.
+            self.elem_valid[elems[bad]] = False
+        depth_ok = point_depths(X, local, self.R[img], self.t[img]) > 0
+        all_front = np.bincount(local, weights=~depth_ok, minlength=len(track_ids)) == 0
+        angle = max_triangulation_angle(X, local, self.centers()[img])
+        good = all_front & (angle >= o.min_tri_angle)
+        err = self.reprojection_errors(elems)
+        good &= np.bincount(local, weights=err > o.max_reproj_error,
+                            minlength=len(track_ids)) == 0
+        self.triangulated[track_ids[good]] = True
+        return int(good.sum())
+
+    def triangulate_image(self, image: int) -> int:
+        """Continue the triangulated tracks seen by a new image (keeping its observations
+        that reproject well) and triangulate the tracks it makes triangulable."""
+        tr = self.graph.tracks
+        mine = np.flatnonzero((tr.elem_image == image) & self.elem_valid)
+        cont = mine[self.triangulated[tr.elem_track[mine]]]
+        err = self.reprojection_errors(cont)
+        self.elem_valid[cont[err > self.options.max_reproj_error]] = False
+        new_tracks = tr.elem_track[mine[~self.triangulated[tr.elem_track[mine]]]]
+        return self.triangulate_tracks(new_tracks)
+
+    def retriangulate(self) -> int:
+        """Try again every track with two registered views that is not triangulated yet."""
+        tr = self.graph.tracks
+        sel = self.registered[tr.elem_image] & self.elem_valid & ~self.triangulated[tr.elem_track]
+        counts = np.bincount(tr.elem_track[sel], minlength=tr.num_tracks)
+        return self.triangulate_tracks(np.flatnonzero(counts >= 2))
+
+    def _track_angles(self, tracks: np.ndarray) -> np.ndarray:
+        tr = self.graph.tracks
+        obs = self.observations()
+        obs = obs[np.isin(tr.elem_track[obs], tracks)]
+        track_ids, local = np.unique(tr.elem_track[obs], return_inverse=True)
+        angles = np.zeros(len(tracks))
+        a = max_triangulation_angle(self.xyz[track_ids], local,
+                                    self.centers()[tr.elem_image[obs]])
+        angles[np.searchsorted(tracks, track_ids)] = a
+        return angles
+
+    # --- next images ----------------------------------------------------------------------
+    def find_next_images(self) -> list[int]:
+        """Unregistered images by a score of how many triangulated points they see and how
+        well these spread over the image (COLMAP's visibility pyramid), best first."""
+        tr = self.graph.tracks
+        sel = (~self.registered[tr.elem_image] & self.allowed[tr.elem_image]
+               & self.triangulated[tr.elem_track] & self.elem_valid)
+        img = tr.elem_image[sel]
+        xy = self.elem_xy[sel]
+        cams = self.graph.cameras
+        size = np.array([[cams[int(c)].width, cams[int(c)].height]
+                         for c in self.graph.image_camera], np.float64)[img]
+        counts = np.bincount(img, minlength=self.graph.num_images)
+        score = np.zeros(self.graph.num_images)
+        for level in range(1, 7):
+            cells = 2**level
+            cx = np.clip((xy[:, 0] / size[:, 0] * cells).astype(np.int64), 0, cells - 1)
+            cy = np.clip((xy[:, 1] / size[:, 1] * cells).astype(np.int64), 0, cells - 1)
+            occupied = np.unique(img * cells * cells + cy * cells + cx)
+            score += np.bincount(occupied // (cells * cells),
+                                 minlength=self.graph.num_images) * cells
+        ok = counts >= self.options.abs_pose_min_inliers
+        order = np.lexsort((np.arange(len(score)), -score))
+        return [int(i) for i in order if ok[i]]
+
+    def register_next_image(self, image: int) -> bool:
+        """PnP-RANSAC on the image's 2D-3D correspondences, then pose refinement."""
+        tr = self.graph.tracks
+        o = self.options
+        elems = np.flatnonzero((tr.elem_image == image) & self.elem_valid
+                               & self.triangulated[tr.elem_track])
+        X = self.xyz[tr.elem_track[elems]]
+        y = self.elem_y[elems]
+        f = self.focal(image)
+        result = estimate_pose_ransac(X, y, o.abs_pose_max_error / f,
+                                      seed=o.seed + 7919 * (image + 1))
+        name = self.graph.names[image]
+        if result is None:
+            self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
+            return False
+        R, t, inliers = result
+        if inliers.sum() < o.abs_pose_min_inliers or \
+                inliers.mean() < o.abs_pose_min_inlier_ratio:
+            self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
+            return False
+        R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
+        self.R[image], self.t[image] = R, t
+        self.registered[image] = True
+        return True
+
+    # --- bundle adjustment ----------------------------------------------------------------
+    def adjust_local_bundle(self, image: int) -> dict[str, Any] | None:
+        """Adjust the new image and its most connected registered neighbours, with the
+        points they see; the other images observing those points stay fixed."""
+        tr = self.graph.tracks
+        obs = self.observations()
+        mine = obs[tr.elem_image[obs] == image]
+        tracks = np.zeros(tr.num_tracks, bool)
+        tracks[tr.elem_track[mine]] = True
+        shared = obs[tracks[tr.elem_track[obs]]]
+        counts = np.bincount(tr.elem_image[shared], minlength=self.graph.num_images)
+        counts[image] = 0
+        neighbours = np.argsort(-counts, kind="stable")[: self.options.local_ba_images - 1]
+        free = np.zeros(self.graph.num_images, bool)
+        free[image] = True
+        free[neighbours[counts[neighbours] > 0]] = True
+        if self.gauge is not None:
+            free[list(self.gauge)] = False
+        free[image] = True
+        local_tracks = np.zeros(tr.num_tracks, bool)
+        local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
+        summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]], free,
+                                      refine_intrinsics=False)
+        self.stats.local_ba += 1
+        self.filter_observations(np.flatnonzero(local_tracks))
+        return summary
+
+    def adjust_global_bundle(self, loss_scale: float | None = None) -> dict[str, Any] | None:
+        """Adjust every registered image and point; intrinsics as the options say."""
+        free = self.registered.copy()
+        if self.gauge is not None:
+            free[self.gauge[0]] = False
+        refine = self.num_registered >= 3
+        summary = self._bundle_adjust(self.observations(), free, refine_intrinsics=refine,
+                                      loss_scale=loss_scale)
+        self.num_reg_at_last_global_ba = self.num_registered
+        if summary is not None:
+            self.stats.global_ba.append(summary)
+        self.filter_observations(np.flatnonzero(self.triangulated))
+        return summary
+
+    def needs_global_bundle(self) -> bool:
+        last = max(self.num_reg_at_last_global_ba, 1)
+        return self.num_registered >= last * (1 + self.options.global_ba_growth) + 1 \
+            or self.num_registered <= 5
+
+    def _bundle_adjust(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
+                       loss_scale: float | None = None) -> dict[str, Any] | None:
+        if len(obs) == 0:
+            return None
+        tr = self.graph.tracks
+        img_ids, obs_img = np.unique(tr.elem_image[obs], return_inverse=True)
+        trk_ids, obs_pt = np.unique(tr.elem_track[obs], return_inverse=True)
+        cam_ids = sorted({int(self.graph.image_camera[i]) for i in img_ids})
+        cam_index = {c: k for k, c in enumerate(cam_ids)}
+        refine_params = []
+        for c in cam_ids:
+            cam = self.cameras[c]
+            known = self.graph.known_intrinsics[c] and not self.ba_options.refine_intrinsics
+            if not refine_intrinsics or known:
+                refine_params.append(np.zeros(0, np.int64))
+                continue
+            idx = []
+            if self.ba_options.refine_focal:
+                idx += list(camera_models.focal_indices(cam.model))
+            if self.ba_options.refine_principal_point:
+                idx += list(camera_models.principal_point_indices(cam.model))
+            if self.ba_options.refine_distortion:
+                idx += list(camera_models.distortion_indices(cam.model))
+            refine_params.append(np.array(sorted(idx), np.int64))
+        fixed_scale_image, fixed_scale_coord = -1, 0
+        if self.gauge is not None and free_images[self.gauge[1]] and \
+                not free_images[self.gauge[0]] and self.gauge[1] in img_ids:
+            fixed_scale_image = int(np.searchsorted(img_ids, self.gauge[1]))
+            fixed_scale_coord = int(np.argmax(np.abs(self.t[self.gauge[1]])))
+        problem = BAProblem(
+            camera_models=[self.cameras[c].model for c in cam_ids],
+            camera_params=[self.cameras[c].params.copy() for c in cam_ids],
+            image_camera=np.array([cam_index[int(self.graph.image_camera[i])]
+                                   for i in img_ids], np.int64),
+            R=self.R[img_ids].copy(), t=self.t[img_ids].copy(),
+            points=self.xyz[trk_ids].copy(),
+            obs_image=obs_img, obs_point=obs_pt, obs_xy=self.elem_xy[obs],
+            fixed_images=~free_images[img_ids], fixed_points=None,
+            refine_params=refine_params,
+            fixed_scale_image=fixed_scale_image, fixed_scale_coord=fixed_scale_coord)
+        ba = self.ba_options
+        summary = bundle_adjust(problem, BAOptions(
+            loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
+            max_iterations=ba.max_iterations))
+        self.R[img_ids], self.t[img_ids] = problem.R, problem.t
+        self.xyz[trk_ids] = problem.points
+        if any(len(r) for r in refine_params):
+            for c, params in zip(cam_ids, problem.camera_params):
+                self.cameras[c].params = np.asarray(params, np.float64)
+            self._normalize_elements()
+        return summary.as_dict()
+
+    # --- filtering ------------------------------------------------------------------------
+    def filter_observations(self, tracks: np.ndarray) -> int:
+        """Reject observations of the given tracks with a large reprojection error or behind
+        the camera, then drop points left with < 2 views or too small an angle."""
+        tr = self.graph.tracks
+        obs = self.observations()
+        obs = obs[np.isin(tr.elem_track[obs], tracks)]
+        err = self.reprojection_errors(obs)
+        bad = ~(err <= self.options.max_reproj_error)
+        self.elem_valid[obs[bad]] = False
+        obs = obs[~bad]
+        counts = np.bincount(tr.elem_track[obs], minlength=tr.num_tracks)
+        lost = np.asarray(tracks)[counts[tracks] < 2]
+        self.triangulated[lost] = False
+        keep = np.asarray(tracks)[counts[tracks] >= 2]
+        angles = self._track_angles(keep) if len(keep) else np.zeros(0)
+        self.triangulated[keep[angles < self.options.min_tri_angle]] = False
+        return int(bad.sum())
+
+    # --- models on disk -------------------------------------------------------------------
+    def to_reconstruction(self) -> Reconstruction:
+        tr = self.graph.tracks
+        rec = Reconstruction()
+        for i in np.flatnonzero(self.registered):
+            cid = int(self.graph.image_camera[i])
+            if cid not in rec.cameras:
+                c = self.cameras[cid]
+                rec.cameras[cid] = Camera(cid, c.model, c.width, c.height, c.params.copy())
+            rec.images[self.graph.image_id(i)] = Image(
+                self.graph.image_id(i), self.graph.names[i], cid, self.R[i], self.t[i],
+                self.graph.keypoints[i])
+        obs = self.observations()
+        track_ids, obs_point = np.unique(tr.elem_track[obs], return_inverse=True)
+        err = self.reprojection_errors(obs)
+        n = len(track_ids)
+        counts = np.bincount(obs_point, minlength=n)
+        colors = np.zeros((len(obs), 3))
+        for i in np.unique(tr.elem_image[obs]):
+            sel = tr.elem_image[obs] == i
+            colors[sel] = self.graph.colors[i][tr.elem_kp[obs[sel]]]
+        rgb = np.stack([np.bincount(obs_point, weights=colors[:, k], minlength=n)
+                        for k in range(3)], axis=1) / np.maximum(counts, 1)[:, None]
+        rec.add_points(self.xyz[track_ids], np.round(rgb).astype(np.uint8),
+                       np.bincount(obs_point, weights=err, minlength=n) / np.maximum(counts, 1),
+                       obs_point, tr.elem_image[obs] + 1, tr.elem_kp[obs])
+        return rec
+
+    def load_reconstruction(self, rec: Reconstruction) -> None:
+        """Take poses, intrinsics and points from a model; points become the tracks their
+        observations belong to, and the track's other registered views count as rejected."""
+        tr = self.graph.tracks
+        index = {name: i for i, name in enumerate(self.graph.names)}
+        missing = [im.name for im in rec.images.values() if im.name not in index]
+        if missing:
+            from ..workspace import SfmError
+            raise SfmError(f"the model has images without features: {', '.join(missing[:5])}")
+        id_to_index = {}
+        for im in rec.images.values():
+            i = index[im.name]
+            id_to_index[im.image_id] = i
+            self.R[i], self.t[i] = im.R, im.t
+            self.registered[i] = True
+            cid = int(self.graph.image_camera[i])
+            if im.camera_id in rec.cameras:
+                self.cameras[cid].params = rec.cameras[im.camera_id].params.copy()
+        self._normalize_elements()
+        if rec.num_observations:
+            # (image index, keypoint) -> element, through a sorted key.
+            key = tr.elem_image * (1 << 32) + tr.elem_kp
+            order = np.argsort(key)
+            obs_img = np.array([id_to_index[int(i)] for i in rec.obs_image], np.int64)
+            obs_key = obs_img * (1 << 32) + rec.obs_keypoint
+            pos = np.clip(np.searchsorted(key[order], obs_key), 0, len(key) - 1)
+            found = key[order][pos] == obs_key
+            elem = order[pos][found]
+            point_row = rec.obs_point[found]
+            # A point's track is the track of its first observation; disagreeing ones drop.
+            track_of_point = np.full(rec.num_points, -1)
+            track_of_point[point_row[::-1]] = tr.elem_track[elem[::-1]]
+            agree = tr.elem_track[elem] == track_of_point[point_row]
+            rows = np.flatnonzero(track_of_point >= 0)
+            self.xyz[track_of_point[rows]] = rec.xyz[rows]
+            self.triangulated[track_of_point[rows]] = True
+            in_model = np.zeros(len(key), bool)
+            in_model[elem[agree]] = True
+            reg = self.registered[tr.elem_image] & self.triangulated[tr.elem_track]
+            self.elem_valid[reg & ~in_model] = False
+        if len(rec.images) >= 2:
+            ids = sorted(id_to_index.values())
+            self.gauge = (ids[0], ids[1])
+        self.num_reg_at_last_global_ba = self.num_registered

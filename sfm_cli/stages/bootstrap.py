@@ -1,0 +1,58 @@
+"""Stage `bootstrap`: choose the initial pair and reconstruct it (two views, their points).
+
+Reads ``features.h5`` and ``matches.h5``; writes ``stages/bootstrap/`` (a COLMAP model).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..io.colmap_model import write_model
+from ..options import as_dict
+from ..scene.correspondence_graph import load_correspondence_graph
+from ..sfm.incremental_mapper import IncrementalMapper
+from ..workspace import SfmError, Timer, Workspace
+
+MAX_INITIAL_PAIR_TRIALS = 20  # candidate pairs tried, best first, before giving up
+
+
+def initialize(mapper: IncrementalMapper) -> tuple[int, int] | None:
+    """Register the best initial pair that survives its checks; None if none does."""
+    for i, j in mapper.find_initial_pairs()[:MAX_INITIAL_PAIR_TRIALS]:
+        if mapper.register_initial_pair(i, j):
+            return i, j
+    return None
+
+
+def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
+        text: bool = False) -> dict[str, Any]:
+    timer = Timer()
+    output = output or ws.bootstrap_dir
+    with timer("load"):
+        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+    mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
+    with timer("initialize"):
+        pair = initialize(mapper)
+    if pair is None:
+        raise SfmError(
+            f"{ws.matches_path}: no image pair is a good initial pair (needs "
+            f">= {opts['mapper'].init_min_inliers} inliers not explained by a homography and a "
+            f"triangulation angle >= {opts['mapper'].init_min_tri_angle} deg); "
+            f"{len(graph.pairs)} verified pairs. The images may have no baseline or too little "
+            "overlap; try lowering mapper.init_min_inliers or init_min_tri_angle")
+    rec = mapper.to_reconstruction()
+    with timer("write"):
+        write_model(rec, output, text=text)
+    report = {
+        "timings": timer.seconds,
+        "counts": {"images": graph.num_images, "verified_pairs": len(graph.pairs),
+                   "tracks": graph.tracks.num_tracks, "points": rec.num_points,
+                   "candidate_pairs": len(mapper.find_initial_pairs()) + 2},
+        "initial_pair": list(mapper.stats.initial_pair or ()),
+        "bundle_adjustment": mapper.stats.global_ba,
+        "output": str(output),
+        "options": as_dict(opts),
+    }
+    ws.write_report("bootstrap", report)
+    return report

@@ -1,0 +1,67 @@
+"""Stage `bundle-adjust`: final global bundle adjustment of every registered model.
+
+Robust adjustment, then the observations with a large reprojection error and the points
+with a small triangulation angle are dropped and the model adjusted again. Reads
+``stages/registered/<k>/``; writes ``sparse/<k>/`` and ``points.ply`` (of model 0, the
+largest, with colours sampled from the images at detection).
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+from pathlib import Path
+from typing import Any
+
+from ..io.colmap_model import read_model, write_model
+from ..io.ply import write_ply
+from ..options import as_dict
+from ..scene.correspondence_graph import load_correspondence_graph
+from ..sfm.incremental_mapper import IncrementalMapper
+from ..workspace import SfmError, Timer, Workspace
+
+
+def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
+        output: Path | None = None, ply: Path | None = None,
+        text: bool = False) -> dict[str, Any]:
+    timer = Timer()
+    model_root = model_root or ws.registered_root
+    output_root = output or ws.sparse_root
+    ply = ply or ws.ply_path
+    inputs = Workspace.numbered_models(ws.require(model_root, "register"))
+    if not inputs:
+        raise SfmError(f"{model_root}: holds no model folders 0/, 1/, ...: run `sfm register`")
+    with timer("load"):
+        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+    # The final pass filters with the stage's own thresholds.
+    mapper_opts = copy.copy(opts["mapper"])
+    mapper_opts.max_reproj_error = opts["bundle_adjust"].max_reproj_error
+    mapper_opts.min_tri_angle = opts["bundle_adjust"].min_tri_angle
+    models = []
+    recs = []
+    for path in inputs:
+        mapper = IncrementalMapper(graph, mapper_opts, opts["bundle_adjust"])
+        with timer("load"):
+            mapper.load_reconstruction(read_model(path))
+        with timer("bundle_adjust"):
+            first = mapper.adjust_global_bundle()
+            mapper.retriangulate()
+            second = mapper.adjust_global_bundle()
+        rec = mapper.to_reconstruction()
+        recs.append(rec)
+        models.append({"input": str(path), "images": len(rec.images), "points": rec.num_points,
+                       "observations": rec.num_observations,
+                       "mean_track_length": rec.mean_track_length(),
+                       "mean_reprojection_error": float(rec.errors.mean()) if rec.num_points
+                       else None,
+                       "passes": [first, second]})
+    with timer("write"):
+        if output_root.exists():
+            shutil.rmtree(output_root)
+        for k, rec in enumerate(recs):
+            write_model(rec, output_root / str(k), text=text)
+        write_ply(ply, recs[0].xyz, recs[0].rgb)
+    report = {"timings": timer.seconds, "counts": {"models": len(recs)}, "models": models,
+              "output": str(output_root), "ply": str(ply), "options": as_dict(opts)}
+    ws.write_report("bundle_adjust", report)
+    return report

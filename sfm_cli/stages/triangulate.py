@@ -1,0 +1,53 @@
+"""Stage `triangulate`: triangulate every track seen by at least two posed images.
+
+Reads a model with posed images (``stages/bootstrap/`` by default, or any COLMAP model via
+``--model``, e.g. poses from odometry) with ``features.h5`` and ``matches.h5``; writes
+``stages/triangulated/``. Poses are kept as they are.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..io.colmap_model import read_model, write_model
+from ..options import as_dict
+from ..scene.correspondence_graph import load_correspondence_graph
+from ..sfm.incremental_mapper import IncrementalMapper
+from ..workspace import Timer, Workspace
+
+
+def triangulate_all(mapper: IncrementalMapper) -> int:
+    """Triangulate what the registered images allow, then drop outlying observations."""
+    added = mapper.retriangulate()
+    tracks = mapper.triangulated.nonzero()[0]
+    mapper.filter_observations(tracks)
+    return added
+
+
+def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
+        output: Path | None = None, text: bool = False) -> dict[str, Any]:
+    timer = Timer()
+    model = model or ws.bootstrap_dir
+    output = output or ws.triangulated_dir
+    with timer("load"):
+        ws.require(model, "bootstrap")
+        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+        rec_in = read_model(model)
+        mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
+        mapper.load_reconstruction(rec_in)
+    with timer("triangulate"):
+        added = triangulate_all(mapper)
+    rec = mapper.to_reconstruction()
+    with timer("write"):
+        write_model(rec, output, text=text)
+    report = {
+        "timings": timer.seconds,
+        "counts": {"images": len(rec.images), "points_in": rec_in.num_points,
+                   "points_added": added, "points": rec.num_points,
+                   "observations": rec.num_observations},
+        "input": str(model), "output": str(output),
+        "options": as_dict(opts),
+    }
+    ws.write_report("triangulate", report)
+    return report

@@ -1,0 +1,192 @@
+"""Two-view, triangulation, absolute pose and tracks on synthetic scenes with known answers."""
+
+import numpy as np
+import pytest
+
+from sfm_cli.geometry.absolute_pose import estimate_pose_ransac, refine_pose
+from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
+from sfm_cli.geometry.triangulation import (
+    max_triangulation_angle,
+    pairs_within_groups,
+    refine_points,
+    triangulate_dlt,
+    triangulate_two_view,
+)
+from sfm_cli.geometry.two_view import (
+    decompose_essential,
+    essential_from_pose,
+    estimate_essential,
+    pose_from_essential,
+    refine_relative_pose,
+)
+from sfm_cli.scene.tracks import build_tracks
+
+FOCAL = 800.0
+
+
+def project(R, t, X):
+    Xc = X @ R.T + t
+    return Xc[:, :2] / Xc[:, 2:]
+
+
+def scene(rng, n=300):
+    X = rng.uniform([-2, -2, 4], [2, 2, 8], size=(n, 3))
+    R = angle_axis_to_rotmat(np.array([0.05, -0.3, 0.02]))
+    C = np.array([1.5, 0.1, 0.3])  # camera 1's centre: a sideways baseline
+    return X, R, -R @ C
+
+
+def test_decompose_essential_contains_true_pose():
+    rng = np.random.default_rng(1)
+    _, R, t = scene(rng)
+    candidates = decompose_essential(essential_from_pose(R, t))
+    t_unit = t / np.linalg.norm(t)
+    errors = [rotation_angle_deg(Rc, R) + np.degrees(np.arccos(np.clip(tc @ t_unit, -1, 1)))
+              for Rc, tc in candidates]
+    assert min(errors) < 1e-6
+    # The four candidates are distinct: the cheirality test has something to decide.
+    assert sorted(errors)[1] > 1.0
+
+
+def test_cheirality_picks_the_true_pose_with_noise_and_outliers():
+    rng = np.random.default_rng(2)
+    X, R, t = scene(rng)
+    y0 = project(np.eye(3), np.zeros(3), X) + rng.normal(0, 0.5 / FOCAL, (len(X), 2))
+    y1 = project(R, t, X) + rng.normal(0, 0.5 / FOCAL, (len(X), 2))
+    outliers = rng.random(len(X)) < 0.3
+    y1[outliers] = rng.uniform(-0.4, 0.4, (outliers.sum(), 2))
+    E, inliers = estimate_essential(y0, y1, threshold=2.0 / FOCAL, seed=0)
+    assert E is not None
+    # RANSAC separates the planted outliers.
+    assert (inliers & outliers).sum() <= 3
+    assert (inliers & ~outliers).sum() > 0.9 * (~outliers).sum()
+    R_est, t_est, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
+    # The cheirality test picks the right one of the four poses ...
+    assert rotation_angle_deg(R_est, R) < 2.0
+    assert np.degrees(np.arccos(t_est @ t / np.linalg.norm(t))) < 5.0
+    # ... and refinement on the Sampson error brings it to the accuracy of the noise.
+    R_ref, t_ref = refine_relative_pose(R_est, t_est, y0[inliers], y1[inliers])
+    assert rotation_angle_deg(R_ref, R) < 0.2
+    assert rotation_angle_deg(R_ref, R) < rotation_angle_deg(R_est, R)
+    t_est = t_ref
+    assert np.degrees(np.arccos(t_est @ t / np.linalg.norm(t))) < 1.0
+    assert in_front.mean() > 0.95
+
+
+def test_essential_is_reproducible_with_a_seed():
+    rng = np.random.default_rng(3)
+    X, R, t = scene(rng)
+    y0 = project(np.eye(3), np.zeros(3), X)
+    y1 = project(R, t, X) + rng.normal(0, 1.0 / FOCAL, (len(X), 2))
+    E1, m1 = estimate_essential(y0, y1, 2.0 / FOCAL, seed=5)
+    E2, m2 = estimate_essential(y0, y1, 2.0 / FOCAL, seed=5)
+    np.testing.assert_array_equal(E1, E2)
+    np.testing.assert_array_equal(m1, m2)
+
+
+def test_two_view_triangulation_recovers_points():
+    rng = np.random.default_rng(4)
+    X, R, t = scene(rng)
+    Xt = triangulate_two_view(np.eye(3), np.zeros(3), R, t,
+                              project(np.eye(3), np.zeros(3), X), project(R, t, X))
+    np.testing.assert_allclose(Xt, X, atol=1e-8)
+
+
+def test_multiview_triangulation_with_noise_is_refined_towards_least_error():
+    rng = np.random.default_rng(5)
+    X = rng.uniform([-2, -2, 5], [2, 2, 9], size=(200, 3))
+    n_views = 5
+    Rs = angle_axis_to_rotmat(np.column_stack([np.zeros(n_views),
+                                               np.linspace(-0.3, 0.3, n_views),
+                                               np.zeros(n_views)]))
+    Cs = np.column_stack([np.linspace(-2, 2, n_views), np.zeros(n_views), np.zeros(n_views)])
+    ts = -np.einsum("nij,nj->ni", Rs, Cs)
+    # Tracks of varying length: point p is seen by views 0..k_p (k_p >= 1).
+    lengths = rng.integers(2, n_views + 1, size=len(X))
+    obs_point = np.repeat(np.arange(len(X)), lengths)
+    obs_view = np.concatenate([np.arange(k) for k in lengths])
+    sigma = 0.5 / FOCAL
+    y = np.einsum("mij,mj->mi", Rs[obs_view], X[obs_point]) + ts[obs_view]
+    y = y[:, :2] / y[:, 2:] + rng.normal(0, sigma, (len(obs_point), 2))
+
+    X_dlt = triangulate_dlt(obs_point, Rs[obs_view], ts[obs_view], y, len(X))
+    X_ref = refine_points(X_dlt, obs_point, Rs[obs_view], ts[obs_view], y)
+
+    def rms(Xe):
+        r = np.einsum("mij,mj->mi", Rs[obs_view], Xe[obs_point]) + ts[obs_view]
+        return np.sqrt(np.mean((r[:, :2] / r[:, 2:] - y) ** 2))
+
+    assert rms(X_ref) <= rms(X_dlt) + 1e-12
+    assert rms(X_ref) < 1.2 * sigma
+    assert np.median(np.linalg.norm(X_ref - X, axis=1)) < 0.02
+
+
+def test_triangulation_angle_of_known_geometry():
+    # A point at distance 1 in front of two centres 2*tan(30 deg) apart: 60 degrees.
+    X = np.array([[0.0, 0.0, 1.0]])
+    half = np.tan(np.radians(30))
+    centers = np.array([[-half, 0, 0], [half, 0, 0], [0, 0, 0]])
+    angle = max_triangulation_angle(X, np.array([0, 0, 0]), centers)
+    np.testing.assert_allclose(angle, [60.0], atol=1e-9)
+
+
+def test_pairs_within_groups_enumerates_all_pairs():
+    groups = np.array([0, 0, 0, 3, 5, 5])
+    first, second = pairs_within_groups(groups)
+    pairs = set(zip(first.tolist(), second.tolist()))
+    assert pairs == {(0, 1), (0, 2), (1, 2), (4, 5)}
+
+
+def test_pnp_recovers_pose_with_noise_and_outliers():
+    rng = np.random.default_rng(6)
+    X = rng.uniform([-3, -3, 6], [3, 3, 12], size=(400, 3))
+    R = angle_axis_to_rotmat(np.array([0.1, 0.4, -0.05]))
+    t = np.array([0.5, -0.2, 1.0])
+    y = project(R, t, X) + rng.normal(0, 0.7 / FOCAL, (len(X), 2))
+    outliers = rng.random(len(X)) < 0.4
+    y[outliers] = rng.uniform(-0.5, 0.5, (outliers.sum(), 2))
+    result = estimate_pose_ransac(X, y, threshold=4.0 / FOCAL, seed=0)
+    assert result is not None
+    R_est, t_est, inliers = result
+    assert (inliers & outliers).sum() <= 5
+    R_ref, t_ref = refine_pose(R_est, t_est, X[inliers], y[inliers], huber=1.0 / FOCAL)
+    assert rotation_angle_deg(R_ref, R) < 0.05
+    C, C_ref = -R.T @ t, -R_ref.T @ t_ref
+    assert np.linalg.norm(C_ref - C) < 0.02
+    assert rotation_angle_deg(R_ref, R) <= rotation_angle_deg(R_est, R) + 0.01
+
+
+def test_pnp_gives_up_on_too_few_points():
+    X = np.random.default_rng(0).normal(size=(4, 3)) + [0, 0, 5]
+    assert estimate_pose_ransac(X, X[:, :2] / X[:, 2:], 0.01, seed=0) is None
+
+
+def test_tracks_join_chains_and_split_conflicts():
+    # Image 0 kp 0 <-> image 1 kp 0 <-> image 2 kp 0: one track of three.
+    # Image 0 kp 1 <-> image 1 kp 1 and image 1 kp 2 <-> image 2 kp 1 <-> image 0 kp 2,
+    # plus a wrong match image 1 kp 1 <-> image 2 kp 1 that merges them into one component
+    # holding two keypoints of images 0 and 1: only one per image may stay.
+    pairs = np.array([[0, 1], [1, 2], [0, 2]])
+    matches = [np.array([[0, 0], [1, 1]]), np.array([[0, 0], [2, 1], [1, 1]]),
+               np.array([[2, 1]])]
+    tracks = build_tracks(np.array([3, 3, 2]), pairs, matches)
+    lengths = tracks.lengths()
+    assert sorted(lengths.tolist()) == [3, 3]
+    for k in range(tracks.num_tracks):
+        images = tracks.elem_image[tracks.elems_of(k)]
+        assert len(set(images.tolist())) == len(images)
+    first = tracks.elems_of(int(tracks.elem_track[(tracks.elem_image == 0)
+                                                  & (tracks.elem_kp == 0)][0]))
+    assert set(zip(tracks.elem_image[first].tolist(), tracks.elem_kp[first].tolist())) == \
+        {(0, 0), (1, 0), (2, 0)}
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_tracks_are_sorted_by_track(seed):
+    rng = np.random.default_rng(seed)
+    pairs = np.array([[0, 1], [1, 2], [0, 2]])
+    matches = [np.unique(rng.integers(0, 50, (40, 2)), axis=0) for _ in pairs]
+    tracks = build_tracks(np.array([50, 50, 50]), pairs, matches)
+    assert np.all(np.diff(tracks.elem_track) >= 0)
+    assert tracks.track_start[-1] == len(tracks.elem_track)
+    assert np.all(tracks.lengths() >= 2)
