@@ -209,6 +209,10 @@ noise and random shapes, seeded): rich in SIFT features.
 Made by `python scripts/make_sample_data.py` (deterministic: re-running gives identical
 files). Each face is warped by its plane-induced homography (`cv2.warpPerspective`) into a
 2x supersampled frame, composited with a per-pixel depth test and area-averaged to {w}x{h}.
+
+Checked with pycolmap 4.2.1 (SIFT, exhaustive matching, incremental mapping): all {n} images
+register, with rotation errors below 0.03 degrees, with the known K (`python
+scripts/accuracy.py --datasets sample_data --skip-ours`) and self-calibrated (f = 600.03).
 """
 
 

@@ -119,6 +119,9 @@ class MapperOptions:
     abs_pose_max_error: float = opt(8.0, "PnP RANSAC inlier threshold (px)")
     abs_pose_min_inliers: int = opt(30, "an image needs this many PnP inliers to register")
     abs_pose_min_inlier_ratio: float = opt(0.25, "and this fraction of its 2D-3D matches")
+    abs_pose_min_inliers_confirmed: int = opt(
+        12, "or this many, when the pose agrees with a verified two-view pose to a "
+        "registered image (rotation within 2 deg, baseline direction within 10 deg)")
     local_ba_images: int = opt(6, "local bundle adjustment: the new image and N-1 neighbours")
     global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
     refine_intrinsics: bool = opt(False, "refine known intrinsics too (priors are always)")
@@ -128,7 +131,8 @@ class MapperOptions:
     def check(self) -> None:
         if self.min_tri_angle < 0 or self.max_reproj_error <= 0 or self.abs_pose_max_error <= 0:
             raise SfmError("angles must be >= 0 and errors > 0")
-        if self.abs_pose_min_inliers < 4 or self.local_ba_images < 2:
+        if min(self.abs_pose_min_inliers, self.abs_pose_min_inliers_confirmed) < 4 \
+                or self.local_ba_images < 2:
             raise SfmError("abs_pose_min_inliers >= 4 and local_ba_images >= 2 are required")
 
 

@@ -190,6 +190,59 @@ def _undistort(layout: _Layout, coeffs: list, ud: np.ndarray, vd: np.ndarray):
     return u, v
 
 
+# --- projection, component-wise -------------------------------------------------------------
+
+def _pinhole(layout: _Layout, params: np.ndarray):
+    """(fx, fy, cx, cy), each a scalar or an (N,) array."""
+    return (params[..., layout.focal[0]], params[..., layout.focal[-1]],
+            params[..., layout.principal_point[0]], params[..., layout.principal_point[1]])
+
+
+def project_components(model: str, params: np.ndarray, x: np.ndarray, y: np.ndarray,
+                       z: np.ndarray, jacobians: bool = False):
+    """``project`` on separate coordinate arrays (N,), for callers that keep components apart
+    (bundle adjustment): returns (px, py), and with ``jacobians``
+
+        J_point:  ((dpx/dx, dpx/dy, dpx/dz), (dpy/dx, dpy/dy, dpy/dz)),
+        J_params: per parameter index, (dpx/dparam, dpy/dparam),
+
+    each entry an (N,) array or a scalar (0.0 or 1.0) where it does not depend on the point.
+    """
+    layout, params = _params(model, params)
+    inv_z = 1.0 / z
+    u, v = x * inv_z, y * inv_z
+    coeffs = _coefficients(layout, params)
+    ud, vd = _distort(layout, coeffs, u, v)
+    fx, fy, cx, cy = _pinhole(layout, params)
+    px, py = fx * ud + cx, fy * vd + cy
+    if not jacobians:
+        return px, py
+
+    if layout.distortion:
+        d00, d01, d10, d11 = _distortion_jacobian(coeffs, u, v)
+        sx, sy = fx * inv_z, fy * inv_z
+        # d(u, v)/d(x, y, z) = [[1, 0, -u], [0, 1, -v]] / z, folded in.
+        J_point = ((sx * d00, sx * d01, -sx * (d00 * u + d01 * v)),
+                   (sy * d10, sy * d11, -sy * (d10 * u + d11 * v)))
+    else:
+        sx, sy = fx * inv_z, fy * inv_z
+        zero = np.zeros_like(u)
+        J_point = ((sx, zero, -sx * u), (zero, sy, -sy * v))
+
+    J_params: list = [(0.0, 0.0)] * layout.num_params
+    if len(layout.focal) == 1:
+        J_params[layout.focal[0]] = (ud, vd)
+    else:
+        J_params[layout.focal[0]] = (ud, 0.0)
+        J_params[layout.focal[1]] = (0.0, vd)
+    J_params[layout.principal_point[0]] = (1.0, 0.0)
+    J_params[layout.principal_point[1]] = (0.0, 1.0)
+    for index, slot in zip(layout.distortion, layout.coefficient):
+        du, dv = _coefficient_jacobian(slot, u, v)
+        J_params[index] = (fx * du, fy * dv)
+    return px, py, J_point, J_params
+
+
 # --- public projection -----------------------------------------------------------------------
 
 def normalized_to_pixel(model: str, params: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -197,8 +250,7 @@ def normalized_to_pixel(model: str, params: np.ndarray, uv: np.ndarray) -> np.nd
     layout, params = _params(model, params)
     uv = np.asarray(uv, dtype=np.float64)
     ud, vd = _distort(layout, _coefficients(layout, params), uv[:, 0], uv[:, 1])
-    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
-    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
+    fx, fy, cx, cy = _pinhole(layout, params)
     return np.stack([fx * ud + cx, fy * vd + cy], axis=-1)
 
 
@@ -206,8 +258,7 @@ def pixel_to_normalized(model: str, params: np.ndarray, xy: np.ndarray) -> np.nd
     """Pixels (N, 2) to undistorted normalized coordinates (N, 2), the inverse of the above."""
     layout, params = _params(model, params)
     xy = np.asarray(xy, dtype=np.float64)
-    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
-    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
+    fx, fy, cx, cy = _pinhole(layout, params)
     ud, vd = (xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy
     u, v = _undistort(layout, _coefficients(layout, params), ud, vd)
     return np.stack([u, v], axis=-1)
@@ -225,42 +276,15 @@ def project_jacobians(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (N, 2) with their Jacobians w.r.t. the camera-frame point (N, 2, 3) and the
     parameters (N, 2, P), all analytic."""
-    layout, params = _params(model, params)
     points_cam = np.asarray(points_cam, dtype=np.float64)
     n = len(points_cam)
-    inv_z = 1.0 / points_cam[:, 2]
-    u, v = points_cam[:, 0] * inv_z, points_cam[:, 1] * inv_z
-    coeffs = _coefficients(layout, params)
-    ud, vd = _distort(layout, coeffs, u, v)
-    fx, fy = params[..., layout.focal[0]], params[..., layout.focal[-1]]
-    cx, cy = params[..., layout.principal_point[0]], params[..., layout.principal_point[1]]
-    xy = np.stack([fx * ud + cx, fy * vd + cy], axis=-1)
-
-    if layout.distortion:
-        d00, d01, d10, d11 = _distortion_jacobian(coeffs, u, v)
-    else:
-        d00, d01, d10, d11 = 1.0, 0.0, 0.0, 1.0
-    # d(u, v)/d(x, y, z) = [[1, 0, -u], [0, 1, -v]] / z, folded into the rows below.
+    px, py, J_point_rows, J_params_cols = project_components(
+        model, params, points_cam[:, 0], points_cam[:, 1], points_cam[:, 2], jacobians=True)
     J_point = np.empty((n, 2, 3))
-    sx, sy = fx * inv_z, fy * inv_z
-    J_point[:, 0, 0] = sx * d00
-    J_point[:, 0, 1] = sx * d01
-    J_point[:, 0, 2] = -sx * (d00 * u + d01 * v)
-    J_point[:, 1, 0] = sy * d10
-    J_point[:, 1, 1] = sy * d11
-    J_point[:, 1, 2] = -sy * (d10 * u + d11 * v)
-
-    J_params = np.zeros((n, 2, layout.num_params))
-    if len(layout.focal) == 1:
-        J_params[:, 0, layout.focal[0]] = ud
-        J_params[:, 1, layout.focal[0]] = vd
-    else:
-        J_params[:, 0, layout.focal[0]] = ud
-        J_params[:, 1, layout.focal[1]] = vd
-    J_params[:, 0, layout.principal_point[0]] = 1.0
-    J_params[:, 1, layout.principal_point[1]] = 1.0
-    for index, slot in zip(layout.distortion, layout.coefficient):
-        du, dv = _coefficient_jacobian(slot, u, v)
-        J_params[:, 0, index] = fx * du
-        J_params[:, 1, index] = fy * dv
-    return xy, J_point, J_params
+    J_params = np.empty((n, 2, len(J_params_cols)))
+    for k in range(2):  # over the pixel's two coordinates
+        for j in range(3):
+            J_point[:, k, j] = J_point_rows[k][j]
+        for j, column in enumerate(J_params_cols):
+            J_params[:, k, j] = column[k]
+    return np.stack([px, py], axis=-1), J_point, J_params

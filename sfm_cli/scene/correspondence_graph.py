@@ -27,6 +27,8 @@ class VerifiedPair:
     config: str
     num_h_inliers: int
     median_tri_angle_deg: float
+    R: np.ndarray  # relative pose x_cam1 = R x_cam0 + t (t unit), NaN where unknown
+    t: np.ndarray
 
 
 @dataclass
@@ -69,7 +71,8 @@ def load_correspondence_graph(ws: Workspace, min_inliers: int = 15) -> Correspon
             continue
         pairs.append(VerifiedPair((index[n0], index[n1]), np.asarray(m.inliers, np.int64),
                                   m.config, int(m.num_h_inliers),
-                                  float(m.median_tri_angle_deg)))
+                                  float(m.median_tri_angle_deg),
+                                  np.asarray(m.R, np.float64), np.asarray(m.t, np.float64)))
     tracks = build_tracks(np.array([len(k) for k in keypoints], np.int64),
                           np.array([p.images for p in pairs], np.int64).reshape(-1, 2),
                           [p.inliers for p in pairs])

@@ -45,6 +45,7 @@ class MapperStats:
 
     initial_pair: tuple[str, str] | None = None
     pnp_failures: dict[str, int] = field(default_factory=dict)
+    confirmed_registrations: list[str] = field(default_factory=list)
     local_ba: int = 0
     global_ba: list[dict[str, Any]] = field(default_factory=list)
 
@@ -295,14 +296,49 @@ class IncrementalMapper:
             self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
             return False
         R, t, inliers = result
-        if inliers.sum() < o.abs_pose_min_inliers or \
-                inliers.mean() < o.abs_pose_min_inlier_ratio:
+        enough = inliers.sum() >= o.abs_pose_min_inliers
+        if not enough and inliers.sum() >= o.abs_pose_min_inliers_confirmed:
+            R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
+            enough = self.confirmed_by_two_view(image, R, t)
+            if enough:
+                self.stats.confirmed_registrations.append(name)
+        if not enough or inliers.mean() < o.abs_pose_min_inlier_ratio:
             self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
             return False
         R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
         self.R[image], self.t[image] = R, t
         self.registered[image] = True
         return True
+
+    def confirmed_by_two_view(self, image: int, R: np.ndarray, t: np.ndarray,
+                              max_rotation_deg: float = 2.0,
+                              max_direction_deg: float = 10.0) -> bool:
+        """Whether a pose agrees with the verified relative pose of a pair with a registered
+        image: a weak PnP (few 2D-3D inliers across a weak link of the view graph) is trusted
+        when two independent estimates agree."""
+        C = -R.T @ t
+        for p in self.graph.pairs:
+            if image not in p.images or not np.isfinite(p.R).all():
+                continue
+            other = p.images[1] if p.images[0] == image else p.images[0]
+            if not self.registered[other] or len(p.inliers) < self.options.abs_pose_min_inliers:
+                continue
+            # The pair's pose maps camera images[0] to images[1]: x1 = R_rel x0 + t_rel.
+            if p.images[0] == image:
+                R_rel_model = self.R[other] @ R.T
+                baseline = R @ (self.centers()[other] - C)      # in the frame of image
+                baseline_pair = -p.R.T @ p.t
+            else:
+                R_rel_model = R @ self.R[other].T
+                baseline = self.R[other] @ (C - self.centers()[other])
+                baseline_pair = -p.R.T @ p.t
+            cos_r = (np.trace(R_rel_model @ p.R.T) - 1) / 2
+            rot_deg = np.degrees(np.arccos(np.clip(cos_r, -1, 1)))
+            cos_d = baseline @ baseline_pair / max(np.linalg.norm(baseline), 1e-300)
+            dir_deg = np.degrees(np.arccos(np.clip(cos_d, -1, 1)))
+            if rot_deg < max_rotation_deg and dir_deg < max_direction_deg:
+                return True
+        return False
 
     # --- bundle adjustment ----------------------------------------------------------------
     def adjust_local_bundle(self, image: int) -> dict[str, Any] | None:

@@ -88,6 +88,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
             in_model |= further.registered
             if further.num_registered >= opts["mapper"].min_model_size:
                 mappers.append(further)
+    mappers.sort(key=lambda m: -m.num_registered)  # model 0 is the largest
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)
@@ -110,6 +111,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
         "models": models,
         "unregistered_images": [n for n, r in zip(graph.names, registered) if not r],
         "pnp_failures": {k: v for m in mappers for k, v in m.stats.pnp_failures.items()},
+        "confirmed_by_two_view": [n for m in mappers for n in m.stats.confirmed_registrations],
         "input": str(model), "output": str(output_root),
         "options": as_dict(opts),
     }

@@ -1,0 +1,758 @@
+"""Sparse bundle adjustment: Levenberg-Marquardt with the points eliminated (Schur complement).
+
+Conventions: poses are world-to-camera, ``x_cam = R X + t``; intrinsics are COLMAP's models
+and parameter order (see ``camera_models``). The residual of an observation is
+``project(camera, R X + t) - xy`` in pixels and the cost is Ceres': ``0.5 * sum rho(|r|^2)``
+with the robust loss rho at a scale in pixels. Poses are updated on the left,
+``R <- exp([dw]x) R``, ``t <- t + dt``; points and intrinsics additively.
+
+    problem = BAProblem(camera_models=["SIMPLE_RADIAL"], camera_params=[params],
+                        image_camera=np.zeros(n_images, int), R=R, t=t, points=X,
+                        obs_image=obs_image, obs_point=obs_point, obs_xy=obs_xy,
+                        fixed_images=first_only, fixed_points=None,
+                        refine_params=[np.array([0, 3])], fixed_scale_image=1)
+    summary = bundle_adjust(problem, BAOptions(loss="cauchy", loss_scale=1.0))
+    summary.final_rmse_px, problem.R, problem.points           # updated in place
+
+The gauge (7 dof) is the caller's: hold one image (``fixed_images``) and one translation
+coordinate of another (``fixed_scale_image``, ``fixed_scale_coord``), or only the damping
+keeps the null space finite.
+
+The linear algebra. Unknowns split into the camera side c (6 per free image, minus the
+gauge coordinate, plus the refined intrinsics of each camera) and the free points p. With
+the robust weights folded into residuals and Jacobians (sqrt(rho') scaling, which is what
+Ceres' corrector does for these losses, their rho'' being <= 0), the damped normal
+equations are
+
+    [U  W ] [dc]     [g_c]        U = J_c^T J_c + lambda D_c,  V = blockdiag(V_p) (3x3),
+    [W' V ] [dp] = - [g_p],       W = J_c^T J_p.
+
+With L_p the upper-triangular factor of V_p^-1 (L_p L_p^T = V_p^-1) and B = W blockdiag(L_p),
+the points are eliminated by  (U - B B^T) dc = -(g_c - B L^T g_p),  then
+dp = -L (L^T g_p + B^T dc).  B has the sparsity of W (one 6-row block per observation,
+plus intrinsic rows per point and camera) and B B^T is one dense (syrk) or sparse product.
+The trust region follows Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the clamped
+diagonal of J^T J, the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and
+shrunk by a doubling factor on failure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.linalg
+
+from . import camera_models
+from .rotation import angle_axis_to_rotmat
+
+LOSSES = ("trivial", "huber", "soft_l1", "cauchy")
+
+# Camera-frame depths are clamped to this so that a point behind a camera keeps a finite
+# (huge) residual that the robust loss turns down; its Jacobian is zeroed.
+MIN_DEPTH = 1e-8
+
+# Ceres' Levenberg-Marquardt defaults.
+_INITIAL_RADIUS = 1e4
+_MAX_RADIUS = 1e16
+_MIN_RADIUS = 1e-32
+_MIN_DIAGONAL = 1e-6
+_MAX_DIAGONAL = 1e32
+_MIN_RELATIVE_DECREASE = 1e-3
+
+# B (camera unknowns x 3 points) is held dense, B B^T one BLAS product and the reduced camera
+# system factored by dense Cholesky, up to this many unknowns and entries (8 bytes each).
+# Above, all three are sparse (the factorisation by SuperLU).
+_DENSE_SOLVE_MAX_UNKNOWNS = 2000
+_DENSE_COUPLING_MAX_ENTRIES = 25_000_000
+
+# A point block's Cholesky pivots are kept above this fraction of its diagonal: a point
+# seen along a single ray has a singular block, which the damping alone may not lift.
+_MIN_RELATIVE_PIVOT = 1e-12
+
+
+@dataclass
+class BAProblem:
+    camera_models: list[str]  # per camera
+    camera_params: list[np.ndarray]  # per camera, COLMAP order; updated in place
+    image_camera: np.ndarray  # (I,) camera index of each image
+    R: np.ndarray  # (I, 3, 3) world-to-camera
+    t: np.ndarray  # (I, 3)
+    points: np.ndarray  # (P, 3)
+    obs_image: np.ndarray  # (M,) image index
+    obs_point: np.ndarray  # (M,) point index
+    obs_xy: np.ndarray  # (M, 2) measured pixels
+    fixed_images: np.ndarray  # (I,) bool: pose held constant
+    fixed_points: np.ndarray | None  # (P,) bool or None (all free)
+    refine_params: list[np.ndarray]  # per camera, indices of params to refine (empty: fixed)
+    fixed_scale_image: int = -1  # gauge: if >= 0, this image's translation component
+    fixed_scale_coord: int = 0  # `fixed_scale_coord` is held (fixes the scale)
+
+
+@dataclass
+class BAOptions:
+    loss: str = "cauchy"  # trivial | huber | soft_l1 | cauchy, on |r|^2 as Ceres
+    loss_scale: float = 1.0  # pixels
+    max_iterations: int = 100
+    function_tolerance: float = 1e-6  # relative cost decrease to stop
+    gradient_tolerance: float = 1e-10
+    parameter_tolerance: float = 1e-8
+
+
+@dataclass
+class BASummary:
+    initial_cost: float  # 0.5 * sum rho(|r|^2), as Ceres
+    final_cost: float
+    initial_rmse_px: float  # over observations, without loss
+    final_rmse_px: float
+    iterations: int
+    time_s: float
+    termination: str
+    num_observations: int
+    num_parameters: int
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --- robust loss -------------------------------------------------------------------------------
+
+def robust_loss(name: str, s: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ceres' loss of squared norms s: (rho(s), rho'(s)), with a = scale, b = a^2."""
+    b = scale * scale
+    if name == "trivial":
+        return s, np.ones_like(s)
+    if name == "huber":
+        root = np.sqrt(s)
+        inside = s <= b
+        rho = np.where(inside, s, 2.0 * scale * root - b)
+        return rho, np.where(inside, 1.0, scale / np.where(inside, 1.0, root))
+    if name == "soft_l1":
+        root = np.sqrt(1.0 + s / b)
+        return 2.0 * b * (root - 1.0), 1.0 / root
+    if name == "cauchy":
+        return b * np.log1p(s / b), 1.0 / (1.0 + s / b)
+    raise ValueError(f"unknown loss {name!r}; known: {', '.join(LOSSES)}")
+
+
+# --- the layout of a problem's unknowns --------------------------------------------------------
+
+@dataclass
+class _Layout:
+    """Index arrays fixed for a problem: observation order, unknowns, sparsity of B.
+
+    Observations are sorted by image (each image's observations contiguous); every
+    per-observation array in this module is in that order, components first, (k, M), so
+    that arithmetic runs over contiguous rows. Camera-side unknowns are columns
+    0..num_cols-1; held parameters map to the dummy column num_cols. Free points are
+    0..Pf-1; observations of fixed points map to the dummy point Pf, whose Jacobian is
+    zero. Dummies are computed and never used.
+    """
+
+    obs_image: np.ndarray
+    obs_point: np.ndarray
+    obs_camera: np.ndarray
+    obs_xy: np.ndarray  # (2, M)
+    model_groups: list[tuple[str, np.ndarray | None, int]]
+    image_start: np.ndarray  # (I + 1,) first observation of each image
+    num_cols: int
+    pose_cols: np.ndarray  # (I, 6)
+    intr_cols: np.ndarray  # (C, Kr) column of each refined intrinsic
+    refine_index: np.ndarray  # (C, Kr) its index into the camera's params
+    image_cols: np.ndarray  # (I, 6 + Kr): pose_cols, then intr_cols of the image's camera
+    free_point_ids: np.ndarray  # (Pf,) point index of each free point
+    obs_free_point: np.ndarray  # (M,) free point of each observation, Pf for fixed ones
+    fixed_point_obs: np.ndarray | None  # (M,) bool, None when every point is free
+    obs_pair: np.ndarray  # (M,) its (free point, camera) pair, n_pairs for fixed points
+    n_pairs: int
+    # B is held as B^T, (num_cols + 2, Pf + 1, 3): row num_cols is the dummy, the last
+    # holds L^T g_p so that one product B^T B also gives B^T (L^T g_p). Its entries are the
+    # 3-vectors B^T[c, p], numbered c (Pf + 1) + p:
+    pose_entry: np.ndarray  # (6, M) the pose entries of each observation
+    intr_entry: np.ndarray  # (Kr, n_pairs) the intrinsic entries, one per (point, camera)
+    repeated_views: bool  # some image observes a point twice: entries must be summed
+    dense: bool  # B and the reduced system dense
+    buffer: np.ndarray | None  # the dense B^T, reused: its zeros never change
+
+    @property
+    def width(self) -> int:
+        return self.image_cols.shape[1]
+
+    @property
+    def num_free_points(self) -> int:
+        return len(self.free_point_ids)
+
+
+def _model_groups(models: list[str], obs_camera: np.ndarray) -> list:
+    """Observations grouped by camera model, as (model, observations or None for all,
+    the camera if the group has only one, else -1): one camera keeps its params (P,)."""
+    names = sorted(set(models))
+    camera_model = np.array([names.index(m) for m in models], dtype=np.int64)
+    obs_model = camera_model[obs_camera]
+    groups = []
+    for k in np.unique(obs_model):  # per camera model
+        idx = np.flatnonzero(obs_model == k)
+        cams = np.unique(obs_camera[idx])
+        single = int(cams[0]) if len(cams) == 1 else -1
+        groups.append((names[k], None if len(idx) == len(obs_camera) else idx, single))
+    return groups
+
+
+def _check(problem: BAProblem, options: BAOptions) -> None:
+    n_images, n_cameras = len(problem.R), len(problem.camera_models)
+    if options.loss not in LOSSES:
+        raise ValueError(f"unknown loss {options.loss!r}; known: {', '.join(LOSSES)}")
+    if len(problem.camera_params) != n_cameras or len(problem.refine_params) != n_cameras:
+        raise ValueError("camera_models, camera_params and refine_params differ in length")
+    for model, params, refine in zip(problem.camera_models, problem.camera_params,
+                                     problem.refine_params):  # per camera
+        n = camera_models.num_params(model)
+        if len(params) != n:
+            raise ValueError(f"{model} takes {n} parameters, got {len(params)}")
+        if len(refine) and not (0 <= np.min(refine) and np.max(refine) < n):
+            raise ValueError(f"refine_params {list(refine)} out of range for {model}")
+    if np.shape(problem.R) != (n_images, 3, 3) or np.shape(problem.t) != (n_images, 3) \
+            or len(problem.image_camera) != n_images or len(problem.fixed_images) != n_images:
+        raise ValueError("R, t, image_camera and fixed_images differ in length")
+    m = len(problem.obs_image)
+    if len(problem.obs_point) != m or np.shape(problem.obs_xy) != (m, 2):
+        raise ValueError("obs_image, obs_point and obs_xy differ in length")
+    if m and (np.min(problem.obs_image) < 0 or np.max(problem.obs_image) >= n_images
+              or np.min(problem.obs_point) < 0
+              or np.max(problem.obs_point) >= len(problem.points)):
+        raise ValueError("an observation refers to an image or point that does not exist")
+    if problem.fixed_scale_image >= n_images or not 0 <= problem.fixed_scale_coord < 3:
+        raise ValueError("fixed_scale_image or fixed_scale_coord out of range")
+
+
+def _camera_columns(problem: BAProblem):
+    """Columns of the camera-side unknowns: poses image by image, then intrinsics."""
+    n_images = len(problem.R)
+    free_pose = np.repeat(~np.asarray(problem.fixed_images, dtype=bool)[:, None], 6, axis=1)
+    if problem.fixed_scale_image >= 0:
+        free_pose[problem.fixed_scale_image, 3 + problem.fixed_scale_coord] = False
+    refine = [np.unique(np.asarray(r, dtype=np.int64)) for r in problem.refine_params]
+    n_refine = max((len(r) for r in refine), default=0)
+    num_pose = int(free_pose.sum())
+    num_cols = num_pose + sum(len(r) for r in refine)
+    pose_cols = np.full((n_images, 6), num_cols, dtype=np.int64)
+    pose_cols[free_pose] = np.arange(num_pose)
+    intr_cols = np.full((len(refine), n_refine), num_cols, dtype=np.int64)
+    refine_index = np.zeros((len(refine), n_refine), dtype=np.int64)
+    refined = np.arange(n_refine) < np.array([len(r) for r in refine], dtype=np.int64)[:, None]
+    intr_cols[refined] = np.arange(num_pose, num_cols)
+    if refine:
+        refine_index[refined] = np.concatenate(refine)
+    return num_cols, pose_cols, intr_cols, refine_index
+
+
+def _build_layout(problem: BAProblem) -> _Layout:
+    n_points, n_cameras = len(problem.points), len(problem.camera_models)
+    image_camera = np.asarray(problem.image_camera, dtype=np.int64)
+    order = np.argsort(np.asarray(problem.obs_image), kind="stable")
+    obs_image = np.asarray(problem.obs_image, dtype=np.int64)[order]
+    obs_point = np.asarray(problem.obs_point, dtype=np.int64)[order]
+    obs_camera = image_camera[obs_image]
+    num_cols, pose_cols, intr_cols, refine_index = _camera_columns(problem)
+
+    # Free points: not fixed and observed (an unobserved point has nothing to move it).
+    free = np.bincount(obs_point, minlength=n_points) > 0
+    if problem.fixed_points is not None:
+        free &= ~np.asarray(problem.fixed_points, dtype=bool)
+    free_point_ids = np.flatnonzero(free)
+    n_free = len(free_point_ids)
+    point_index = np.where(free, np.cumsum(free) - 1, n_free)
+    obs_free_point = point_index[obs_point]
+    fixed_point_obs = obs_free_point == n_free
+
+    # B's entries: per observation its pose columns; per (point, camera) its intrinsics.
+    pair_key = np.where(fixed_point_obs, n_free * n_cameras,
+                        obs_free_point * n_cameras + obs_camera)
+    pair_keys, obs_pair = np.unique(pair_key, return_inverse=True)
+    obs_pair = obs_pair.reshape(-1)
+    has_fixed_pair = len(pair_keys) and pair_keys[-1] == n_free * n_cameras
+    n_pairs = len(pair_keys) - int(bool(has_fixed_pair))
+    pair_point, pair_camera = np.divmod(pair_keys[:n_pairs], max(n_cameras, 1))
+    # B^T's entry (column c, point p) is the 3-vector at B^T[c, p], record c (Pf + 1) + p.
+    pose_entry = np.ascontiguousarray(pose_cols[obs_image].T * (n_free + 1) + obs_free_point)
+    intr_entry = np.ascontiguousarray(intr_cols[pair_camera].T * (n_free + 1) + pair_point)
+    views = np.unique(obs_image * (n_points + 1) + obs_point)
+    dense = (num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS
+             and (num_cols + 2) * 3 * (n_free + 1) <= _DENSE_COUPLING_MAX_ENTRIES)
+    return _Layout(
+        obs_image=obs_image, obs_point=obs_point, obs_camera=obs_camera,
+        obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
+        model_groups=_model_groups(list(problem.camera_models), obs_camera),
+        image_start=np.searchsorted(obs_image, np.arange(len(problem.R) + 1)),
+        num_cols=num_cols, pose_cols=pose_cols, intr_cols=intr_cols,
+        refine_index=refine_index,
+        image_cols=np.concatenate([pose_cols, intr_cols[image_camera]], axis=1),
+        free_point_ids=free_point_ids, obs_free_point=obs_free_point,
+        fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
+        obs_pair=obs_pair, n_pairs=n_pairs, pose_entry=pose_entry, intr_entry=intr_entry,
+        repeated_views=len(views) < len(obs_image), dense=dense,
+        buffer=np.zeros((num_cols + 2, n_free + 1, 3)) if dense else None)
+
+
+# --- the parameters being optimised ------------------------------------------------------------
+
+@dataclass
+class _State:
+    R: np.ndarray  # (I, 3, 3)
+    t: np.ndarray  # (I, 3)
+    points: np.ndarray  # (P, 3)
+    params: np.ndarray  # (C, K) intrinsics, zero-padded to the longest model
+
+    @staticmethod
+    def of(problem: BAProblem) -> _State:
+        n_params = max((len(p) for p in problem.camera_params), default=0)
+        params = np.zeros((len(problem.camera_params), n_params))
+        for c, p in enumerate(problem.camera_params):  # per camera
+            params[c, :len(p)] = p
+        return _State(np.array(problem.R, dtype=np.float64), np.array(problem.t, np.float64),
+                      np.array(problem.points, dtype=np.float64), params)
+
+    def plus(self, lay: _Layout, delta_cams: np.ndarray, delta_points: np.ndarray) -> _State:
+        delta = np.append(delta_cams, 0.0)  # the dummy column: held parameters stay put
+        pose = delta[lay.pose_cols]
+        points = self.points.copy()
+        points[lay.free_point_ids] += delta_points[:, :-1].T
+        params = self.params.copy()
+        refined = lay.intr_cols < lay.num_cols
+        cams = np.nonzero(refined)[0]
+        params[cams, lay.refine_index[refined]] += delta[lay.intr_cols[refined]]
+        return _State(angle_axis_to_rotmat(pose[:, :3]) @ self.R, self.t + pose[:, 3:],
+                      points, params)
+
+    def norm(self, lay: _Layout) -> float:
+        """|x| as Ceres sees it: rotations count as unit quaternions."""
+        free_pose = lay.pose_cols < lay.num_cols
+        refined = lay.intr_cols < lay.num_cols
+        intrinsics = self.params[np.nonzero(refined)[0], lay.refine_index[refined]]
+        return float(np.sqrt(np.sum(self.t[free_pose[:, 3:]] ** 2)
+                             + np.sum(self.points[lay.free_point_ids] ** 2)
+                             + np.sum(intrinsics**2)
+                             + np.count_nonzero(np.any(free_pose[:, :3], axis=1))))
+
+
+def _image_slices(lay: _Layout):
+    """(image, slice of its observations) for every observed image."""
+    for i in np.flatnonzero(np.diff(lay.image_start)):  # per image, not per observation
+        yield i, slice(lay.image_start[i], lay.image_start[i + 1])
+
+
+def _camera_points(state: _State, lay: _Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation R X (3, M) and R X + t (3, M): one 3 x m product per image."""
+    X = state.points.T[:, lay.obs_point]
+    RX = np.empty_like(X)
+    for i, obs in _image_slices(lay):
+        RX[:, obs] = state.R[i] @ X[:, obs]
+    return RX, RX + state.t.T[:, lay.obs_image]
+
+
+def _group_params(state: _State, lay: _Layout, model: str, idx, single: int) -> np.ndarray:
+    n = camera_models.num_params(model)
+    if single >= 0:
+        return state.params[single, :n]
+    return state.params[lay.obs_camera if idx is None else lay.obs_camera[idx], :n]
+
+
+def _clamp_depth(x_cam: np.ndarray) -> np.ndarray:
+    """Clamps the depths (x_cam[2]) in place; returns which were behind the camera."""
+    behind = x_cam[2] <= MIN_DEPTH
+    x_cam[2, behind] = MIN_DEPTH
+    return behind
+
+
+def _residuals(state: _State, lay: _Layout) -> np.ndarray:
+    """Pixel residuals (2, M), finite behind the cameras too."""
+    x_cam = _camera_points(state, lay)[1]
+    _clamp_depth(x_cam)
+    xy = np.empty((2, x_cam.shape[1]))
+    for model, idx, single in lay.model_groups:  # per camera model
+        sel = slice(None) if idx is None else idx
+        x, y, z = x_cam[:, sel]
+        xy[:, sel] = camera_models.project_components(
+            model, _group_params(state, lay, model, idx, single), x, y, z)
+    return xy - lay.obs_xy
+
+
+def _cost(residuals: np.ndarray, options: BAOptions) -> float:
+    rho, _ = robust_loss(options.loss, np.sum(residuals**2, axis=0), options.loss_scale)
+    return 0.5 * float(np.sum(rho))
+
+
+# --- linearisation -----------------------------------------------------------------------------
+
+@dataclass
+class _Linearization:
+    """Weighted residuals and Jacobians, and the normal equations' parts lambda leaves alone."""
+
+    cost: float
+    r: np.ndarray  # (2, M) weighted residuals
+    J_cams: np.ndarray  # (2, W, M) w.r.t. the image's pose (6) and refined intrinsics
+    J_points: np.ndarray  # (2, 3, M) w.r.t. the point (zero for fixed points)
+    U: np.ndarray | sp.csr_matrix  # (C, C) J_c^T J_c
+    g_cams: np.ndarray  # (C,) J_c^T r
+    V: np.ndarray  # (6, Pf + 1) J_p^T J_p per point, entries 00, 01, 02, 11, 12, 22
+    g_points: np.ndarray  # (3, Pf + 1)
+
+    def gradient_max_norm(self) -> float:
+        return float(max(np.max(np.abs(self.g_cams), initial=0.0),
+                         np.max(np.abs(self.g_points), initial=0.0)))
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3x3 as 6 entries
+
+
+def _fill_camera_jacobians(J_cams: np.ndarray, state: _State, lay: _Layout,
+                           x_cam: np.ndarray) -> np.ndarray:
+    """Pixels (2, M); d pixel / d x_cam into J_cams[:, 3:6], refined intrinsics into [:, 6:]."""
+    xy = np.empty((2, x_cam.shape[1]))
+    n_refine = lay.refine_index.shape[1]
+    for model, idx, single in lay.model_groups:  # per camera model
+        sel = slice(None) if idx is None else idx
+        x, y, z = x_cam[:, sel]
+        xy[0, sel], xy[1, sel], J_point, J_params = camera_models.project_components(
+            model, _group_params(state, lay, model, idx, single), x, y, z, jacobians=True)
+        for k in range(2):  # over the pixel's coordinates, then the unknowns
+            for j in range(3):
+                J_cams[k, 3 + j, sel] = J_point[k][j]
+            if not n_refine:
+                continue
+            if single >= 0:
+                for j, index in enumerate(lay.refine_index[single]):
+                    J_cams[k, 6 + j, sel] = J_params[index][k]
+            else:
+                cams = lay.obs_camera[sel]
+                stacked = np.array([np.broadcast_to(column[k], cams.shape)
+                                    for column in J_params])
+                J_cams[k, 6:, sel] = np.take_along_axis(stacked, lay.refine_index[cams].T, 0)
+    return xy
+
+
+def _per_point_sums(values: np.ndarray, lay: _Layout) -> np.ndarray:
+    """Rows (n, M) summed per free point (and the dummy): (n, Pf + 1)."""
+    n = lay.num_free_points + 1
+    return np.stack([np.bincount(lay.obs_free_point, row, minlength=n) for row in values])
+
+
+def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearization:
+    RX, x_cam = _camera_points(state, lay)
+    behind = _clamp_depth(x_cam)
+    m, width = x_cam.shape[1], lay.width
+    J_cams = np.empty((2, width, m))
+    r = _fill_camera_jacobians(J_cams, state, lay, x_cam) - lay.obs_xy
+    rho, rho1 = robust_loss(options.loss, np.sum(r**2, axis=0), options.loss_scale)
+    weight = np.sqrt(rho1)
+    r *= weight
+    weight[behind] = 0.0  # behind the camera the derivative means nothing
+    J_cams[:, 3:] *= weight
+    # x_cam = exp([dw]x) R X + t: d x_cam / d dw = -[R X]x, so a row j maps to (R X) x j.
+    for k in range(2):  # over the pixel's coordinates
+        j0, j1, j2 = J_cams[k, 3], J_cams[k, 4], J_cams[k, 5]
+        J_cams[k, 0] = RX[1] * j2 - RX[2] * j1
+        J_cams[k, 1] = RX[2] * j0 - RX[0] * j2
+        J_cams[k, 2] = RX[0] * j1 - RX[1] * j0
+
+    # Each observation touches one image: U is a sum of per-image (W x W) blocks. And
+    # d x_cam / d X = R: the point Jacobian's rows are R^T times those w.r.t. x_cam.
+    n_cols, n_images = lay.num_cols + 1, len(lay.image_start) - 1
+    U_blocks, g_blocks = np.zeros((n_images, width, width)), np.zeros((n_images, width))
+    J_points = np.empty((2, 3, m))
+    for i, obs in _image_slices(lay):
+        for k in range(2):
+            J_k = J_cams[k, :, obs]
+            U_blocks[i] += J_k @ J_k.T
+            g_blocks[i] += J_k @ r[k, obs]
+            J_points[k, :, obs] = state.R[i].T @ J_cams[k, 3:6, obs]
+    rows = np.repeat(lay.image_cols, width, axis=1).ravel()
+    cols = np.tile(lay.image_cols, (1, width)).ravel()
+    g_cams = np.bincount(lay.image_cols.ravel(), g_blocks.ravel(), minlength=n_cols)[:-1]
+    if lay.dense:
+        U = np.bincount(rows * n_cols + cols, U_blocks.ravel(), minlength=n_cols * n_cols)
+        U = U.reshape(n_cols, n_cols)[:-1, :-1]
+    else:
+        U = sp.csr_matrix((U_blocks.ravel(), (rows, cols)), shape=(n_cols, n_cols))[:-1, :-1]
+
+    if lay.fixed_point_obs is not None:
+        J_points[:, :, lay.fixed_point_obs] = 0.0
+    V = _per_point_sums(np.stack([np.sum(J_points[:, a] * J_points[:, b], axis=0)
+                                  for a, b in _UPPER]), lay)
+    V[:, -1] = (1.0, 0.0, 0.0, 1.0, 0.0, 1.0)  # the dummy point: identity, harmless
+    g_points = _per_point_sums(np.sum(J_points * r[:, None, :], axis=0), lay)
+    return _Linearization(0.5 * float(np.sum(rho)), r, J_cams, J_points, U, g_cams, V,
+                          g_points)
+
+
+# --- the damped step ---------------------------------------------------------------------------
+
+def _inverse_factor(V: np.ndarray) -> np.ndarray:
+    """Per SPD 3x3 block (its 6 upper entries, (6, P)), the upper-triangular L with
+    L L^T = V^-1, as its entries 00, 01, 02, 11, 12, 22 (6, P): L = C^-T for V = C C^T.
+
+    Closed form and vectorised; pivots are kept above a fraction of the diagonal so that
+    singular blocks (a point seen along one ray) stay finite.
+    """
+    v00, v01, v02, v11, v12, v22 = V
+    a = np.sqrt(np.maximum(v00, _MIN_RELATIVE_PIVOT * v00 + 1e-300))
+    b, d = v01 / a, v02 / a
+    c = np.sqrt(np.maximum(v11 - b * b, _MIN_RELATIVE_PIVOT * v11 + 1e-300))
+    e = (v12 - d * b) / c
+    f = np.sqrt(np.maximum(v22 - d * d - e * e, _MIN_RELATIVE_PIVOT * v22 + 1e-300))
+    # C = [[a, 0, 0], [b, c, 0], [d, e, f]]; C^-1 by forward substitution, L its transpose.
+    return np.stack([1.0 / a, -b / (a * c), (b * e - c * d) / (a * c * f),
+                     1.0 / c, -e / (c * f), 1.0 / f])
+
+
+def _times_upper(L: np.ndarray, x: np.ndarray, transpose: bool = False) -> np.ndarray:
+    """L x (or L^T x) per column, L as 6 upper entries (6, N), x (3, N)."""
+    l00, l01, l02, l11, l12, l22 = L
+    if transpose:
+        return np.stack([l00 * x[0], l01 * x[0] + l11 * x[1],
+                         l02 * x[0] + l12 * x[1] + l22 * x[2]])
+    return np.stack([l00 * x[0] + l01 * x[1] + l02 * x[2], l11 * x[1] + l12 * x[2], l22 * x[2]])
+
+
+def _damped(diagonal: np.ndarray, lam: float) -> np.ndarray:
+    return lam * np.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL)
+
+
+def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
+    """B^T (num_cols + 2, 3 (Pf + 1)), B = J_c^T J_p L, with h = L^T g_p in its last row:
+    dense in the layout's buffer, or sparse CSR."""
+    # Row k of J_p L is (L^T (row k of J_p)^T)^T; kept (M, 3), as B's entries are written.
+    L_obs = L[:, lay.obs_free_point]
+    J_points_L = [_times_upper(L_obs, lin.J_points[k], transpose=True).T.copy()
+                  for k in range(2)]
+    n_buffer, n_points = lay.num_cols + 2, lay.num_free_points + 1
+    entry, product = np.empty((len(lay.obs_image), 3)), np.empty((len(lay.obs_image), 3))
+    if lay.dense:
+        # Each entry is 3 contiguous doubles: written as one 24-byte record, not 3 scalars.
+        records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
+        if lay.repeated_views:
+            lay.buffer.reshape(-1, 3)[lay.pose_entry.ravel()] = 0.0  # summed into below
+    index_parts, value_parts = [], []
+    for a in range(lay.width):  # one column of J_c at a time: row a of every block of B
+        np.multiply(lin.J_cams[0, a][:, None], J_points_L[0], out=entry)
+        np.multiply(lin.J_cams[1, a][:, None], J_points_L[1], out=product)
+        entry += product
+        if a < 6:
+            index, values = lay.pose_entry[a], entry
+        else:  # a camera's observations of a point share the intrinsic entries
+            index = lay.intr_entry[a - 6]
+            values = np.stack([np.bincount(lay.obs_pair, entry[:, b], minlength=lay.n_pairs + 1)
+                               [:lay.n_pairs] for b in range(3)], axis=1)
+        if not lay.dense:
+            index_parts.append(index)
+            value_parts.append(values.copy())
+        elif lay.repeated_views and a < 6:
+            np.add.at(lay.buffer.reshape(-1, 3), index, values)
+        else:
+            records[index] = values.view(records.dtype).ravel()
+    if lay.dense:
+        lay.buffer[-1] = h.T
+        return lay.buffer.reshape(n_buffer, -1)
+    index_parts.append((n_buffer - 1) * n_points + np.arange(n_points))
+    value_parts.append(h.T)
+    row, point = np.divmod(np.concatenate(index_parts), n_points)
+    return sp.csr_matrix((np.concatenate(value_parts).ravel(),
+                          (np.repeat(row, 3), (3 * point[:, None] + np.arange(3)).ravel())),
+                         shape=(n_buffer, 3 * n_points))
+
+
+def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """The LM step (dc (C,), dp (3, Pf + 1)) for damping lambda; LinAlgError if S is not
+    SPD."""
+    n_cols = lay.num_cols
+    V = lin.V.copy()
+    for i in (0, 3, 5):  # the diagonal entries
+        V[i] += _damped(V[i], lam)
+    L = _inverse_factor(V)
+    h = _times_upper(L, lin.g_points, transpose=True)  # L^T g_p
+    if n_cols == 0:
+        return np.zeros(0), -_times_upper(L, h)
+    B_T = _coupling(lin, lay, L, h)
+    # B^T [B | dummy | h] in one product: B^T h rides along in the last column.
+    G = B_T @ B_T.T
+    B_T_B, B_T_h = G[:n_cols, :n_cols], G[:n_cols, -1]
+    if sp.issparse(G):
+        B_T_h = B_T_h.toarray().ravel()
+    rhs = B_T_h - lin.g_cams
+    U = lin.U
+    if sp.issparse(U):
+        S = (U + sp.diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
+        delta_cams = _solve_spd_sparse(S, rhs)
+    else:
+        S = U - B_T_B
+        S[np.diag_indices(n_cols)] += _damped(np.diagonal(U), lam)
+        delta_cams = _solve_spd_dense(S, rhs)
+    B_dc = B_T.T @ np.concatenate([delta_cams, [0.0, 0.0]])  # B^T dc, per point
+    return delta_cams, -_times_upper(L, h + B_dc.reshape(-1, 3).T)
+
+
+def _jacobi_scale(diagonal: np.ndarray) -> np.ndarray:
+    # Focal lengths (pixels) and rotations (radians) differ by orders of magnitude on the
+    # diagonal; scaling it to 1 conditions the factorisation.
+    return 1.0 / np.sqrt(np.maximum(diagonal, 1e-300))
+
+
+def _solve_spd_dense(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Cholesky solve of the Jacobi-scaled system."""
+    scale = _jacobi_scale(np.diagonal(S))
+    S_scaled = S * scale[:, None] * scale[None, :]
+    # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
+    S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
+    factor = scipy.linalg.cho_factor(S_scaled, lower=False, overwrite_a=True,
+                                     check_finite=False)
+    delta = scale * scipy.linalg.cho_solve(factor, rhs * scale, check_finite=False)
+    if not np.all(np.isfinite(delta)):
+        raise np.linalg.LinAlgError("non-finite step")
+    return delta
+
+
+def _solve_spd_sparse(S: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+    """SuperLU solve of the Jacobi-scaled system, with a fill-reducing ordering for SPD
+    matrices (pivots on the diagonal)."""
+    scale = _jacobi_scale(S.diagonal())
+    D = sp.diags(scale)
+    try:
+        lu = scipy.sparse.linalg.splu((D @ S @ D).tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                      diag_pivot_thresh=0.0)
+        delta = scale * lu.solve(rhs * scale)
+    except RuntimeError as err:  # exactly singular
+        raise np.linalg.LinAlgError(str(err)) from err
+    if not np.all(np.isfinite(delta)):
+        raise np.linalg.LinAlgError("non-finite step")
+    return delta
+
+
+def _model_cost_change(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray,
+                       delta_points: np.ndarray) -> float:
+    """0.5 |r|^2 - 0.5 |r + J delta|^2 of the weighted, linearised problem."""
+    delta = np.append(delta_cams, 0.0)[lay.image_cols.T][:, lay.obs_image]  # (W, M)
+    delta_obs = delta_points[:, lay.obs_free_point]  # (3, M)
+    J_delta = np.zeros_like(lin.r)
+    for a in range(lay.width):  # over the unknowns of an observation
+        J_delta += lin.J_cams[:, a] * delta[a]
+    for j in range(3):
+        J_delta += lin.J_points[:, j] * delta_obs[j]
+    return float(-np.sum(lin.r * J_delta) - 0.5 * np.sum(J_delta**2))
+
+
+# --- the solver --------------------------------------------------------------------------------
+
+def _write_back(problem: BAProblem, state: _State) -> None:
+    """Into the problem's own arrays where they can hold the result, else as new arrays."""
+    def assign(owner, key, value: np.ndarray) -> None:
+        current = owner[key] if isinstance(owner, list) else getattr(owner, key)
+        if isinstance(current, np.ndarray) and current.dtype == np.float64 \
+                and current.shape == value.shape and current.flags.writeable:
+            current[...] = value
+        elif isinstance(owner, list):
+            owner[key] = value
+        else:
+            setattr(owner, key, value)
+
+    assign(problem, "R", state.R)
+    assign(problem, "t", state.t)
+    assign(problem, "points", state.points)
+    for c, params in enumerate(problem.camera_params):  # per camera
+        assign(problem.camera_params, c, state.params[c, :len(params)].copy())
+
+
+def _rmse(residuals: np.ndarray) -> float:
+    """Root mean square of the residual norms, residuals (2, M)."""
+    return float(np.sqrt(np.mean(np.sum(residuals**2, axis=0)))) if residuals.size else 0.0
+
+
+def bundle_adjust(problem: BAProblem, options: BAOptions | None = None) -> BASummary:
+    """Minimise the robust reprojection cost; updates the problem's R, t, points and
+    camera_params in place (arrays that are not writable float64 are replaced)."""
+    options = options or BAOptions()
+    start = time.perf_counter()
+    _check(problem, options)
+    lay = _build_layout(problem)
+    state = _State.of(problem)
+    residuals = _residuals(state, lay)
+    initial_cost, initial_rmse = _cost(residuals, options), _rmse(residuals)
+    num_parameters = lay.num_cols + 3 * lay.num_free_points
+
+    def summary(cost: float, iterations: int, termination: str) -> BASummary:
+        _write_back(problem, state)
+        return BASummary(initial_cost, cost, initial_rmse, _rmse(_residuals(state, lay)),
+                         iterations, time.perf_counter() - start, termination,
+                         len(lay.obs_image), num_parameters)
+
+    if num_parameters == 0 or len(lay.obs_image) == 0:
+        return summary(initial_cost, 0, "nothing to optimise")
+    lin = _linearize(state, lay, options)
+    if lin.gradient_max_norm() <= options.gradient_tolerance:
+        return summary(lin.cost, 0, "gradient tolerance")
+
+    radius, decrease_factor = _INITIAL_RADIUS, 2.0
+    for iteration in range(1, options.max_iterations + 1):
+        try:
+            delta_cams, delta_points = _solve(lin, lay, 1.0 / radius)
+            model_change = _model_cost_change(lin, lay, delta_cams, delta_points)
+            candidate = state.plus(lay, delta_cams, delta_points)
+            candidate_cost = _cost(_residuals(candidate, lay), options)
+            valid = np.isfinite(candidate_cost) and model_change > 0.0
+        except np.linalg.LinAlgError:
+            valid = False
+        if valid:
+            cost_change = lin.cost - candidate_cost
+            step_norm = np.sqrt(np.sum(delta_cams**2) + np.sum(delta_points[:, :-1] ** 2))
+            converged = None
+            if step_norm <= options.parameter_tolerance * (state.norm(lay)
+                                                           + options.parameter_tolerance):
+                converged = "parameter tolerance"
+            elif abs(cost_change) <= options.function_tolerance * lin.cost:
+                converged = "function tolerance"
+            if converged:
+                # Ceres stops at the current point; a step that lowers the cost is kept.
+                if cost_change > 0.0:
+                    state, lin.cost = candidate, candidate_cost
+                return summary(lin.cost, iteration, converged)
+            relative_decrease = cost_change / model_change
+            if relative_decrease > _MIN_RELATIVE_DECREASE:
+                state = candidate
+                radius = min(_MAX_RADIUS, radius / max(
+                    1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3))
+                decrease_factor = 2.0
+                lin = _linearize(state, lay, options)
+                if lin.gradient_max_norm() <= options.gradient_tolerance:
+                    return summary(lin.cost, iteration, "gradient tolerance")
+                continue
+        radius /= decrease_factor
+        decrease_factor *= 2.0
+        if radius < _MIN_RADIUS:
+            return summary(lin.cost, iteration, "trust region radius below its minimum")
+    return summary(lin.cost, options.max_iterations, "max iterations")
+
+
+def reprojection_errors(problem: BAProblem) -> np.ndarray:
+    """Pixel reprojection error of every observation (M,), in the problem's order; inf for
+    points behind their camera."""
+    params = _State.of(problem).params
+    obs_image = np.asarray(problem.obs_image, dtype=np.int64)
+    obs_camera = np.asarray(problem.image_camera, dtype=np.int64)[obs_image]
+    R = np.asarray(problem.R, dtype=np.float64)[obs_image]
+    X = np.asarray(problem.points, dtype=np.float64)[np.asarray(problem.obs_point)]
+    x_cam = (R @ X[:, :, None])[:, :, 0] + np.asarray(problem.t, dtype=np.float64)[obs_image]
+    x_cam = x_cam.T.copy()
+    behind = _clamp_depth(x_cam)
+    xy = np.empty((2, len(obs_image)))
+    for model, idx, single in _model_groups(list(problem.camera_models), obs_camera):
+        sel = slice(None) if idx is None else idx
+        n = camera_models.num_params(model)
+        group_params = params[single, :n] if single >= 0 else params[obs_camera[sel], :n]
+        x, y, z = x_cam[:, sel]
+        xy[:, sel] = camera_models.project_components(model, group_params, x, y, z)
+    errors = np.linalg.norm(xy.T - np.asarray(problem.obs_xy, dtype=np.float64), axis=1)
+    errors[behind] = np.inf
+    return errors

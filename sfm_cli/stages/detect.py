@@ -1,0 +1,396 @@
+"""Stage `detect`: SIFT keypoints and RootSIFT descriptors of every image -> features.h5.
+
+    report = run(ws, Path("images"), opts)      # opts: {"camera": CameraOptions, "detect": ...}
+
+- Images whose content hash is unchanged since the last run (with the same detection options)
+  are re-used from the existing features.h5; the others are detected, in parallel over images
+  (``detect.jobs`` processes), results in input order so that a run is deterministic.
+- Unreadable files (not an image, truncated, empty) are skipped with a warning and listed in
+  the report's ``skipped_files``; fewer than two usable images is an error.
+- Cameras are assigned to images after detection (see :func:`sfm_cli.io.features.assign_cameras`);
+  they are recomputed on every run since they depend on the camera options only.
+
+SIFT is OpenCV's (``cv2.SIFT_create``), on the gray image resized with INTER_AREA so that its
+larger side is at most ``max_image_size`` (OpenCV doubles it internally for the first octave,
+as COLMAP does; ``enable_precise_upscale`` is on, otherwise OpenCV's doubling shifts every
+keypoint of that octave by a quarter pixel). Thresholds, mapped from COLMAP's (VLFeat's)
+definitions:
+
+- COLMAP's ``peak_threshold`` is the minimum |DoG| of an extremum of an image in [0, 1].
+  OpenCV rejects an extremum when ``|DoG| * nOctaveLayers < contrastThreshold`` (also in [0, 1]
+  units), so ``contrastThreshold = peak_threshold * nOctaveLayers`` (3 layers, as COLMAP's
+  octave_resolution): COLMAP's default 0.0066 gives 0.0198 (OpenCV's own default 0.04 finds
+  about a quarter as many keypoints: 4339 vs 16247 on a fountain-P11 image at 1536 x 1024).
+- ``edge_threshold`` is the same ratio r of principal curvatures in both (default 10).
+
+``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
+descriptors are computed for those only); COLMAP keeps the largest scales instead.
+
+Worker processes are started with the "spawn" method (no fork of a process that may hold
+OpenCV/BLAS threads): a script that calls ``run`` with jobs > 1 needs the usual
+``if __name__ == "__main__":`` guard. Each worker keeps its freed memory mapped (see
+:func:`keep_heap`), which makes the second and later images of a worker ~2x faster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import multiprocessing
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..io.features import (
+    CameraPrior,
+    FeatureFile,
+    FeatureWriter,
+    ImageFeatures,
+    ImageSize,
+    assign_cameras,
+)
+from ..io.images import decode_image, file_hash, list_images, read_exif
+from ..options import CameraOptions, DetectOptions
+from ..workspace import SfmError, Timer, Workspace
+
+log = logging.getLogger("sfm_cli")
+
+STAGE = "detect"
+N_OCTAVE_LAYERS = 3
+DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale"
+
+
+# --- progress -----------------------------------------------------------------------------
+class _NoProgress:
+    def advance(self, n: int = 1) -> None:
+        pass
+
+
+class _RichTask:
+    def __init__(self, progress: Any, task: Any):
+        self.progress, self.task = progress, task
+
+    def advance(self, n: int = 1) -> None:
+        self.progress.advance(self.task, n)
+
+
+def progress_task(progress: Any, description: str, total: int) -> Any:
+    """An object with ``.advance(n=1)``.
+
+    ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable
+    ``progress(description, total)`` returning such an object.
+    """
+    if progress is None:
+        return _NoProgress()
+    if hasattr(progress, "add_task"):
+        return _RichTask(progress, progress.add_task(description, total=total))
+    handle = progress(description, total)
+    return handle if handle is not None else _NoProgress()
+
+
+def section(opts: dict[str, Any] | None, name: str, cls: type) -> Any:
+    """``opts[name]`` as a checked ``cls`` (a dataclass instance or a dict of its fields)."""
+    value = (opts or {}).get(name)
+    if value is None:
+        value = cls()
+    elif isinstance(value, dict):
+        value = cls(**value)
+    value.check()
+    return value
+
+
+def resolve_jobs(jobs: int, tasks: int) -> int:
+    jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
+    return max(1, min(jobs, tasks))
+
+
+# --- detection of one image (runs in a worker process) ------------------------------------
+def detection_options(opts: DetectOptions) -> dict[str, Any]:
+    """The options the keypoints depend on (stored in features.h5; ``jobs`` is not one)."""
+    return {"max_image_size": int(opts.max_image_size),
+            "max_num_features": int(opts.max_num_features),
+            "peak_threshold": float(opts.peak_threshold),
+            "edge_threshold": float(opts.edge_threshold),
+            "detector": DETECTOR}
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """SIFT (N, 128) float -> RootSIFT uint8 as COLMAP stores it (L1, sqrt, *512, clip 255)."""
+    d = np.asarray(desc, dtype=np.float32).reshape(-1, 128)
+    d = np.maximum(d, 0)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.clip(np.rint(np.sqrt(d) * 512.0), 0, 255).astype(np.uint8)
+
+
+def detect_array(img: np.ndarray, params: dict[str, Any]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors."""
+    h, w = img.shape[:2]
+    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    max_size = int(params["max_image_size"])
+    if max(w, h) > max_size:
+        scale = max_size / max(w, h)
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    sx, sy = w / gray.shape[1], h / gray.shape[0]
+    n_max = int(params["max_num_features"])
+    sift = cv2.SIFT_create(nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
+                           contrastThreshold=float(params["peak_threshold"]) * N_OCTAVE_LAYERS,
+                           edgeThreshold=float(params["edge_threshold"]), sigma=1.6,
+                           enable_precise_upscale=True)
+    kps, desc = sift.detectAndCompute(gray, None)
+    if not kps or desc is None:
+        return (np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8),
+                np.zeros((0, 3), np.uint8))
+    raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps],
+                   dtype=np.float64)
+    # strongest first, ties broken by position so that the order never depends on threads
+    order = np.lexsort((raw[:, 3], raw[:, 2], raw[:, 1], raw[:, 0], -raw[:, 4]))[:n_max]
+    raw, desc = raw[order], desc[order]
+    kp = np.empty((len(raw), 4), np.float32)
+    kp[:, 0] = (raw[:, 0] + 0.5) * sx  # COLMAP convention, full resolution
+    kp[:, 1] = (raw[:, 1] + 0.5) * sy
+    kp[:, 2] = raw[:, 2] / 2.0 * (sx + sy) / 2.0  # OpenCV's size is the diameter 2 sigma
+    kp[:, 3] = np.deg2rad(raw[:, 3])
+    ix = np.clip(np.floor(kp[:, 0]).astype(np.int64), 0, w - 1)
+    iy = np.clip(np.floor(kp[:, 1]).astype(np.int64), 0, h - 1)
+    colors = img[iy, ix]
+    if colors.ndim == 1:
+        colors = np.repeat(colors[:, None], 3, axis=1)
+    return kp, root_sift(desc), np.ascontiguousarray(colors, dtype=np.uint8)
+
+
+def keep_heap() -> None:
+    """In a worker process: keep freed memory in the heap instead of returning it to the OS.
+
+    SIFT of a 3072x2048 image allocates ~1.5 GB of pyramid buffers; glibc maps and unmaps such
+    blocks on every image, and faulting the fresh pages in again costs as much system time as
+    the detection itself. With mmap disabled and no trimming the pages stay mapped between
+    images (the worker's memory stays at its peak until it exits). No-op outside glibc.
+    """
+    global _HEAP_KEPT
+    if _HEAP_KEPT:
+        return
+    _HEAP_KEPT = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX: serve large blocks from the heap
+        libc.mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: never give the heap back
+    except (OSError, AttributeError):
+        pass
+
+
+_HEAP_KEPT = False
+
+
+def _detect_task(task: tuple[str, str, dict[str, Any], int]) -> dict[str, Any]:
+    path, name, params, threads = task
+    if threads > 0:  # a worker process
+        cv2.setNumThreads(threads)
+        keep_heap()
+    t0 = time.perf_counter()
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+        img = decode_image(data, path)
+    except (SfmError, OSError) as err:
+        return {"name": name, "error": str(err)}
+    h, w = img.shape[:2]
+    exif = read_exif(Path(path), w, h)
+    t1 = time.perf_counter()
+    try:
+        kp, desc, colors = detect_array(img, params)
+    except cv2.error as err:
+        return {"name": name, "error": f"{path}: SIFT failed: {err}"}
+    return {"name": name, "width": w, "height": h, "keypoints": kp, "descriptors": desc,
+            "colors": colors, "exif_focal": exif.focal_px, "exif_make_model": exif.make_model,
+            "decode_seconds": t1 - t0, "sift_seconds": time.perf_counter() - t1}
+
+
+# --- the stage ----------------------------------------------------------------------------
+def _previous_images_dir(ws: Workspace) -> Path | None:
+    try:
+        report = ws.read_report(STAGE)
+    except (OSError, ValueError):
+        return None
+    if report and report.get("images_dir"):
+        return Path(report["images_dir"])
+    return None
+
+
+def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None, str]:
+    """The existing features.h5 if its keypoints can be re-used, and why not otherwise."""
+    path = ws.features_path
+    if not path.exists():
+        return None, "no features.h5 yet"
+    try:
+        ff = FeatureFile(path)
+    except SfmError as err:
+        return None, f"the existing file is not usable ({err})"
+    if ff.detect_options != params:
+        ff.close()
+        return None, "the detection options changed"
+    return ff, ""
+
+
+def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
+        progress: Callable[[str, int], Any] | Any | None = None) -> dict[str, Any]:
+    """Detect features of the images in ``images_dir`` into ``ws.features_path``."""
+    timer = Timer()
+    t_start = time.perf_counter()
+    det = section(opts, "detect", DetectOptions)
+    cam_opts = section(opts, "camera", CameraOptions)
+    if images_dir is None:
+        images_dir = _previous_images_dir(ws)
+        if images_dir is None:
+            raise SfmError("no image folder given (and no previous `sfm detect` run to take "
+                           "it from)")
+    images_dir = Path(images_dir)
+    params = detection_options(det)
+
+    with timer("list"):
+        names = list_images(images_dir)
+    with timer("hash"):
+        hashes: dict[str, str] = {}
+        skipped: list[dict[str, str]] = []
+        for name in names:
+            try:
+                hashes[name] = file_hash(images_dir / name)
+            except SfmError as err:
+                skipped.append({"name": name, "reason": str(err)})
+                log.warning("skipping %s", err)
+
+    old, why_not = _reusable(ws, params)
+    reuse: dict[str, ImageFeatures] = {}
+    try:
+        if old is not None:
+            for name, digest in hashes.items():
+                if name in old:
+                    im = old.image(name, descriptors=False)
+                    if im.content_hash == digest:
+                        reuse[name] = im
+        elif ws.features_path.exists():
+            log.info("re-detecting all images: %s", why_not)
+        to_detect = [n for n in hashes if n not in reuse]
+        jobs = resolve_jobs(det.jobs, len(to_detect))
+        results: dict[str, dict[str, Any]] = {}
+        bar = progress_task(progress, "detect", len(to_detect))
+        with timer("detect"):
+            if jobs == 1:
+                for name in to_detect:
+                    results[name] = _detect_task((str(images_dir / name), name, params, 0))
+                    bar.advance()
+            else:
+                threads = max(1, (os.cpu_count() or 1) // jobs)
+                tasks = [(str(images_dir / n), n, params, threads) for n in to_detect]
+                ctx = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                    futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
+                    for fut in as_completed(futures):
+                        results[futures[fut]] = fut.result()
+                        bar.advance()
+
+        worker = {"decode": 0.0, "sift": 0.0}
+        for r in results.values():
+            worker["decode"] += r.get("decode_seconds", 0.0)
+            worker["sift"] += r.get("sift_seconds", 0.0)
+        usable: list[str] = []
+        for name in hashes:
+            if name in reuse:
+                usable.append(name)
+            elif "error" in results[name]:
+                skipped.append({"name": name, "reason": results[name]["error"]})
+                log.warning("skipping %s", results[name]["error"])
+            else:
+                usable.append(name)
+        skipped.sort(key=lambda s: s["name"])
+        if len(usable) < 2:
+            raise SfmError(f"{images_dir}: only {len(usable)} usable image(s) of {len(names)} "
+                           f"files; at least two are needed"
+                           + (f" (skipped: {', '.join(s['name'] for s in skipped)})"
+                              if skipped else ""))
+
+        with timer("cameras"):
+            sizes = []
+            for name in usable:
+                if name in reuse:
+                    im = reuse[name]
+                    focal = None if math.isnan(im.exif_focal) else im.exif_focal
+                    sizes.append(ImageSize(name, im.width, im.height, focal, im.exif_make_model))
+                else:
+                    r = results[name]
+                    sizes.append(ImageSize(name, r["width"], r["height"], r["exif_focal"],
+                                           r["exif_make_model"]))
+            camera_of, cameras = assign_cameras(sizes, cam_opts)
+
+        num_kp: dict[str, int] = {}
+        with timer("write"), ws.atomic_path(ws.features_path) as tmp:
+            with FeatureWriter(tmp, params) as writer:
+                for name in usable:
+                    if name in reuse:
+                        im = old.image(name, descriptors=True)
+                    else:
+                        r = results.pop(name)
+                        im = ImageFeatures(
+                            name=name, width=r["width"], height=r["height"],
+                            content_hash=hashes[name], camera_id=camera_of[name],
+                            exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
+                            keypoints=r["keypoints"], descriptors=r["descriptors"],
+                            colors=r["colors"], exif_make_model=r["exif_make_model"])
+                    im.camera_id = camera_of[name]
+                    num_kp[name] = im.num_keypoints
+                    writer.add(im)
+                if old is not None:
+                    old.close()
+                    old = None
+                features_hash = writer.finish(cameras)
+    finally:
+        if old is not None:
+            old.close()
+
+    counts_kp = np.array(list(num_kp.values()), dtype=np.int64)
+    timings = dict(timer.seconds)  # disjoint parts: they add up to the stage's time
+    report = {
+        "images_dir": str(images_dir.resolve()),
+        "features_path": str(ws.features_path),
+        "features_hash": features_hash,
+        "jobs": jobs,
+        "options": {"camera": dataclasses.asdict(cam_opts), "detect": dataclasses.asdict(det),
+                    "opencv_contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS},
+        "counts": {
+            "files": len(names),
+            "images": len(usable),
+            "new": len(usable) - len(reuse),
+            "reused": len(reuse),
+            "skipped": len(skipped),
+            "keypoints_total": int(counts_kp.sum()),
+            "keypoints_mean": float(counts_kp.mean()) if len(counts_kp) else 0.0,
+            "keypoints_min": int(counts_kp.min()) if len(counts_kp) else 0,
+            "keypoints_max": int(counts_kp.max()) if len(counts_kp) else 0,
+            "images_without_keypoints": int((counts_kp == 0).sum()),
+            "cameras": len(cameras),
+        },
+        "cameras": [_camera_summary(cam, camera_of) for cam in cameras.values()],
+        "keypoints_per_image": num_kp,
+        "skipped_files": skipped,
+        "timings": timings,
+        "seconds_total": time.perf_counter() - t_start,
+        "worker_seconds": worker,
+    }
+    ws.write_report(STAGE, report)
+    return report
+
+
+def _camera_summary(cam: CameraPrior, camera_of: dict[str, int]) -> dict[str, Any]:
+    return {"camera_id": cam.camera_id, "model": cam.model, "width": cam.width,
+            "height": cam.height, "params": [float(p) for p in cam.params],
+            "prior_source": cam.prior_source, "known": cam.known,
+            "num_images": sum(1 for c in camera_of.values() if c == cam.camera_id)}

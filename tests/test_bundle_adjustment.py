@@ -1,0 +1,332 @@
+"""Bundle adjustment on synthetic scenes with known ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sfm_cli.geometry import bundle_adjustment as ba
+from sfm_cli.geometry import camera_models as cm
+from sfm_cli.geometry.bundle_adjustment import (
+    BAOptions,
+    BAProblem,
+    bundle_adjust,
+    reprojection_errors,
+)
+from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
+
+GT_PARAMS = np.array([1300.0, 800.0, 600.0, -0.05])  # SIMPLE_RADIAL, a 1600 x 1200 image
+NOISE_PX = 0.5
+
+
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation of a camera at ``center`` looking at ``target``."""
+    z = (target - center) / np.linalg.norm(target - center)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+@dataclasses.dataclass
+class Scene:
+    R: np.ndarray
+    t: np.ndarray
+    points: np.ndarray
+    obs_image: np.ndarray
+    obs_point: np.ndarray
+    xy: np.ndarray  # exact projections
+    outlier: np.ndarray  # (M,) bool
+
+
+def make_scene(n_images: int = 8, n_points: int = 500, outlier_ratio: float = 0.05,
+               noise: float = NOISE_PX, seed: int = 0) -> Scene:
+    """Cameras on an 80-degree arc 6 units from the origin, looking at points in a box
+    around it that fill most of the image; the observations that land in the image, with
+    Gaussian noise and gross outliers."""
+    rng = np.random.default_rng(seed)
+    angles = np.radians(np.linspace(-40, 40, n_images))
+    centers = np.column_stack([6 * np.sin(angles), 0.5 * np.cos(2 * angles),
+                               -6 * np.cos(angles)])
+    R = np.stack([look_at(c, np.zeros(3)) for c in centers])
+    t = -(R @ centers[:, :, None])[:, :, 0]
+    points = rng.uniform([-2.5, -1.8, -2.0], [2.5, 1.8, 2.0], (n_points, 3))
+    obs_image = np.repeat(np.arange(n_images), n_points)
+    obs_point = np.tile(np.arange(n_points), n_images)
+    x_cam = (R[obs_image] @ points[obs_point][:, :, None])[:, :, 0] + t[obs_image]
+    xy = cm.project("SIMPLE_RADIAL", GT_PARAMS, x_cam)
+    seen = np.all((xy > 0) & (xy < [1600, 1200]), axis=1)
+    obs_image, obs_point, xy = obs_image[seen], obs_point[seen], xy[seen]
+    measured = xy + rng.normal(0, noise, xy.shape)
+    outlier = rng.random(len(xy)) < outlier_ratio
+    offset = rng.normal(size=(int(outlier.sum()), 2))
+    offset *= rng.uniform(20, 60, (len(offset), 1)) / np.linalg.norm(offset, axis=1)[:, None]
+    measured[outlier] += offset
+    return Scene(R, t, points, obs_image, obs_point, measured, outlier)
+
+
+def perturbed_problem(scene: Scene, seed: int = 1, refine=(0, 3)) -> BAProblem:
+    """Rotations off by ~1 degree, translations by ~3 %, points by ~0.05, focal by 5 %, no
+    distortion; image 0 exact and held, image 1's largest translation coordinate exact and
+    held (the scale)."""
+    rng = np.random.default_rng(seed)
+    n_images = len(scene.R)
+    axes = rng.normal(size=(n_images, 3))
+    w = axes / np.linalg.norm(axes, axis=1, keepdims=True) * np.radians(rng.uniform(0.7, 1.3,
+                                                                                   (n_images, 1)))
+    R = angle_axis_to_rotmat(w) @ scene.R
+    t = scene.t + 0.03 * np.linalg.norm(scene.t, axis=1, keepdims=True) \
+        * rng.normal(size=scene.t.shape)
+    R[0], t[0] = scene.R[0], scene.t[0]
+    coord = int(np.argmax(np.abs(scene.t[1])))
+    t[1, coord] = scene.t[1, coord]
+    params = GT_PARAMS.copy()
+    params[0] *= 1.05
+    params[3] = 0.0
+    fixed = np.zeros(n_images, dtype=bool)
+    fixed[0] = True
+    return BAProblem(
+        camera_models=["SIMPLE_RADIAL"], camera_params=[params],
+        image_camera=np.zeros(n_images, dtype=np.int64), R=R, t=t,
+        points=scene.points + rng.normal(0, 0.05, scene.points.shape),
+        obs_image=scene.obs_image.copy(), obs_point=scene.obs_point.copy(),
+        obs_xy=scene.xy.copy(), fixed_images=fixed, fixed_points=None,
+        refine_params=[np.array(refine, dtype=np.int64)],
+        fixed_scale_image=1, fixed_scale_coord=coord)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return make_scene()
+
+
+@pytest.fixture(scope="module")
+def adjusted(scene: Scene) -> tuple[BAProblem, ba.BASummary, BAProblem]:
+    problem = perturbed_problem(scene)
+    start = dataclasses.replace(problem, R=problem.R.copy(), t=problem.t.copy(),
+                                points=problem.points.copy(),
+                                camera_params=[p.copy() for p in problem.camera_params])
+    summary = bundle_adjust(problem, BAOptions(loss="cauchy", loss_scale=1.0))
+    print(f"\nBA {summary.num_observations} observations, {summary.iterations} iterations, "
+          f"{summary.time_s:.3f} s, {summary.termination}: RMSE {summary.initial_rmse_px:.2f}"
+          f" -> {summary.final_rmse_px:.2f} px")
+    return problem, summary, start
+
+
+def ground_truth_cost(scene: Scene, problem: BAProblem) -> float:
+    at_truth = dataclasses.replace(problem, R=scene.R, t=scene.t, points=scene.points,
+                                   camera_params=[GT_PARAMS])
+    rho, _ = ba.robust_loss("cauchy", reprojection_errors(at_truth) ** 2, 1.0)
+    return 0.5 * float(np.sum(rho))
+
+
+def test_recovers_the_ground_truth_despite_outliers(scene: Scene, adjusted) -> None:
+    problem, summary, start = adjusted
+    # The outliers keep most of the final cost, so an order of magnitude is what is left.
+    assert summary.final_cost < 0.15 * summary.initial_cost
+    # The minimum found is at least as good as the truth (which does not fit the noise).
+    assert summary.final_cost <= ground_truth_cost(scene, problem)
+    # The start really is off: a degree in rotation, 5 % in focal length.
+    assert np.max(rotation_angle_deg(start.R, scene.R)) > 0.5
+    assert np.max(rotation_angle_deg(problem.R, scene.R)) < 0.05
+    assert problem.camera_params[0][0] == pytest.approx(GT_PARAMS[0], rel=0.005)
+    assert problem.camera_params[0][3] == pytest.approx(GT_PARAMS[3], abs=0.005)
+    centers = -(np.swapaxes(problem.R, 1, 2) @ problem.t[:, :, None])[:, :, 0]
+    gt_centers = -(np.swapaxes(scene.R, 1, 2) @ scene.t[:, :, None])[:, :, 0]
+    # Within 0.5 % of the 7.7-unit span of the arc (the scale is fixed by one coordinate).
+    assert np.max(np.linalg.norm(centers - gt_centers, axis=1)) < 0.04
+    assert np.median(np.linalg.norm(problem.points - scene.points, axis=1)) < 0.03
+
+
+def test_inlier_errors_are_at_the_noise_level(scene: Scene, adjusted) -> None:
+    problem, _, _ = adjusted
+    errors = reprojection_errors(problem)
+    inliers = errors[~scene.outlier]
+    # Starting 20-40 px off with a 1 px Cauchy scale, a rare point may settle on one of
+    # its outliers, a true local minimum of the robust cost that leaves its inliers tens of
+    # pixels off: the statistics leave out the worst 0.5 %.
+    assert np.mean(inliers < 2.0) > 0.995  # 4 sigma
+    trimmed = np.sort(inliers)[:int(0.995 * len(inliers))]
+    # 2D noise of 0.5 px per axis: 0.71 px RMSE, less the dof fitted (~1500 of 8000), less
+    # the trimmed tail.
+    assert 0.55 < np.sqrt(np.mean(trimmed**2)) < 0.72
+    assert 0.42 < np.median(inliers) < 0.6  # Rayleigh median 0.59, less the dof fitted
+    # The outliers were not fitted: they keep their tens of pixels.
+    assert np.median(errors[scene.outlier]) > 15.0
+
+
+def test_gauge_image_and_scale_coordinate_do_not_move(adjusted) -> None:
+    problem, _, start = adjusted
+    np.testing.assert_array_equal(problem.R[0], start.R[0])
+    np.testing.assert_array_equal(problem.t[0], start.t[0])
+    coord = problem.fixed_scale_coord
+    assert problem.t[1, coord] == start.t[1, coord]
+    # ... while the rest of image 1 did move.
+    assert rotation_angle_deg(problem.R[1], start.R[1]) > 0.1
+    other = [k for k in range(3) if k != coord]
+    assert np.all(problem.t[1, other] != start.t[1, other])
+
+
+def test_summary_fields_are_sensible(scene: Scene, adjusted) -> None:
+    problem, summary, _ = adjusted
+    assert summary.iterations >= 1 and summary.time_s > 0
+    assert isinstance(summary.termination, str) and summary.termination
+    assert summary.termination != "max iterations"
+    assert summary.num_observations == len(scene.obs_image)
+    # 7 free poses, minus the scale coordinate, focal and k, the points.
+    assert summary.num_parameters == 7 * 6 - 1 + 2 + 3 * len(scene.points)
+    assert summary.final_rmse_px < summary.initial_rmse_px
+    assert summary.final_cost < summary.initial_cost
+    d = summary.as_dict()
+    assert d["iterations"] == summary.iterations and set(d) >= {
+        "initial_cost", "final_cost", "initial_rmse_px", "final_rmse_px", "termination"}
+    # The reported costs are Ceres': 0.5 * sum rho(|r|^2).
+    rho, _ = ba.robust_loss("cauchy", reprojection_errors(problem) ** 2, 1.0)
+    assert summary.final_cost == pytest.approx(0.5 * np.sum(rho), rel=1e-9)
+
+
+def test_fixed_intrinsics_stay_unchanged(scene: Scene) -> None:
+    problem = perturbed_problem(scene, seed=2, refine=())
+    params = problem.camera_params[0].copy()
+    summary = bundle_adjust(problem, BAOptions())
+    np.testing.assert_array_equal(problem.camera_params[0], params)
+    assert summary.final_cost < 0.5 * summary.initial_cost
+    assert summary.num_parameters == 7 * 6 - 1 + 3 * len(scene.points)
+
+
+def test_noise_free_least_squares_converges_exactly() -> None:
+    scene = make_scene(n_images=6, n_points=200, outlier_ratio=0.0, noise=0.0, seed=3)
+    problem = perturbed_problem(scene, seed=4)
+    summary = bundle_adjust(problem, BAOptions(loss="trivial", function_tolerance=1e-12,
+                                               parameter_tolerance=1e-12))
+    assert summary.final_rmse_px < 1e-6
+    assert np.max(rotation_angle_deg(problem.R, scene.R)) < 1e-6
+    np.testing.assert_allclose(problem.camera_params[0], GT_PARAMS, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(problem.points, scene.points, atol=1e-7)
+
+
+def test_several_cameras_and_models_and_fixed_points() -> None:
+    scene = make_scene(n_images=6, n_points=150, outlier_ratio=0.0, noise=0.0, seed=5)
+    problem = perturbed_problem(scene, seed=6)
+    # Images 3..5 through a second, PINHOLE camera (refining fx, fy) with its own projections.
+    second = np.array([1250.0, 1240.0, 790.0, 610.0])
+    problem.camera_models.append("PINHOLE")
+    problem.camera_params.append(second * [0.97, 0.97, 1.0, 1.0])
+    problem.refine_params.append(np.array([0, 1]))
+    problem.image_camera[3:] = 1
+    sel = problem.obs_image >= 3
+    x_cam = (scene.R[problem.obs_image[sel]] @ scene.points[problem.obs_point[sel]][:, :, None]
+             )[:, :, 0] + scene.t[problem.obs_image[sel]]
+    problem.obs_xy[sel] = cm.project("PINHOLE", second, x_cam)
+    # Ten points known exactly and held.
+    fixed = np.zeros(len(scene.points), dtype=bool)
+    fixed[:10] = True
+    problem.fixed_points = fixed
+    problem.points[:10] = scene.points[:10]
+    held = problem.points[:10].copy()
+    summary = bundle_adjust(problem, BAOptions(loss="trivial", function_tolerance=1e-12,
+                                               parameter_tolerance=1e-12))
+    assert summary.final_rmse_px < 1e-6
+    np.testing.assert_array_equal(problem.points[:10], held)
+    np.testing.assert_allclose(problem.camera_params[1], second, rtol=1e-7)
+    assert summary.num_parameters == 5 * 6 - 1 + 2 + 2 + 3 * 140
+
+
+def test_point_behind_a_camera_keeps_the_cost_finite(scene: Scene) -> None:
+    problem = perturbed_problem(scene, seed=7)
+    center = -problem.R[2].T @ problem.t[2]
+    problem.points[0] = center + (center - problem.points[0])  # mirrored behind camera 2
+    assert np.isinf(reprojection_errors(problem)[(problem.obs_point == 0)]).any()
+    summary = bundle_adjust(problem, BAOptions(loss="cauchy"))
+    assert np.isfinite(summary.initial_cost) and np.isfinite(summary.final_cost)
+    assert summary.final_cost < 0.15 * summary.initial_cost
+    assert np.max(rotation_angle_deg(problem.R, scene.R)) < 0.05
+
+
+# --- pieces --------------------------------------------------------------------------------------
+
+def small_mixed_problem(seed: int = 0) -> BAProblem:
+    """Three camera models, a held image and scale, held points, a point seen twice by one
+    image, noise and outliers: every bookkeeping path of the Schur complement."""
+    scene = make_scene(n_images=5, n_points=40, outlier_ratio=0.1, noise=2.0, seed=seed)
+    problem = perturbed_problem(scene, seed=seed + 1)
+    problem.camera_models = ["SIMPLE_RADIAL", "OPENCV", "PINHOLE"]
+    problem.camera_params = [problem.camera_params[0],
+                             np.array([1280.0, 1270, 810, 590, -0.02, 0.01, 1e-3, -1e-3]),
+                             np.array([1290.0, 1295, 800, 600])]
+    problem.refine_params = [np.array([0, 3]), np.array([0, 1, 4, 5, 6, 7]), np.zeros(0, int)]
+    problem.image_camera = np.array([0, 1, 1, 2, 0])
+    problem.fixed_points = np.zeros(len(scene.points), dtype=bool)
+    problem.fixed_points[[2, 9]] = True
+    problem.obs_image = np.append(problem.obs_image, [1, 3])
+    problem.obs_point = np.append(problem.obs_point, [5, 7])
+    problem.obs_xy = np.vstack([problem.obs_xy, problem.obs_xy[[45, 127]] + 1.0])
+    return problem
+
+
+def numeric_normal_equations(problem: BAProblem, options: BAOptions):
+    """J^T J and J^T r of the weighted residuals, J by central differences through the
+    same parametrisation (left rotation increments) as the solver."""
+    lay = ba._build_layout(problem)
+    state = ba._State.of(problem)
+    r = ba._residuals(state, lay)
+    _, rho1 = ba.robust_loss(options.loss, np.sum(r**2, axis=0), options.loss_scale)
+    weight = np.sqrt(rho1)
+    n_cols, n_points = lay.num_cols, lay.num_free_points
+    columns, h = [], 1e-6
+    for j in range(n_cols + 3 * n_points):
+        delta_cams, delta_points = np.zeros(n_cols), np.zeros((3, n_points + 1))
+        if j < n_cols:
+            delta_cams[j] = h
+        else:
+            delta_points[(j - n_cols) % 3, (j - n_cols) // 3] = h
+        plus = ba._residuals(state.plus(lay, delta_cams, delta_points), lay)
+        minus = ba._residuals(state.plus(lay, -delta_cams, -delta_points), lay)
+        columns.append(((plus - minus) / (2 * h) * weight).T.ravel())
+    J = np.stack(columns, axis=1)
+    return J.T @ J, J.T @ (r * weight).T.ravel(), lay, state
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse coupling", "sparse solve"])
+@pytest.mark.parametrize("loss", ["trivial", "cauchy", "soft_l1"])
+def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
+                                                      loss: str) -> None:
+    if path != "dense":
+        monkeypatch.setattr(ba, "_DENSE_COUPLING_MAX_ENTRIES", 0)
+    if path == "sparse solve":
+        monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
+    problem = small_mixed_problem()
+    options = BAOptions(loss=loss, loss_scale=2.0)
+    H, g, lay, state = numeric_normal_equations(problem, options)
+    assert lay.dense == (path == "dense") and lay.repeated_views
+    lam = 1e-3
+    expected = np.linalg.solve(H + lam * np.diag(np.clip(np.diag(H), 1e-6, None)), -g)
+    lin = ba._linearize(state, lay, options)
+    np.testing.assert_allclose(np.concatenate([lin.g_cams, lin.g_points[:, :-1].T.ravel()]), g,
+                               rtol=1e-6, atol=1e-6 * np.abs(g).max())
+    delta_cams, delta_points = ba._solve(lin, lay, lam)
+    step = np.concatenate([delta_cams, delta_points[:, :-1].T.ravel()])
+    np.testing.assert_allclose(step, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("loss", ba.LOSSES)
+def test_robust_losses_are_ceres(loss: str) -> None:
+    s = np.array([1e-8, 0.25, 1.0, 4.0, 100.0])
+    rho, rho1 = ba.robust_loss(loss, s, 2.0)
+    h = 1e-7 * np.maximum(s, 1e-3)
+    numeric = (ba.robust_loss(loss, s + h, 2.0)[0] - ba.robust_loss(loss, s - h, 2.0)[0]) / (2 * h)
+    np.testing.assert_allclose(rho1, numeric, rtol=1e-6)
+    assert rho[0] == pytest.approx(1e-8, rel=1e-6)  # rho(s) = s near 0
+    expected = {"trivial": 100.0, "huber": 2 * 2 * 10 - 4, "soft_l1": 8 * (np.sqrt(26) - 1),
+                "cauchy": 4 * np.log(26)}[loss]
+    assert rho[-1] == pytest.approx(expected)
+
+
+def test_bad_input_is_refused(scene: Scene) -> None:
+    problem = perturbed_problem(scene)
+    with pytest.raises(ValueError, match="loss"):
+        bundle_adjust(problem, BAOptions(loss="tukey"))
+    problem.refine_params = [np.array([4])]
+    with pytest.raises(ValueError, match="out of range"):
+        bundle_adjust(problem, BAOptions())

@@ -1,0 +1,208 @@
+"""Camera models against COLMAP's formulas, round trips and finite differences; rotations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sfm_cli.geometry import camera_models as cm
+from sfm_cli.geometry.rotation import (
+    angle_axis_to_rotmat,
+    rotation_angle_deg,
+    rotmat_to_angle_axis,
+    skew,
+)
+from sfm_cli.options import CAMERA_MODELS
+
+# Realistic intrinsics of a 1600 x 1200 image: distortion of a few to tens of pixels at the
+# corners, as a consumer lens.
+PARAMS = {
+    "SIMPLE_PINHOLE": [1300.0, 800.5, 600.5],
+    "PINHOLE": [1310.0, 1290.0, 805.0, 597.0],
+    "SIMPLE_RADIAL": [1300.0, 800.5, 600.5, -0.08],
+    "RADIAL": [1300.0, 800.5, 600.5, -0.12, 0.04],
+    "OPENCV": [1310.0, 1290.0, 805.0, 597.0, -0.12, 0.04, 1.5e-3, -8e-4],
+}
+
+
+def points_in_view(n: int = 500, seed: int = 0) -> np.ndarray:
+    """Camera-frame points whose projections cover the whole 1600 x 1200 image."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(1.0, 20.0, n)
+    uv = rng.uniform([-0.6, -0.45], [0.6, 0.45], (n, 2))
+    return np.column_stack([uv * z[:, None], z])
+
+
+@pytest.mark.parametrize("model", list(PARAMS))
+def test_models_match_colmap_names_and_parameter_counts(model: str) -> None:
+    assert cm.num_params(model) == len(CAMERA_MODELS[model]) == len(PARAMS[model])
+    indices = (list(cm.focal_indices(model)) + list(cm.principal_point_indices(model))
+               + list(cm.distortion_indices(model)))
+    assert sorted(indices) == list(range(cm.num_params(model)))
+    names = CAMERA_MODELS[model]
+    assert all(names[i].startswith("f") for i in cm.focal_indices(model))
+    assert [names[i] for i in cm.principal_point_indices(model)] == ["cx", "cy"]
+
+
+def test_opencv_projection_is_colmaps_formula() -> None:
+    """Written out from COLMAP's OpenCVCameraModel::Distortion, term by term."""
+    fx, fy, cx, cy, k1, k2, p1, p2 = PARAMS["OPENCV"]
+    X = points_in_view(50)
+    u, v = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+    u2, uv, v2 = u * u, u * v, v * v
+    r2 = u2 + v2
+    radial = k1 * r2 + k2 * r2 * r2
+    du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2)
+    dv = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2)
+    expected = np.column_stack([fx * (u + du) + cx, fy * (v + dv) + cy])
+    np.testing.assert_allclose(cm.project("OPENCV", PARAMS["OPENCV"], X), expected, rtol=0,
+                               atol=1e-9)
+
+
+def test_radial_models_are_colmaps_formula() -> None:
+    X = points_in_view(50)
+    u, v = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+    r2 = u * u + v * v
+    f, cx, cy, k = PARAMS["SIMPLE_RADIAL"]
+    expected = np.column_stack([f * u * (1 + k * r2) + cx, f * v * (1 + k * r2) + cy])
+    np.testing.assert_allclose(cm.project("SIMPLE_RADIAL", PARAMS["SIMPLE_RADIAL"], X),
+                               expected, atol=1e-9)
+    f, cx, cy, k1, k2 = PARAMS["RADIAL"]
+    scale = 1 + k1 * r2 + k2 * r2 * r2
+    expected = np.column_stack([f * u * scale + cx, f * v * scale + cy])
+    np.testing.assert_allclose(cm.project("RADIAL", PARAMS["RADIAL"], X), expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("model", list(PARAMS))
+def test_undistortion_inverts_projection(model: str) -> None:
+    X = points_in_view()
+    xy = cm.project(model, PARAMS[model], X)
+    # The distortion matters (tens of pixels at the corners) or the test would be trivial.
+    if cm.distortion_indices(model):
+        undistorted = cm.normalized_to_pixel(model, np.r_[PARAMS[model][:-len(
+            cm.distortion_indices(model))], [0.0] * len(cm.distortion_indices(model))],
+            X[:, :2] / X[:, 2:])
+        assert np.max(np.linalg.norm(xy - undistorted, axis=1)) > 10.0
+    uv = cm.pixel_to_normalized(model, PARAMS[model], xy)
+    np.testing.assert_allclose(uv, X[:, :2] / X[:, 2:], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(cm.normalized_to_pixel(model, PARAMS[model], uv), xy, rtol=0,
+                               atol=1e-7)
+
+
+def test_per_point_parameters_broadcast() -> None:
+    X = points_in_view(20)
+    params = np.tile(PARAMS["RADIAL"], (20, 1))
+    params[:, 0] *= np.linspace(0.9, 1.1, 20)
+    expected = np.stack([cm.project("RADIAL", p, x[None])[0] for p, x in zip(params, X)])
+    np.testing.assert_allclose(cm.project("RADIAL", params, X), expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("model", list(PARAMS))
+def test_jacobians_match_central_differences(model: str) -> None:
+    X = points_in_view(100, seed=1)
+    params = np.asarray(PARAMS[model])
+    xy, J_point, J_params = cm.project_jacobians(model, params, X)
+    np.testing.assert_allclose(xy, cm.project(model, params, X), atol=1e-12)
+    assert J_point.shape == (100, 2, 3) and J_params.shape == (100, 2, len(params))
+
+    h_point = 1e-6 * X[:, 2:3]
+    numeric_point = np.stack([
+        (cm.project(model, params, X + h_point * e) - cm.project(model, params, X - h_point * e))
+        / (2 * h_point) for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(J_point, numeric_point, rtol=1e-5, atol=1e-6)
+
+    numeric_params = []
+    for j in range(len(params)):
+        h = 1e-6 * max(abs(params[j]), 1e-2)
+        step = np.eye(len(params))[j] * h
+        numeric_params.append((cm.project(model, params + step, X)
+                               - cm.project(model, params - step, X)) / (2 * h))
+    np.testing.assert_allclose(J_params, np.stack(numeric_params, axis=-1), rtol=1e-5,
+                               atol=1e-5)
+
+
+def test_focal_length_and_default_params() -> None:
+    assert cm.focal_length("PINHOLE", PARAMS["PINHOLE"]) == pytest.approx(1300.0)
+    assert cm.focal_length("SIMPLE_RADIAL", PARAMS["SIMPLE_RADIAL"]) == 1300.0
+    np.testing.assert_array_equal(cm.default_params("OPENCV", 1000.0, 640, 480),
+                                  [1000, 1000, 320, 240, 0, 0, 0, 0])
+    np.testing.assert_array_equal(cm.default_params("SIMPLE_RADIAL", 900.0, 640, 480),
+                                  [900, 320, 240, 0])
+
+
+def test_from_K_and_to_K() -> None:
+    K = np.array([[1000.0, 0, 320.0], [0, 1010.0, 241.0], [0, 0, 1]])
+    np.testing.assert_array_equal(cm.from_K("PINHOLE", K), [1000, 1010, 320, 241])
+    np.testing.assert_array_equal(cm.from_K("SIMPLE_RADIAL", K), [1005, 320, 241, 0])
+    np.testing.assert_array_equal(cm.to_K("PINHOLE", cm.from_K("PINHOLE", K)), K)
+
+
+def test_unknown_model_and_wrong_parameter_count_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown camera model"):
+        cm.project("FISHEYE", [1.0, 2.0, 3.0], points_in_view(3))
+    with pytest.raises(ValueError, match="takes 4 parameters"):
+        cm.project("PINHOLE", [1.0, 2.0, 3.0], points_in_view(3))
+
+
+# --- rotations -------------------------------------------------------------------------------
+
+def unit_axes(n: int, seed: int = 0) -> np.ndarray:
+    axes = np.random.default_rng(seed).normal(size=(n, 3))
+    return axes / np.linalg.norm(axes, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-7, 1e-4, 1e-3, 0.5, 2.0, 3.0,
+                                   np.pi - 1e-4, np.pi - 1e-8])
+def test_angle_axis_round_trip(angle: float) -> None:
+    w = unit_axes(200) * angle
+    R = angle_axis_to_rotmat(w)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-14)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-14)
+    np.testing.assert_allclose(rotmat_to_angle_axis(R), w, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(rotation_angle_deg(R, np.eye(3)), np.degrees(angle), rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_rotation_at_pi_round_trips_up_to_the_sign_of_the_axis() -> None:
+    w = unit_axes(50, seed=2) * np.pi
+    R = angle_axis_to_rotmat(w)
+    back = rotmat_to_angle_axis(R)
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), np.pi, atol=1e-12)
+    np.testing.assert_allclose(angle_axis_to_rotmat(back), R, atol=1e-13)
+
+
+def test_rodrigues_matches_the_exponential_series_near_zero() -> None:
+    w = np.array([3e-5, -1e-5, 2e-5])
+    K = skew(w)
+    series = np.eye(3) + K + K @ K / 2 + K @ K @ K / 6
+    R = angle_axis_to_rotmat(w)
+    off_diagonal = ~np.eye(3, dtype=bool)
+    # Off the diagonal (~1e-5) to full relative precision; the diagonal to an ulp of 1.
+    np.testing.assert_allclose(R[off_diagonal], series[off_diagonal], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(np.diag(R), np.diag(series), rtol=0, atol=3e-16)
+
+
+def test_small_rotation_angles_are_accurate() -> None:
+    # The arccos of the trace would give 0 or ~1e-6 noise here; atan2 keeps the digits.
+    R = angle_axis_to_rotmat(unit_axes(10) * np.radians(1e-7))
+    np.testing.assert_allclose(rotation_angle_deg(R, np.eye(3)), 1e-7, rtol=1e-6)
+
+
+def test_rotation_angle_is_vectorised_and_relative() -> None:
+    w_a, w_b = unit_axes(30, seed=3) * 0.7, unit_axes(30, seed=4) * 1.1
+    R_a, R_b = angle_axis_to_rotmat(w_a), angle_axis_to_rotmat(w_b)
+    angles = rotation_angle_deg(R_a, R_b)
+    assert angles.shape == (30,)
+    for k in range(30):
+        relative = rotmat_to_angle_axis(R_a[k] @ R_b[k].T)
+        assert angles[k] == pytest.approx(np.degrees(np.linalg.norm(relative)), abs=1e-10)
+    R_stack = angle_axis_to_rotmat(np.zeros((4, 5, 3)))
+    assert R_stack.shape == (4, 5, 3, 3) and rotation_angle_deg(R_stack, R_stack).shape == (4, 5)
+
+
+def test_skew_is_the_cross_product() -> None:
+    rng = np.random.default_rng(5)
+    v, x = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    np.testing.assert_allclose((skew(v) @ x[:, :, None])[:, :, 0], np.cross(v, x), atol=1e-15)
+    np.testing.assert_array_equal(skew(v), -np.swapaxes(skew(v), -1, -2))

@@ -1,0 +1,505 @@
+"""Stages detect and match on small synthetic images made here (no data set needed)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from sfm_cli import WORKSPACE_FORMAT_VERSION
+from sfm_cli.io.features import (
+    CameraPrior,
+    ImageSize,
+    assign_cameras,
+    check_features_file,
+    read_features,
+    read_intrinsics_file,
+)
+from sfm_cli.io.images import list_images, read_image
+from sfm_cli.io.matches import check_matches_file, pair_group_name, read_matches
+from sfm_cli.options import CameraOptions, default_options
+from sfm_cli.stages import detect, match
+from sfm_cli.stages.match import (
+    VerifyOptions,
+    match_descriptors,
+    normalized_descriptors,
+    select_pairs,
+    verify_pair,
+)
+from sfm_cli.workspace import SfmError, Workspace
+
+W, H = 320, 240
+# The homography that maps texture.png onto warped.png (OpenCV pixel convention).
+H_TRUE = np.array([[0.93, -0.17, 30.0], [0.15, 0.95, -12.0], [2e-4, -1e-4, 1.0]])
+BAD_FILES = {"fake.jpg", "truncated.jpg", "empty.png"}
+
+
+def texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.random((H, W, 3)).astype(np.float32)
+    smooth = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
+    return (smooth * 255).astype(np.uint8)
+
+
+def write_rgb(path: Path, rgb: np.ndarray, params: list[int] | None = None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(path.suffix, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params or [])
+    assert ok
+    buf.tofile(str(path))
+
+
+def make_images(folder: Path) -> None:
+    tex = texture()
+    warped = cv2.warpPerspective(tex, H_TRUE, (W, H), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REFLECT)
+    write_rgb(folder / "texture.png", tex)
+    write_rgb(folder / "warped.png", warped)
+    gray = cv2.cvtColor(tex, cv2.COLOR_RGB2GRAY)
+    cv2.imwrite(str(folder / "gray.png"), gray)
+    cv2.imwrite(str(folder / "g16.PNG"), gray.astype(np.uint16) * 257)  # 16 bits, upper case
+    rgba = np.dstack([cv2.cvtColor(warped, cv2.COLOR_RGB2BGR), np.full((H, W), 128, np.uint8)])
+    cv2.imwrite(str(folder / "rgba.png"), rgba)
+    write_rgb(folder / "sub" / "with space é.jpg", tex, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cv2.imwrite(str(folder / "tiny.png"), np.full((8, 8), 77, np.uint8))
+    jpeg = cv2.imencode(".jpg", tex)[1].tobytes()
+    (folder / "truncated.jpg").write_bytes(jpeg[: len(jpeg) // 2])
+    (folder / "empty.png").write_bytes(b"")
+    (folder / "fake.jpg").write_text("this is not an image\n")
+    (folder / "notes.txt").write_text("not listed\n")
+
+
+def opts_with(**detect_and_match) -> dict:
+    opts = default_options()
+    for key, value in detect_and_match.items():
+        section, name = key.split("__")
+        setattr(opts[section], name, value)
+    return opts
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    images = root / "images"
+    make_images(images)
+    ws = Workspace(root / "ws")
+    opts = opts_with(detect__jobs=1, match__jobs=1)
+    det = detect.run(ws, images, opts)
+    mat = match.run(ws, None, opts)
+    return {"root": root, "images": images, "ws": ws, "opts": opts, "detect": det, "match": mat}
+
+
+# --- images -------------------------------------------------------------------------------
+def test_list_images(scene, tmp_path):
+    names = list_images(scene["images"])
+    assert names == sorted(names)
+    assert "sub/with space é.jpg" in names and "g16.PNG" in names
+    assert "notes.txt" not in names
+    with pytest.raises(SfmError, match="nowhere"):
+        list_images(tmp_path / "nowhere")
+    (tmp_path / "file.png").write_bytes(b"x")
+    with pytest.raises(SfmError, match="not a folder"):
+        list_images(tmp_path / "file.png")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SfmError, match="no images"):
+        list_images(tmp_path / "empty")
+
+
+def test_read_image_kinds(scene, tmp_path):
+    folder = scene["images"]
+    tex = read_image(folder / "texture.png")
+    assert tex.shape == (H, W, 3) and tex.dtype == np.uint8
+    assert np.array_equal(tex, texture())  # RGB order, pixels as stored
+    gray = read_image(folder / "gray.png")
+    assert gray.shape == (H, W)
+    assert np.array_equal(read_image(folder / "g16.PNG"), gray)  # 16 bits scaled to 8
+    rgba = read_image(folder / "rgba.png")
+    assert rgba.shape == (H, W, 3)
+    assert np.array_equal(rgba, read_image(folder / "warped.png"))  # alpha dropped
+    from PIL import Image
+
+    Image.fromarray(tex).convert("P").save(tmp_path / "palette.png")
+    pal = read_image(tmp_path / "palette.png")
+    expected = np.asarray(Image.open(tmp_path / "palette.png").convert("RGB"))
+    assert pal.shape == (H, W, 3) and np.array_equal(pal, expected)
+    for bad in BAD_FILES:
+        with pytest.raises(SfmError, match=bad):
+            read_image(folder / bad)
+
+
+# --- detect -------------------------------------------------------------------------------
+def test_detect_skips_bad_files_and_writes_features(scene):
+    report = scene["detect"]
+    skipped = {s["name"]: s["reason"] for s in report["skipped_files"]}
+    assert set(skipped) == BAD_FILES
+    assert all(skipped.values())
+    good = set(list_images(scene["images"])) - BAD_FILES
+    fs = read_features(scene["ws"].features_path)
+    assert set(fs.images) == good
+    assert report["counts"]["images"] == len(good) and report["counts"]["new"] == len(good)
+    assert report["counts"]["skipped"] == 3
+    assert report["counts"]["images_without_keypoints"] == 1
+    assert fs.images["tiny.png"].num_keypoints == 0
+    assert report["counts"]["keypoints_total"] == sum(im.num_keypoints for im in
+                                                      fs.images.values())
+    assert set(report["timings"]) == {"list", "hash", "detect", "cameras", "write"}
+    assert scene["ws"].report_path("detect").exists()
+    with h5py.File(scene["ws"].features_path, "r") as f:
+        assert f.attrs["format_version"] == WORKSPACE_FORMAT_VERSION
+        assert f.attrs["kind"] == "features"
+        assert "with%20space%20%C3%A9.jpg" in [k.split("%2F")[-1] for k in f["images"]]
+    for name in ("texture.png", "warped.png", "sub/with space é.jpg"):
+        im = fs.images[name]
+        assert im.num_keypoints > 300, name
+        assert im.keypoints.dtype == np.float32 and im.keypoints.shape[1] == 4
+        assert im.descriptors.dtype == np.uint8 and im.descriptors.shape == (im.num_keypoints,
+                                                                             128)
+        x, y = im.keypoints[:, 0], im.keypoints[:, 1]
+        assert x.min() >= 0 and x.max() <= W and y.min() >= 0 and y.max() <= H
+        # RootSIFT as COLMAP stores it: sqrt of an L1-normalised vector, times 512
+        d = im.descriptors.astype(np.float64) / 512.0
+        assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=0.02)
+        assert np.allclose((d ** 2).sum(axis=1), 1.0, atol=0.04)
+        rgb = read_image(scene["images"] / name)
+        ix, iy = np.floor(x).astype(int), np.floor(y).astype(int)
+        assert np.array_equal(im.colors, rgb[iy, ix])
+    # identical pixels give identical features, whatever the file's bit depth or alpha
+    for a, b in (("gray.png", "g16.PNG"), ("warped.png", "rgba.png")):
+        assert np.array_equal(fs.images[a].keypoints, fs.images[b].keypoints)
+        assert np.array_equal(fs.images[a].descriptors, fs.images[b].descriptors)
+    # same size, no EXIF: one shared camera with the default focal prior
+    assert len(fs.cameras) == 2  # tiny.png has another size
+    cam = fs.camera_of("texture.png")
+    assert cam.prior_source == "default" and not cam.known and cam.model == "SIMPLE_RADIAL"
+    assert np.allclose(cam.params, [1.2 * W, W / 2, H / 2, 0])
+    check_features_file(scene["ws"].features_path)
+
+
+def test_detect_reuses_and_redetects_changed(scene, tmp_path):
+    images = tmp_path / "images"
+    shutil.copytree(scene["images"], images)
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(scene["ws"].root, ws.root)
+    before = read_features(ws.features_path)
+    again = detect.run(ws, images, scene["opts"])
+    assert again["counts"]["new"] == 0
+    assert again["counts"]["reused"] == scene["detect"]["counts"]["images"]
+    after = read_features(ws.features_path)
+    for name, im in before.images.items():
+        assert np.array_equal(im.keypoints, after.images[name].keypoints)
+        assert np.array_equal(im.descriptors, after.images[name].descriptors)
+    assert after.features_hash == before.features_hash
+    write_rgb(images / "texture.png", texture(seed=5))  # changed content
+    calls = []
+
+    class Task:
+        def advance(self, n=1):
+            calls.append(n)
+
+    changed = detect.run(ws, images, scene["opts"],
+                         progress=lambda desc, total: calls.append((desc, total)) or Task())
+    assert calls == [("detect", 4), 1, 1, 1, 1]  # the changed file and the 3 unreadable ones
+    assert changed["counts"]["new"] == 1 and changed["counts"]["reused"] == len(before.images) - 1
+    redone = read_features(ws.features_path)
+    assert not np.array_equal(redone.images["texture.png"].keypoints[:10],
+                              before.images["texture.png"].keypoints[:10])
+    assert redone.features_hash != before.features_hash
+    # other detection options: everything is detected again
+    opts = opts_with(detect__jobs=1, detect__max_num_features=100)
+    fewer = detect.run(ws, images, opts)
+    assert fewer["counts"]["reused"] == 0
+    assert max(im.num_keypoints for im in read_features(ws.features_path).images.values()) <= 100
+
+
+def test_detect_needs_two_usable_images(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    write_rgb(images / "one.png", texture())
+    (images / "broken.jpg").write_bytes(b"\xff\xd8\xff")
+    with pytest.raises(SfmError, match="at least two"):
+        detect.run(Workspace(tmp_path / "ws"), images, opts_with(detect__jobs=1))
+    assert not (tmp_path / "ws" / "features.h5").exists()
+
+
+def blob_image() -> tuple[np.ndarray, list[tuple[int, int]]]:
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    img = np.full((H, W), 200.0)
+    centres = [(60, 50, 4.0), (200, 80, 6.0), (120, 170, 5.0), (260, 180, 4.0)]
+    for cx, cy, s in centres:
+        img -= 150 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+    return np.clip(img, 0, 255).astype(np.uint8), [(cx, cy) for cx, cy, _ in centres]
+
+
+def test_keypoints_in_colmap_convention_at_full_resolution(tmp_path):
+    img, centres = blob_image()
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "blobs.png"), img)
+    write_rgb(images / "texture.png", texture())
+    found = {}
+    for max_size in (3200, 160):  # 160: detected at half resolution, mapped back
+        ws = Workspace(tmp_path / f"ws{max_size}")
+        detect.run(ws, images, opts_with(detect__jobs=1, detect__max_image_size=max_size))
+        kp = read_features(ws.features_path).images["blobs.png"].keypoints
+        assert kp[:, 0].min() >= 0 and kp[:, 0].max() <= W
+        assert kp[:, 1].min() >= 0 and kp[:, 1].max() <= H
+        found[max_size] = []
+        for cx, cy in centres:
+            # the centre of pixel (cx, cy) is (cx + 0.5, cy + 0.5) in COLMAP's convention
+            d = np.hypot(kp[:, 0] - (cx + 0.5), kp[:, 1] - (cy + 0.5))
+            i = int(d.argmin())
+            found[max_size].append((d[i], kp[i, 2]))
+    for (d_full, s_full), (d_half, s_half) in zip(found[3200], found[160], strict=True):
+        assert d_full < 0.05
+        assert d_half < 0.3
+        assert 0.8 < s_half / s_full < 1.25  # the scale is in full-resolution pixels too
+
+
+# --- match --------------------------------------------------------------------------------
+def h_colmap() -> np.ndarray:
+    T = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    return T @ H_TRUE @ np.linalg.inv(T)
+
+
+def test_match_verifies_the_homography_pair(scene):
+    ws = scene["ws"]
+    report = scene["match"]
+    pairs = read_matches(ws.matches_path)
+    n = scene["detect"]["counts"]["images"]
+    assert len(pairs) == n * (n - 1) // 2 == report["counts"]["pairs"]
+    pm = pairs["texture.png", "warped.png"]
+    assert pm.model == "H" and pm.config == "planar_or_panoramic"
+    assert pm.num_inliers > 200 and pm.num_putative >= pm.num_inliers
+    assert pm.num_h_inliers == pm.num_inliers
+    fs = read_features(ws.features_path, descriptors=False)
+    k0 = fs.images["texture.png"].keypoints[pm.inliers[:, 0], :2].astype(np.float64)
+    k1 = fs.images["warped.png"].keypoints[pm.inliers[:, 1], :2].astype(np.float64)
+    proj = cv2.perspectiveTransform(k0[:, None], h_colmap())[:, 0]
+    # 0.06 px here; the same keypoints read in OpenCV's convention would be off by 0.15 px
+    assert np.median(np.linalg.norm(proj - k1, axis=1)) < 0.11
+    Hn = pm.matrix / pm.matrix[2, 2]
+    assert np.allclose(Hn, h_colmap(), atol=0.05 * np.abs(h_colmap()).max())
+    assert pm.inliers.dtype == np.int32 and pm.putative.dtype == np.int32
+    # the tiny image has no keypoints: its pairs are stored, unverified
+    tiny = [p for k, p in pairs.items() if "tiny.png" in k]
+    assert tiny and all(p.model == "none" and p.num_inliers == 0 for p in tiny)
+    assert report["counts"]["configs"]["planar_or_panoramic"] >= 1
+    assert report["counts"]["verified_pairs"] >= 1
+    assert report["counts"]["inliers_total"] == sum(p.num_inliers for p in pairs.values())
+    check_matches_file(ws.matches_path)
+    with h5py.File(ws.matches_path, "r") as f:
+        assert f.attrs["kind"] == "matches"
+        assert f.attrs["features_hash"] == fs.features_hash
+        assert pair_group_name("sub/with space é.jpg", "texture.png") in f["pairs"]
+
+
+def test_match_rerun_reuses_pairs(scene, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(scene["ws"].root, ws.root)
+    from rich.progress import Progress
+
+    with Progress(disable=True) as progress:
+        again = match.run(ws, None, scene["opts"], progress=progress)
+        assert progress.tasks[0].completed == again["counts"]["pairs"]
+    assert again["counts"]["pairs_computed"] == 0
+    assert again["counts"]["pairs_reused"] == scene["match"]["counts"]["pairs"]
+    seq = match.run(ws, None, opts_with(match__jobs=1, match__pairs="sequential",
+                                        match__overlap=1))
+    assert seq["counts"]["pairs"] == scene["detect"]["counts"]["images"] - 1
+    assert seq["counts"]["pairs_computed"] == 0
+    other = match.run(ws, None, opts_with(match__jobs=1, match__pairs="sequential",
+                                          match__overlap=1, match__ratio=0.7))
+    assert other["counts"]["pairs_computed"] == other["counts"]["pairs"]
+
+
+def test_parallel_runs_are_identical(scene, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    opts = opts_with(detect__jobs=2, match__jobs=2)
+    detect.run(ws, scene["images"], opts)
+    a, b = read_features(scene["ws"].features_path), read_features(ws.features_path)
+    for name, im in a.images.items():
+        assert np.array_equal(im.keypoints, b.images[name].keypoints)
+        assert np.array_equal(im.descriptors, b.images[name].descriptors)
+    match.run(ws, None, opts)
+    ma, mb = read_matches(scene["ws"].matches_path), read_matches(ws.matches_path)
+    assert ma.keys() == mb.keys()
+    for key, pm in ma.items():
+        assert np.array_equal(pm.putative, mb[key].putative)
+        assert np.array_equal(pm.inliers, mb[key].inliers)
+        assert pm.config == mb[key].config
+
+
+def test_wrong_format_version_is_refused(scene, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(scene["ws"].root, ws.root)
+    with h5py.File(ws.features_path, "a") as f:
+        f.attrs["format_version"] = 99
+    for call in (lambda: read_features(ws.features_path),
+                 lambda: check_features_file(ws.features_path),
+                 lambda: match.run(ws, None, scene["opts"])):
+        with pytest.raises(SfmError) as err:
+            call()
+        assert str(ws.features_path) in str(err.value)
+        assert "layout version 99" in str(err.value) and "sfm detect" in str(err.value)
+    with h5py.File(ws.matches_path, "a") as f:
+        f.attrs["format_version"] = 99
+    with pytest.raises(SfmError, match="sfm match"):
+        read_matches(ws.matches_path)
+
+
+def test_corrupted_features_file_is_refused(scene, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    ws.features_path.write_bytes(np.random.default_rng(1).bytes(4096))
+    for call in (lambda: check_features_file(ws.features_path),
+                 lambda: match.run(ws, None, scene["opts"])):
+        with pytest.raises(SfmError) as err:
+            call()
+        assert str(ws.features_path) in str(err.value) and "sfm detect" in str(err.value)
+    with h5py.File(ws.features_path, "w") as f:  # HDF5, but without the groups
+        f.attrs["format_version"] = WORKSPACE_FORMAT_VERSION
+        f.attrs["kind"] = "features"
+    with pytest.raises(SfmError, match="images/.*sfm detect"):
+        check_features_file(ws.features_path)
+    # detect replaces a corrupted file instead of failing on it
+    ws.features_path.write_bytes(b"garbage")
+    report = detect.run(ws, scene["images"], scene["opts"])
+    assert report["counts"]["reused"] == 0
+    check_features_file(ws.features_path)
+    missing = Workspace(tmp_path / "nothing")
+    with pytest.raises(SfmError, match="sfm detect"):
+        match.run(missing, None, scene["opts"])
+
+
+def test_pairs_selection(tmp_path):
+    names = ["a.jpg", "b.jpg", "c d.jpg", "e.jpg"]
+    assert len(select_pairs(names, "exhaustive")) == 6
+    assert select_pairs(names, "sequential", 1) == [("a.jpg", "b.jpg"), ("b.jpg", "c d.jpg"),
+                                                   ("c d.jpg", "e.jpg")]
+    f = tmp_path / "pairs.txt"
+    f.write_text("# comment\ne.jpg a.jpg\nc d.jpg b.jpg\n\na.jpg e.jpg\n")
+    assert select_pairs(names, str(f)) == [("a.jpg", "e.jpg"), ("b.jpg", "c d.jpg")]
+    f.write_text("a.jpg x.jpg\ny.jpg b.jpg\n")
+    with pytest.raises(SfmError, match="x.jpg, y.jpg"):
+        select_pairs(names, str(f))
+
+
+# --- matching and verification on synthetic data ----------------------------------------
+def test_match_descriptors_ratio_and_mutual():
+    rng = np.random.default_rng(3)
+    d0 = rng.random((500, 128)).astype(np.float32)
+    perm = rng.permutation(500)
+    d1 = d0[perm] + rng.normal(0, 0.01, (500, 128)).astype(np.float32)
+    d1[10] = d1[11]  # two identical candidates: the ratio test rejects their row
+    m = match_descriptors(normalized_descriptors(d0), normalized_descriptors(d1))
+    assert m.dtype == np.int32 and m.shape[1] == 2
+    inverse = np.argsort(perm)
+    assert np.array_equal(m[:, 1], inverse[m[:, 0]])  # every kept match is the right one
+    assert len(m) == 498 and perm[10] not in m[:, 0] and perm[11] not in m[:, 0]
+    assert len(np.unique(m[:, 1])) == len(m)
+
+
+def synthetic_pair(t: np.ndarray, n: int = 400, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
+    a = np.radians(8)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+
+    def project(P):
+        x = P @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    k0 = project(X) + rng.normal(0, 0.3, (n, 2))
+    k1 = project(X @ R.T + t) + rng.normal(0, 0.3, (n, 2))
+    outliers = rng.choice(n, n // 5, replace=False)
+    k1[outliers] = rng.uniform([0, 0], [W, H], (len(outliers), 2))
+    return k0, k1, R, K, X
+
+
+def test_verify_pair_calibrated_and_uncalibrated():
+    t = np.array([-1.0, 0.1, 0.2])
+    k0, k1, R, K, X = synthetic_pair(t)
+    putative = np.column_stack([np.arange(len(k0))] * 2).astype(np.int32)
+    opts = VerifyOptions(max_error=2.0)
+    known = CameraPrior(1, "PINHOLE", W, H, [300.0, 300.0, 160, 120], "intrinsics_file", True)
+    C1 = -R.T @ t
+    rays0 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    rays1 = (X - C1) / np.linalg.norm(X - C1, axis=1, keepdims=True)
+    true_angle = np.median(np.degrees(np.arccos(np.sum(rays0 * rays1, axis=1))))
+    for cam, model, config in ((known, "E", "calibrated"),
+                               (CameraPrior(1, "SIMPLE_RADIAL", W, H, [300.0, 160, 120, 0],
+                                            "exif", False), "F", "uncalibrated")):
+        pm = verify_pair(k0, k1, putative, cam, cam, opts, seed=7, name0="a", name1="b")
+        assert pm.model == model and pm.config == config
+        assert 0.75 * len(k0) < pm.num_inliers <= 0.85 * len(k0)
+        rot_err = np.degrees(np.arccos(np.clip((np.trace(R.T @ pm.R) - 1) / 2, -1, 1)))
+        assert rot_err < 1.0
+        assert np.degrees(np.arccos(pm.t @ (t / np.linalg.norm(t)))) < 3.0
+        assert abs(pm.median_tri_angle_deg - true_angle) < 1.0
+        again = verify_pair(k0, k1, putative, cam, cam, opts, seed=7, name0="a", name1="b")
+        assert np.array_equal(again.inliers, pm.inliers)  # deterministic
+
+
+def test_verify_pair_pure_rotation_and_too_few():
+    k0, k1, R, K, X = synthetic_pair(np.zeros(3))
+    putative = np.column_stack([np.arange(len(k0))] * 2).astype(np.int32)
+    cam = CameraPrior(1, "PINHOLE", W, H, [300.0, 300.0, 160, 120], "intrinsics_file", True)
+    pm = verify_pair(k0, k1, putative, cam, cam, VerifyOptions(max_error=2.0), seed=1)
+    assert pm.config == "planar_or_panoramic" and pm.model == "H"
+    few = verify_pair(k0, k1, putative[:10], cam, cam, VerifyOptions(), seed=1)
+    assert few.model == "none" and few.config == "degenerate" and few.num_inliers == 0
+    assert few.num_putative == 10
+
+
+# --- cameras ------------------------------------------------------------------------------
+def test_intrinsics_files(tmp_path):
+    k = tmp_path / "K.txt"
+    k.write_text("2759.48 0 1520.69\n0; 2764.16; 1006.81\n0,0,1\n")
+    intr = read_intrinsics_file(k)
+    assert intr.model == "PINHOLE"
+    assert np.allclose(intr.params, [2759.48, 2764.16, 1520.69, 1006.81])
+    simple = read_intrinsics_file(k, "SIMPLE_PINHOLE")
+    assert np.allclose(simple.params, [(2759.48 + 2764.16) / 2, 1520.69, 1006.81])
+    assert read_intrinsics_file(k, "OPENCV").params.shape == (8,)
+    cams = tmp_path / "cameras.txt"
+    cams.write_text("# Camera list\n1 SIMPLE_RADIAL 640 480 500 320 240 0.01\n"
+                    "2 PINHOLE 640 480 1 1 1 1\n")
+    intr = read_intrinsics_file(cams)
+    assert intr.model == "SIMPLE_RADIAL" and np.allclose(intr.params, [500, 320, 240, 0.01])
+    for text in ("1 0 2\n0 1 2\n", "-5 0 1\n0 5 1\n0 0 1\n", "a b c\n1 2 3\n0 0 1\n"):
+        k.write_text(text)
+        with pytest.raises(SfmError, match=str(k)):
+            read_intrinsics_file(k)
+    with pytest.raises(SfmError, match="missing.txt"):
+        read_intrinsics_file(tmp_path / "missing.txt")
+
+
+def test_assign_cameras(tmp_path):
+    same = [ImageSize("a", 640, 480, 500.0, "Canon X"), ImageSize("b", 640, 480, 500.0,
+                                                                    "Canon X")]
+    camera_of, cams = assign_cameras(same, CameraOptions())
+    assert set(camera_of.values()) == {1} and cams[1].prior_source == "exif"
+    assert np.allclose(cams[1].params, [500, 320, 240, 0])
+    mixed = same + [ImageSize("c", 640, 480, 800.0, "Canon X")]
+    camera_of, cams = assign_cameras(mixed, CameraOptions())
+    assert camera_of == {"a": 1, "b": 1, "c": 2} and np.allclose(cams[2].params[0], 800)
+    camera_of, cams = assign_cameras(mixed, CameraOptions(single_camera=True))
+    assert len(cams) == 1
+    camera_of, cams = assign_cameras(same, CameraOptions(single_camera=False))
+    assert camera_of == {"a": 1, "b": 2}
+    nothing = [ImageSize("a", 640, 480), ImageSize("b", 640, 480)]
+    _, cams = assign_cameras(nothing, CameraOptions(camera_model="PINHOLE"))
+    assert cams[1].prior_source == "default" and np.allclose(cams[1].params,
+                                                             [768, 768, 320, 240])
+    _, cams = assign_cameras(nothing, CameraOptions(camera_params="600,320,240,0.1"))
+    assert cams[1].known and cams[1].prior_source == "camera_params"
+    k = tmp_path / "K.txt"
+    k.write_text("600 0 320\n0 610 240\n0 0 1\n")
+    _, cams = assign_cameras(nothing, CameraOptions(intrinsics=str(k)))
+    assert cams[1].known and cams[1].model == "PINHOLE" and cams[1].prior_source == \
+        "intrinsics_file"

@@ -1,0 +1,163 @@
+"""End to end, through the real `sfm` entry point: sample_data and the Middlebury temple."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from sfm_cli.evaluation import evaluate_poses, read_gt
+from sfm_cli.io.colmap_model import read_model
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_data"
+DATASETS = ROOT.parent / "shared" / "datasets"
+TEMPLE = DATASETS / "middlebury-templeSparseRing"
+
+
+def sfm(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=ROOT)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"sfm {' '.join(map(str, args))} failed:\n{proc.stderr}")
+    return proc
+
+
+def poses(rec):
+    return {im.name: (im.R, im.t) for im in rec.images.values()}
+
+
+@pytest.fixture(scope="module")
+def sample_ws(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("sample") / "ws"
+    sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q")
+    return ws
+
+
+def test_sample_data_reconstructs_every_image_accurately(sample_ws):
+    rec = read_model(sample_ws / "sparse" / "0")
+    gt = read_gt(SAMPLE / "gt")
+    result = evaluate_poses(poses(rec), gt)
+    assert result["num_registered"] == len(gt) == 10
+    assert result["rotation_error_deg"]["median"] < 0.05
+    assert result["rotation_error_deg"]["max"] < 0.2
+    assert rec.num_points > 2000
+    assert rec.errors.mean() < 1.0
+    # The known K stays as given.
+    cam = next(iter(rec.cameras.values()))
+    assert cam.model == "PINHOLE"
+    np.testing.assert_allclose(cam.params, [600, 600, 320, 240])
+
+
+def test_every_stage_writes_its_files_and_report(sample_ws):
+    for path in ["features.h5", "matches.h5", "stages/bootstrap/images.bin",
+                 "stages/triangulated/points3D.bin", "stages/registered/0/cameras.bin",
+                 "sparse/0/points3D.bin", "points.ply", "config.yaml"]:
+        assert (sample_ws / path).stat().st_size > 0, path
+    for stage in ["detect", "match", "bootstrap", "triangulate", "register", "bundle_adjust"]:
+        report = json.loads((sample_ws / "reports" / f"{stage}.json").read_text())
+        assert report["timings"] and report["options"], stage
+    boot = read_model(sample_ws / "stages" / "bootstrap")
+    assert len(boot.images) == 2 and boot.num_points > 100
+    # No temporary names are left behind.
+    assert not list(sample_ws.rglob(".tmp-*"))
+
+
+def test_pycolmap_reads_our_final_model(sample_ws):
+    ours = read_model(sample_ws / "sparse" / "0")
+    theirs = pycolmap.Reconstruction(str(sample_ws / "sparse" / "0"))
+    assert theirs.num_reg_images() == len(ours.images)
+    assert theirs.num_points3D() == ours.num_points
+    for image in theirs.images.values():
+        mine = ours.images[image.image_id]
+        np.testing.assert_allclose(image.cam_from_world().rotation.matrix(), mine.R, atol=1e-9)
+
+
+def test_a_second_run_skips_every_stage(sample_ws):
+    before = (sample_ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns
+    proc = sfm("run", SAMPLE / "images", "-w", sample_ws, "--intrinsics", SAMPLE / "K.txt")
+    report = json.loads((sample_ws / "reports" / "run.json").read_text())
+    assert report["ran"] == [], proc.stderr
+    assert (sample_ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns == before
+
+
+def test_info_and_export(sample_ws, tmp_path):
+    proc = sfm("info", "-w", sample_ws)
+    assert "10 / 10" in proc.stdout and "PINHOLE" in proc.stdout
+    sfm("export", "-w", sample_ws, "--format", "colmap-text", "-o", tmp_path / "text")
+    text = read_model(tmp_path / "text")
+    binary = read_model(sample_ws / "sparse" / "0")
+    assert (tmp_path / "text" / "images.txt").exists()
+    np.testing.assert_allclose(text.xyz, binary.xyz, atol=1e-9)
+    sfm("export", "-w", sample_ws, "--format", "ply", "-o", tmp_path / "p.ply")
+    assert (tmp_path / "p.ply").read_bytes().startswith(b"ply\n")
+
+
+def test_same_seed_gives_byte_identical_models(sample_ws, tmp_path):
+    ws = tmp_path / "again"
+    sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q")
+    for name in ["cameras.bin", "images.bin", "points3D.bin"]:
+        assert (ws / "sparse" / "0" / name).read_bytes() == \
+            (sample_ws / "sparse" / "0" / name).read_bytes(), name
+
+
+def test_pipeline_makefile_runs_stages_by_their_dependencies(tmp_path):
+    if shutil.which("make") is None:
+        pytest.skip("GNU make is not installed")
+    ws = tmp_path / "mk"
+    sfm_cmd = f"{sys.executable} -m sfm_cli"
+    args = ["make", "-f", str(ROOT / "scripts" / "pipeline.mk"), f"IMAGES={SAMPLE / 'images'}",
+            f"WS={ws}", f"SFM={sfm_cmd}", f"CAMERA=--intrinsics {SAMPLE / 'K.txt'}"]
+    first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert first.returncode == 0, first.stderr
+    assert (ws / "sparse" / "0" / "images.bin").exists()
+    second = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert "Nothing to be done" in second.stdout or "is up to date" in second.stdout
+    # Touching matches.h5 re-runs the stages after it, and not detect or match.
+    time.sleep(0.01)
+    os.utime(ws / "matches.h5")
+    third = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
+    assert third.returncode == 0, third.stderr
+    assert "sfm_cli bootstrap" in third.stdout and "sfm_cli bundle-adjust" in third.stdout
+    assert "sfm_cli detect" not in third.stdout and "sfm_cli match" not in third.stdout
+
+
+def test_stage_without_its_input_names_the_stage_to_run(tmp_path):
+    proc = sfm("match", "-w", tmp_path / "empty", check=False)
+    assert proc.returncode != 0
+    assert "features.h5" in proc.stderr and "sfm detect" in proc.stderr
+    proc = sfm("register", "-w", tmp_path / "empty", check=False)
+    assert proc.returncode != 0 and "sfm triangulate" in proc.stderr
+
+
+def test_bad_camera_params_and_folders_are_clear_errors(tmp_path):
+    proc = sfm("detect", SAMPLE / "images", "-w", tmp_path / "ws", "--camera-model", "PINHOLE",
+               "--camera-params", "600,320,240", check=False)
+    assert proc.returncode != 0 and "3 values" in proc.stderr and "PINHOLE" in proc.stderr
+    proc = sfm("detect", tmp_path / "missing", "-w", tmp_path / "ws", check=False)
+    assert proc.returncode != 0 and "missing" in proc.stderr
+    (tmp_path / "empty").mkdir()
+    proc = sfm("detect", tmp_path / "empty", "-w", tmp_path / "ws", check=False)
+    assert proc.returncode != 0 and "empty" in proc.stderr
+    assert not (tmp_path / "ws" / "features.h5").exists()
+
+
+@pytest.mark.skipif(not TEMPLE.exists(), reason=f"{TEMPLE} is not present")
+def test_middlebury_temple_with_known_intrinsics(tmp_path):
+    gt = read_gt(TEMPLE / "templeSR_par.txt")
+    K = next(iter(gt.values()))[0]
+    params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    ws = tmp_path / "temple"
+    sfm("run", TEMPLE / "images", "-w", ws, "--camera-model", "PINHOLE",
+        "--camera-params", params, "-q")
+    rec = read_model(ws / "sparse" / "0")
+    result = evaluate_poses(poses(rec), gt)
+    assert result["num_registered"] >= 15
+    assert result["rotation_error_deg"]["median"] <= 0.3
+    assert rec.errors.mean() < 1.0
