@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -23,9 +24,14 @@ from rich.logging import RichHandler
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from . import __version__
-from .options import SECTIONS, check_all, load_config, save_config
-from .workspace import SfmError, Workspace
+# The work is parallel over processes (images, pairs) and the linear algebra is small: a
+# multi-threaded BLAS only adds stalls when the cores are busy. Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from . import __version__  # noqa: E402
+from .options import SECTIONS, check_all, load_config, save_config  # noqa: E402
+from .workspace import SfmError, Workspace  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Structure from motion, one plain command per stage.",

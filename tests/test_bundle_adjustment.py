@@ -233,6 +233,24 @@ def test_several_cameras_and_models_and_fixed_points() -> None:
     assert summary.num_parameters == 5 * 6 - 1 + 2 + 2 + 3 * 140
 
 
+def test_points_alone_are_refined_when_cameras_are_held() -> None:
+    scene = make_scene(n_images=4, n_points=100, outlier_ratio=0.0, noise=0.0, seed=8)
+    problem = perturbed_problem(scene, seed=9, refine=())
+    problem.R, problem.t = scene.R.copy(), scene.t.copy()
+    problem.camera_params = [GT_PARAMS.copy()]
+    problem.fixed_images[:] = True
+    summary = bundle_adjust(problem, BAOptions(loss="trivial", function_tolerance=1e-12,
+                                               parameter_tolerance=1e-12))
+    assert summary.num_parameters == 3 * 100
+    np.testing.assert_allclose(problem.points, scene.points, atol=1e-7)
+    np.testing.assert_array_equal(problem.R, scene.R)
+
+    problem.fixed_points = np.ones(100, dtype=bool)
+    summary = bundle_adjust(problem, BAOptions())
+    assert summary.num_parameters == 0 and summary.iterations == 0
+    assert summary.termination == "nothing to optimise"
+
+
 def test_point_behind_a_camera_keeps_the_cost_finite(scene: Scene) -> None:
     problem = perturbed_problem(scene, seed=7)
     center = -problem.R[2].T @ problem.t[2]
@@ -288,18 +306,16 @@ def numeric_normal_equations(problem: BAProblem, options: BAOptions):
     return J.T @ J, J.T @ (r * weight).T.ravel(), lay, state
 
 
-@pytest.mark.parametrize("path", ["dense", "sparse coupling", "sparse solve"])
+@pytest.mark.parametrize("dense", [True, False])
 @pytest.mark.parametrize("loss", ["trivial", "cauchy", "soft_l1"])
-def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
+def test_schur_step_solves_the_damped_normal_equations(monkeypatch, dense: bool,
                                                       loss: str) -> None:
-    if path != "dense":
+    if not dense:  # the path of large problems: sparse B, B^T B and SuperLU
         monkeypatch.setattr(ba, "_DENSE_COUPLING_MAX_ENTRIES", 0)
-    if path == "sparse solve":
-        monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
     problem = small_mixed_problem()
     options = BAOptions(loss=loss, loss_scale=2.0)
     H, g, lay, state = numeric_normal_equations(problem, options)
-    assert lay.dense == (path == "dense") and lay.repeated_views
+    assert lay.dense == dense and lay.repeated_views
     lam = 1e-3
     expected = np.linalg.solve(H + lam * np.diag(np.clip(np.diag(H), 1e-6, None)), -g)
     lin = ba._linearize(state, lay, options)

@@ -134,7 +134,7 @@ def test_read_image_kinds(scene, tmp_path):
 # --- detect -------------------------------------------------------------------------------
 def test_detect_skips_bad_files_and_writes_features(scene):
     report = scene["detect"]
-    skipped = {s["name"]: s["reason"] for s in report["skipped_files"]}
+    skipped = {s["file"]: s["reason"] for s in report["skipped_files"]}
     assert set(skipped) == BAD_FILES
     assert all(skipped.values())
     good = set(list_images(scene["images"])) - BAD_FILES
@@ -146,7 +146,7 @@ def test_detect_skips_bad_files_and_writes_features(scene):
     assert fs.images["tiny.png"].num_keypoints == 0
     assert report["counts"]["keypoints_total"] == sum(im.num_keypoints for im in
                                                       fs.images.values())
-    assert set(report["timings"]) == {"list", "hash", "detect", "cameras", "write"}
+    assert set(report["timings"]) == {"list", "hash", "reuse", "detect", "cameras", "write"}
     assert scene["ws"].report_path("detect").exists()
     with h5py.File(scene["ws"].features_path, "r") as f:
         assert f.attrs["format_version"] == WORKSPACE_FORMAT_VERSION
@@ -287,7 +287,7 @@ def test_match_verifies_the_homography_pair(scene):
     # the tiny image has no keypoints: its pairs are stored, unverified
     tiny = [p for k, p in pairs.items() if "tiny.png" in k]
     assert tiny and all(p.model == "none" and p.num_inliers == 0 for p in tiny)
-    assert report["counts"]["configs"]["planar_or_panoramic"] >= 1
+    assert report["counts"]["planar_or_panoramic"] >= 1
     assert report["counts"]["verified_pairs"] >= 1
     assert report["counts"]["inliers_total"] == sum(p.num_inliers for p in pairs.values())
     check_matches_file(ws.matches_path)

@@ -24,16 +24,21 @@ the robust weights folded into residuals and Jacobians (sqrt(rho') scaling, whic
 Ceres' corrector does for these losses, their rho'' being <= 0), the damped normal
 equations are
 
-    [U  W ] [dc]     [g_c]        U = J_c^T J_c + lambda D_c,  V = blockdiag(V_p) (3x3),
-    [W' V ] [dp] = - [g_p],       W = J_c^T J_p.
+    [U  W ] [dc]     [g_c]        U = J_c^T J_c + lambda D_c,  W = J_c^T J_p,
+    [W' V ] [dp] = - [g_p],       V = J_p^T J_p + lambda D_p = blockdiag(V_p) (3 x 3).
 
-With L_p the upper-triangular factor of V_p^-1 (L_p L_p^T = V_p^-1) and B = W blockdiag(L_p),
-the points are eliminated by  (U - B B^T) dc = -(g_c - B L^T g_p),  then
-dp = -L (L^T g_p + B^T dc).  B has the sparsity of W (one 6-row block per observation,
-plus intrinsic rows per point and camera) and B B^T is one dense (syrk) or sparse product.
-The trust region follows Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the clamped
-diagonal of J^T J, the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and
-shrunk by a doubling factor on failure.
+With L_p the upper-triangular factor of V_p^-1 (L_p L_p^T = V_p^-1, closed form per 3x3
+block) and B = W blockdiag(L_p), the points are eliminated by
+
+    (U - B B^T) dc = -(g_c - B L^T g_p),    dp = -L (L^T g_p + B^T dc).
+
+B has the sparsity of W (a 6 x 3 block per observation, a refined-intrinsics x 3 block per
+point and camera); B B^T is one BLAS product on a dense B and the reduced system is solved
+by dense Cholesky, or for large problems both are sparse (SuperLU). The trust region is
+Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the diagonal of J^T J clamped to
+[1e-6, 1e32], the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and shrunk by
+a doubling factor on failure; termination by Ceres' function, gradient and parameter
+tolerances.
 """
 
 from __future__ import annotations
@@ -171,12 +176,29 @@ class _Layout:
     n_pairs: int
     # B is held as B^T, (num_cols + 2, Pf + 1, 3): row num_cols is the dummy, the last
     # holds L^T g_p so that one product B^T B also gives B^T (L^T g_p). Its entries are the
-    # 3-vectors B^T[c, p], numbered c (Pf + 1) + p:
+    # 3-vectors B^T[c, p], numbered c (Pf + 1) + p, computed into ``entries``:
     pose_entry: np.ndarray  # (6, M) the pose entries of each observation
     intr_entry: np.ndarray  # (Kr, n_pairs) the intrinsic entries, one per (point, camera)
+    entry_index: np.ndarray  # pose, intrinsic and h (Pf + 1) entries, raveled
+    entries: np.ndarray  # (len(entry_index), 3) work space
     repeated_views: bool  # some image observes a point twice: entries must be summed
     dense: bool  # B and the reduced system dense
     buffer: np.ndarray | None  # the dense B^T, reused: its zeros never change
+    # The sparse B^T: ``sparse_sum`` sums the entries into the CSR rows of
+    # ``sparse_structure`` (indices, indptr), dummies left out.
+    sparse_sum: sp.csr_matrix | None
+    sparse_structure: tuple[np.ndarray, np.ndarray] | None
+
+    # Large work arrays, reused from one iteration to the next: fresh ones of this size cost
+    # page faults that slow the whole solver by half.
+    scratch: dict = dataclasses.field(default_factory=dict)
+
+    def work(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """The work array ``name`` (uninitialised), its previous contents now dead."""
+        array = self.scratch.get(name)
+        if array is None or array.shape != shape:
+            array = self.scratch[name] = np.empty(shape)
+        return array
 
     @property
     def width(self) -> int:
@@ -250,6 +272,20 @@ def _camera_columns(problem: BAProblem):
     return num_cols, pose_cols, intr_cols, refine_index
 
 
+def _sparse_coupling_structure(entry_index: np.ndarray, num_cols: int, n_free: int):
+    """The matrix summing B^T's entries into its CSR rows, and the CSR indices and indptr;
+    entries of the dummy column or dummy point are left out."""
+    col, point = np.divmod(entry_index, n_free + 1)
+    used = np.flatnonzero((col != num_cols) & (point != n_free))
+    unique_entry, row = np.unique(entry_index[used], return_inverse=True)
+    summing = sp.csr_matrix((np.ones(len(used)), (row.reshape(-1), used)),
+                            shape=(len(unique_entry), len(entry_index)))
+    col, point = np.divmod(unique_entry, n_free + 1)  # sorted by column, then point
+    indptr = np.zeros(num_cols + 3, dtype=np.int64)
+    indptr[1:] = np.cumsum(3 * np.bincount(col, minlength=num_cols + 2))
+    return summing, ((3 * point[:, None] + np.arange(3)).ravel(), indptr)
+
+
 def _build_layout(problem: BAProblem) -> _Layout:
     n_points, n_cameras = len(problem.points), len(problem.camera_models)
     image_camera = np.asarray(problem.image_camera, dtype=np.int64)
@@ -278,11 +314,15 @@ def _build_layout(problem: BAProblem) -> _Layout:
     n_pairs = len(pair_keys) - int(bool(has_fixed_pair))
     pair_point, pair_camera = np.divmod(pair_keys[:n_pairs], max(n_cameras, 1))
     # B^T's entry (column c, point p) is the 3-vector at B^T[c, p], record c (Pf + 1) + p.
-    pose_entry = np.ascontiguousarray(pose_cols[obs_image].T * (n_free + 1) + obs_free_point)
-    intr_entry = np.ascontiguousarray(intr_cols[pair_camera].T * (n_free + 1) + pair_point)
+    pose_entry = pose_cols[obs_image].T * (n_free + 1) + obs_free_point
+    intr_entry = intr_cols[pair_camera].T * (n_free + 1) + pair_point
+    h_entry = (num_cols + 1) * (n_free + 1) + np.arange(n_free + 1)
+    entry_index = np.concatenate([pose_entry.ravel(), intr_entry.ravel(), h_entry])
     views = np.unique(obs_image * (n_points + 1) + obs_point)
     dense = (num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS
              and (num_cols + 2) * 3 * (n_free + 1) <= _DENSE_COUPLING_MAX_ENTRIES)
+    sparse_sum, sparse_structure = (None, None) if dense else _sparse_coupling_structure(
+        entry_index, num_cols, n_free)
     return _Layout(
         obs_image=obs_image, obs_point=obs_point, obs_camera=obs_camera,
         obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
@@ -294,8 +334,10 @@ def _build_layout(problem: BAProblem) -> _Layout:
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
         fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
         obs_pair=obs_pair, n_pairs=n_pairs, pose_entry=pose_entry, intr_entry=intr_entry,
+        entry_index=entry_index, entries=np.empty((len(entry_index), 3)),
         repeated_views=len(views) < len(obs_image), dense=dense,
-        buffer=np.zeros((num_cols + 2, n_free + 1, 3)) if dense else None)
+        buffer=np.zeros((num_cols + 2, n_free + 1, 3)) if dense else None,
+        sparse_sum=sparse_sum, sparse_structure=sparse_structure)
 
 
 # --- the parameters being optimised ------------------------------------------------------------
@@ -445,7 +487,7 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
     RX, x_cam = _camera_points(state, lay)
     behind = _clamp_depth(x_cam)
     m, width = x_cam.shape[1], lay.width
-    J_cams = np.empty((2, width, m))
+    J_cams = lay.work("J_cams", (2, width, m))
     r = _fill_camera_jacobians(J_cams, state, lay, x_cam) - lay.obs_xy
     rho, rho1 = robust_loss(options.loss, np.sum(r**2, axis=0), options.loss_scale)
     weight = np.sqrt(rho1)
@@ -463,7 +505,7 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
     # d x_cam / d X = R: the point Jacobian's rows are R^T times those w.r.t. x_cam.
     n_cols, n_images = lay.num_cols + 1, len(lay.image_start) - 1
     U_blocks, g_blocks = np.zeros((n_images, width, width)), np.zeros((n_images, width))
-    J_points = np.empty((2, 3, m))
+    J_points = lay.work("J_points", (2, 3, m))
     for i, obs in _image_slices(lay):
         for k in range(2):
             J_k = J_cams[k, :, obs]
@@ -525,44 +567,41 @@ def _damped(diagonal: np.ndarray, lam: float) -> np.ndarray:
 def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
     """B^T (num_cols + 2, 3 (Pf + 1)), B = J_c^T J_p L, with h = L^T g_p in its last row:
     dense in the layout's buffer, or sparse CSR."""
-    # Row k of J_p L is (L^T (row k of J_p)^T)^T; kept (M, 3), as B's entries are written.
-    L_obs = L[:, lay.obs_free_point]
-    J_points_L = [_times_upper(L_obs, lin.J_points[k], transpose=True).T.copy()
-                  for k in range(2)]
-    n_buffer, n_points = lay.num_cols + 2, lay.num_free_points + 1
-    entry, product = np.empty((len(lay.obs_image), 3)), np.empty((len(lay.obs_image), 3))
-    if lay.dense:
-        # Each entry is 3 contiguous doubles: written as one 24-byte record, not 3 scalars.
-        records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
-        if lay.repeated_views:
-            lay.buffer.reshape(-1, 3)[lay.pose_entry.ravel()] = 0.0  # summed into below
-    index_parts, value_parts = [], []
+    # Row k of J_p L is (L^T (row k of J_p)^T)^T; kept (M, 3), the layout of B's entries.
+    l00, l01, l02, l11, l12, l22 = L[:, lay.obs_free_point]
+    m, n_pairs = len(lay.obs_image), lay.n_pairs
+    J_points_L = lay.work("J_points_L", (2, m, 3))
+    for k in range(2):
+        j0, j1, j2 = lin.J_points[k]
+        J_points_L[k, :, 0] = j0 * l00
+        J_points_L[k, :, 1] = j0 * l01 + j1 * l11
+        J_points_L[k, :, 2] = j0 * l02 + j1 * l12 + j2 * l22
+    entries = lay.entries  # pose (6 M), intrinsic (Kr n_pairs), h (Pf + 1); each (3,)
+    scratch, product = lay.work("entry", (m, 3)), lay.work("product", (m, 3))
     for a in range(lay.width):  # one column of J_c at a time: row a of every block of B
+        entry = entries[a * m:(a + 1) * m] if a < 6 else scratch
         np.multiply(lin.J_cams[0, a][:, None], J_points_L[0], out=entry)
         np.multiply(lin.J_cams[1, a][:, None], J_points_L[1], out=product)
         entry += product
-        if a < 6:
-            index, values = lay.pose_entry[a], entry
-        else:  # a camera's observations of a point share the intrinsic entries
-            index = lay.intr_entry[a - 6]
-            values = np.stack([np.bincount(lay.obs_pair, entry[:, b], minlength=lay.n_pairs + 1)
-                               [:lay.n_pairs] for b in range(3)], axis=1)
-        if not lay.dense:
-            index_parts.append(index)
-            value_parts.append(values.copy())
-        elif lay.repeated_views and a < 6:
-            np.add.at(lay.buffer.reshape(-1, 3), index, values)
-        else:
-            records[index] = values.view(records.dtype).ravel()
+        if a >= 6:  # a camera's observations of a point share the intrinsic entries
+            start = 6 * m + (a - 6) * n_pairs
+            for b in range(3):
+                entries[start:start + n_pairs, b] = np.bincount(
+                    lay.obs_pair, entry[:, b], minlength=n_pairs + 1)[:n_pairs]
+    entries[-len(h.T):] = h.T
+
+    n_buffer = lay.num_cols + 2
     if lay.dense:
-        lay.buffer[-1] = h.T
+        if lay.repeated_views:  # entries that share a place are summed
+            lay.buffer.reshape(-1, 3)[lay.entry_index] = 0.0
+            np.add.at(lay.buffer.reshape(-1, 3), lay.entry_index, entries)
+        else:  # each entry as one 24-byte record rather than 3 scalars: twice as fast
+            records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
+            records[lay.entry_index] = entries.view(records.dtype).ravel()
         return lay.buffer.reshape(n_buffer, -1)
-    index_parts.append((n_buffer - 1) * n_points + np.arange(n_points))
-    value_parts.append(h.T)
-    row, point = np.divmod(np.concatenate(index_parts), n_points)
-    return sp.csr_matrix((np.concatenate(value_parts).ravel(),
-                          (np.repeat(row, 3), (3 * point[:, None] + np.arange(3)).ravel())),
-                         shape=(n_buffer, 3 * n_points))
+    indices, indptr = lay.sparse_structure
+    return sp.csr_matrix(((lay.sparse_sum @ entries).ravel(), indices, indptr),
+                         shape=(n_buffer, 3 * len(h.T)))
 
 
 def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -619,10 +658,10 @@ def _solve_spd_sparse(S: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
     """SuperLU solve of the Jacobi-scaled system, with a fill-reducing ordering for SPD
     matrices (pivots on the diagonal)."""
     scale = _jacobi_scale(S.diagonal())
-    D = sp.diags(scale)
+    S = S.copy()
+    S.data *= scale[S.indices] * np.repeat(scale, np.diff(S.indptr))
     try:
-        lu = scipy.sparse.linalg.splu((D @ S @ D).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                                      diag_pivot_thresh=0.0)
+        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0)
         delta = scale * lu.solve(rhs * scale)
     except RuntimeError as err:  # exactly singular
         raise np.linalg.LinAlgError(str(err)) from err
@@ -634,13 +673,12 @@ def _solve_spd_sparse(S: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
 def _model_cost_change(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray,
                        delta_points: np.ndarray) -> float:
     """0.5 |r|^2 - 0.5 |r + J delta|^2 of the weighted, linearised problem."""
-    delta = np.append(delta_cams, 0.0)[lay.image_cols.T][:, lay.obs_image]  # (W, M)
     delta_obs = delta_points[:, lay.obs_free_point]  # (3, M)
-    J_delta = np.zeros_like(lin.r)
-    for a in range(lay.width):  # over the unknowns of an observation
-        J_delta += lin.J_cams[:, a] * delta[a]
-    for j in range(3):
-        J_delta += lin.J_points[:, j] * delta_obs[j]
+    J_delta = np.sum(lin.J_points * delta_obs, axis=1)
+    delta = np.append(delta_cams, 0.0)[lay.image_cols]  # (I, W)
+    for i, obs in _image_slices(lay):  # an image's unknowns are shared by its observations
+        for k in range(2):
+            J_delta[k, obs] += delta[i] @ lin.J_cams[k, :, obs]
     return float(-np.sum(lin.r * J_delta) - 0.5 * np.sum(J_delta**2))
 
 

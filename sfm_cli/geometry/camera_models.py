@@ -15,6 +15,10 @@ per point, shape (N, P).
     xy = project("SIMPLE_RADIAL", params, points_cam)                 # (N, 2) pixels
     uv = pixel_to_normalized("SIMPLE_RADIAL", params, xy)             # (N, 2): x/z, y/z
     xy, J_point, J_params = project_jacobians("SIMPLE_RADIAL", params, points_cam)
+    params[list(focal_indices("SIMPLE_RADIAL"))]                       # which are which
+
+Undistortion is Newton's method on the distortion (COLMAP iterates too), to 1e-13 in
+normalized coordinates for realistic lenses.
 """
 
 from __future__ import annotations

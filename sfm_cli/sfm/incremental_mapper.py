@@ -39,6 +39,11 @@ from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
 
 
+# A local adjustment only polishes a neighbourhood that the next global one revisits; as in
+# COLMAP, a few iterations give most of its benefit.
+LOCAL_BA_MAX_ITERATIONS = 25
+
+
 @dataclass
 class MapperStats:
     """Counts and bundle adjustment summaries, for the stage reports."""
@@ -362,7 +367,8 @@ class IncrementalMapper:
         local_tracks = np.zeros(tr.num_tracks, bool)
         local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
         summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]], free,
-                                      refine_intrinsics=False)
+                                      refine_intrinsics=False,
+                                      max_iterations=LOCAL_BA_MAX_ITERATIONS)
         self.stats.local_ba += 1
         self.filter_observations(np.flatnonzero(local_tracks))
         return summary
@@ -387,7 +393,8 @@ class IncrementalMapper:
             or self.num_registered <= 5
 
     def _bundle_adjust(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
-                       loss_scale: float | None = None) -> dict[str, Any] | None:
+                       loss_scale: float | None = None, max_iterations: int | None = None
+                       ) -> dict[str, Any] | None:
         if len(obs) == 0:
             return None
         tr = self.graph.tracks
@@ -429,7 +436,7 @@ class IncrementalMapper:
         ba = self.ba_options
         summary = bundle_adjust(problem, BAOptions(
             loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
-            max_iterations=ba.max_iterations))
+            max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations)))
         self.R[img_ids], self.t[img_ids] = problem.R, problem.t
         self.xyz[trk_ids] = problem.points
         if any(len(r) for r in refine_params):

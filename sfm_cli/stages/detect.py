@@ -265,11 +265,15 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             try:
                 hashes[name] = file_hash(images_dir / name)
             except SfmError as err:
-                skipped.append({"name": name, "reason": str(err)})
+                skipped.append({"file": name, "reason": str(err)})
                 log.warning("skipping %s", err)
 
     old, why_not = _reusable(ws, params)
     reuse: dict[str, ImageFeatures] = {}
+    sizes: dict[str, ImageSize] = {}
+    num_kp: dict[str, int] = {}
+    worker = {"decode": 0.0, "sift": 0.0}
+    t_write = 0.0
     try:
         if old is not None:
             for name, digest in hashes.items():
@@ -281,13 +285,47 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             log.info("re-detecting all images: %s", why_not)
         to_detect = [n for n in hashes if n not in reuse]
         jobs = resolve_jobs(det.jobs, len(to_detect))
-        results: dict[str, dict[str, Any]] = {}
         bar = progress_task(progress, "detect", len(to_detect))
-        with timer("detect"):
+
+        # Results are written as they come (bounded memory); camera ids are set at the end.
+        with ws.atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
+
+            def add(im: ImageFeatures) -> None:
+                nonlocal t_write
+                t0 = time.perf_counter()
+                writer.add(im)
+                t_write += time.perf_counter() - t0
+                num_kp[im.name] = im.num_keypoints
+                focal = None if math.isnan(im.exif_focal) else im.exif_focal
+                sizes[im.name] = ImageSize(im.name, im.width, im.height, focal,
+                                           im.exif_make_model)
+
+            t0 = time.perf_counter()
+            for name in reuse:
+                add(old.image(name, descriptors=True))
+            timer.seconds["reuse"] = time.perf_counter() - t0 - t_write  # reading the old file
+            if old is not None:
+                old.close()
+                old = None
+
+            def take(name: str, r: dict[str, Any]) -> None:
+                bar.advance()
+                worker["decode"] += r.get("decode_seconds", 0.0)
+                worker["sift"] += r.get("sift_seconds", 0.0)
+                if "error" in r:
+                    skipped.append({"file": name, "reason": r["error"]})
+                    log.warning("skipping %s", r["error"])
+                    return
+                add(ImageFeatures(
+                    name=name, width=r["width"], height=r["height"], content_hash=hashes[name],
+                    camera_id=0, keypoints=r["keypoints"], descriptors=r["descriptors"],
+                    colors=r["colors"], exif_make_model=r["exif_make_model"],
+                    exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"]))
+
+            t0, written_before = time.perf_counter(), t_write
             if jobs == 1:
                 for name in to_detect:
-                    results[name] = _detect_task((str(images_dir / name), name, params, 0))
-                    bar.advance()
+                    take(name, _detect_task((str(images_dir / name), name, params, 0)))
             else:
                 threads = max(1, (os.cpu_count() or 1) // jobs)
                 tasks = [(str(images_dir / n), n, params, threads) for n in to_detect]
@@ -295,66 +333,27 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
                     for fut in as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        bar.advance()
+                        take(futures[fut], fut.result())
+            # the writes of the results are counted in "write", not here
+            timer.seconds["detect"] = time.perf_counter() - t0 - (t_write - written_before)
 
-        worker = {"decode": 0.0, "sift": 0.0}
-        for r in results.values():
-            worker["decode"] += r.get("decode_seconds", 0.0)
-            worker["sift"] += r.get("sift_seconds", 0.0)
-        usable: list[str] = []
-        for name in hashes:
-            if name in reuse:
-                usable.append(name)
-            elif "error" in results[name]:
-                skipped.append({"name": name, "reason": results[name]["error"]})
-                log.warning("skipping %s", results[name]["error"])
-            else:
-                usable.append(name)
-        skipped.sort(key=lambda s: s["name"])
-        if len(usable) < 2:
-            raise SfmError(f"{images_dir}: only {len(usable)} usable image(s) of {len(names)} "
-                           f"files; at least two are needed"
-                           + (f" (skipped: {', '.join(s['name'] for s in skipped)})"
-                              if skipped else ""))
-
-        with timer("cameras"):
-            sizes = []
-            for name in usable:
-                if name in reuse:
-                    im = reuse[name]
-                    focal = None if math.isnan(im.exif_focal) else im.exif_focal
-                    sizes.append(ImageSize(name, im.width, im.height, focal, im.exif_make_model))
-                else:
-                    r = results[name]
-                    sizes.append(ImageSize(name, r["width"], r["height"], r["exif_focal"],
-                                           r["exif_make_model"]))
-            camera_of, cameras = assign_cameras(sizes, cam_opts)
-
-        num_kp: dict[str, int] = {}
-        with timer("write"), ws.atomic_path(ws.features_path) as tmp:
-            with FeatureWriter(tmp, params) as writer:
-                for name in usable:
-                    if name in reuse:
-                        im = old.image(name, descriptors=True)
-                    else:
-                        r = results.pop(name)
-                        im = ImageFeatures(
-                            name=name, width=r["width"], height=r["height"],
-                            content_hash=hashes[name], camera_id=camera_of[name],
-                            exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
-                            keypoints=r["keypoints"], descriptors=r["descriptors"],
-                            colors=r["colors"], exif_make_model=r["exif_make_model"])
-                    im.camera_id = camera_of[name]
-                    num_kp[name] = im.num_keypoints
-                    writer.add(im)
-                if old is not None:
-                    old.close()
-                    old = None
-                features_hash = writer.finish(cameras)
+            usable = [n for n in hashes if n in sizes]  # in name order
+            skipped.sort(key=lambda s: s["file"])
+            if len(usable) < 2:
+                raise SfmError(
+                    f"{images_dir}: only {len(usable)} usable image(s) of {len(names)} files; "
+                    f"at least two are needed"
+                    + (f" (skipped: {', '.join(s['file'] for s in skipped)})" if skipped
+                       else ""))
+            with timer("cameras"):
+                camera_of, cameras = assign_cameras([sizes[n] for n in usable], cam_opts)
+            t0 = time.perf_counter()
+            features_hash = writer.finish(cameras, camera_of)
+            t_write += time.perf_counter() - t0
     finally:
         if old is not None:
             old.close()
+    timer.seconds["write"] = t_write
 
     counts_kp = np.array(list(num_kp.values()), dtype=np.int64)
     timings = dict(timer.seconds)  # disjoint parts: they add up to the stage's time
@@ -363,8 +362,10 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "features_path": str(ws.features_path),
         "features_hash": features_hash,
         "jobs": jobs,
-        "options": {"camera": dataclasses.asdict(cam_opts), "detect": dataclasses.asdict(det),
-                    "opencv_contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS},
+        "options": {"camera": dataclasses.asdict(cam_opts), "detect": dataclasses.asdict(det)},
+        "detector": {"name": DETECTOR, "n_octave_layers": N_OCTAVE_LAYERS,
+                     "contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS,
+                     "edge_threshold": params["edge_threshold"]},
         "counts": {
             "files": len(names),
             "images": len(usable),

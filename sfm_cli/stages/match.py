@@ -12,7 +12,8 @@ is ``sqrt(2 - 2 dot)``. Per row the best and second best (the argmax, then the m
 argmax is masked: the same result as an argpartition, without its cost) give Lowe's ratio
 test, and the column maxima the mutual nearest neighbour check. No Python loop over keypoints.
 
-Verification (:func:`verify_pair`), with OpenCV's USAC (MAGSAC++) estimators:
+Verification (:func:`verify_pair`), with OpenCV's USAC estimators (E: USAC_DEFAULT; F and H:
+USAC_MAGSAC, see ``USAC_E``):
 
 - keypoints are converted to normalised camera coordinates with the camera priors (pinhole
   part; distortion is removed with cv2.undistortPoints when the prior has any);
@@ -73,7 +74,13 @@ log = logging.getLogger("sfm_cli")
 STAGE = "match"
 MAX_H_INLIER_RATIO = 0.8  # H inliers / E-or-F inliers above this: planar or panoramic
 MAX_RANSAC_ITERATIONS = 10000
-USAC_METHOD = cv2.USAC_MAGSAC  # MAGSAC++ scoring, sigma-consensus local optimisation
+# OpenCV USAC presets, chosen on strecha-fountain-P11 (55 pairs, known K, ground truth poses):
+# for E, USAC_DEFAULT (MSAC + SPRT + local optimisation) gives a median rotation error of
+# 0.05 deg against 0.35 deg for USAC_MAGSAC, and is faster; for F and H, USAC_MAGSAC (MAGSAC++)
+# is the faster and as accurate (median 0.06 deg of the pose from K^T F K).
+USAC_E = cv2.USAC_DEFAULT
+USAC_F = cv2.USAC_MAGSAC
+USAC_H = cv2.USAC_MAGSAC
 MAX_DEPTH_BASELINES = 1000.0  # cheirality: points farther than this (x baseline) are left out
 BLOCK_ROWS = 512  # rows of the descriptor similarity matrix computed at once
 MATCHER = "l2-ratio-mutual-v1"
@@ -253,7 +260,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
 
     if known:
         E, mask_e = _estimate(lambda: cv2.findEssentialMat(
-            y0, y1, eye, USAC_METHOD, opts.confidence, thr_norm, opts.max_iterations), n)
+            y0, y1, eye, USAC_E, opts.confidence, thr_norm, opts.max_iterations), n)
         main_model, main_config, main_mask = "E", "calibrated", mask_e
         if E is not None:
             pm.E = E
@@ -266,7 +273,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
         main_matrix = E
     else:
         F, mask_f = _estimate(lambda: cv2.findFundamentalMat(
-            p0, p1, USAC_METHOD, opts.max_error, opts.confidence, opts.max_iterations), n)
+            p0, p1, USAC_F, opts.max_error, opts.confidence, opts.max_iterations), n)
         main_model, main_config, main_mask, main_matrix = "F", "uncalibrated", mask_f, F
         pm.num_f_inliers = int(mask_f.sum())
         if F is not None:
@@ -275,7 +282,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
             if len(f_idx) >= max(opts.min_inliers, 6):  # E with the focal priors, for a pose
                 cv2.setRNGSeed(seed + 1)
                 E, mask_e = _estimate(lambda: cv2.findEssentialMat(
-                    y0[f_idx], y1[f_idx], eye, USAC_METHOD, opts.confidence, thr_norm,
+                    y0[f_idx], y1[f_idx], eye, USAC_E, opts.confidence, thr_norm,
                     opts.max_iterations), len(f_idx))
                 if E is not None:
                     pm.E = E
@@ -285,7 +292,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
     n_main = int(main_mask.sum())
     cv2.setRNGSeed(seed + 2)
     H, mask_h = _estimate(lambda: cv2.findHomography(
-        p0, p1, USAC_METHOD, opts.max_error, maxIters=opts.max_iterations,
+        p0, p1, USAC_H, opts.max_error, maxIters=opts.max_iterations,
         confidence=opts.confidence), n)
     pm.num_h_inliers = int(mask_h.sum())
     if H is not None:
@@ -408,6 +415,7 @@ def matching_options(opts: MatchOptions, seed: int) -> dict[str, Any]:
             "max_error": float(opts.max_error), "confidence": float(opts.confidence),
             "min_inliers": int(opts.min_inliers), "max_h_ratio": MAX_H_INLIER_RATIO,
             "max_iterations": MAX_RANSAC_ITERATIONS, "seed": int(seed), "matcher": MATCHER,
+            "usac": [int(USAC_E), int(USAC_F), int(USAC_H)],
             "opencv": cv2.__version__}
 
 
@@ -474,10 +482,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
 
     jobs = resolve_jobs(mopts.jobs, len(tasks))
     stats = {"matching": 0.0, "verification": 0.0, "wait": 0.0, "reuse": 0.0}
-    counts: dict[str, Any] = {"configs": {c: 0 for c in
-                                          ("calibrated", "uncalibrated", "planar_or_panoramic",
-                                           "degenerate")},
-                              "models": {m: 0 for m in ("E", "F", "H", "none")}}
+    configs = {c: 0 for c in ("calibrated", "uncalibrated", "planar_or_panoramic", "degenerate")}
     totals = {"putative": 0, "inliers": 0, "verified": 0, "with_pose": 0}
     bar = progress_task(progress, "match", len(pairs))
 
@@ -512,8 +517,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 stats["matching"] += t_match
                 stats["verification"] += t_verify
                 stats["wait"] += time.perf_counter() - t0
-            counts["configs"][pm.config] += 1
-            counts["models"][pm.model] += 1
+            configs[pm.config] += 1
             totals["putative"] += pm.num_putative
             totals["inliers"] += pm.num_inliers
             totals["verified"] += int(pm.verified)
@@ -546,8 +550,11 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "matches_path": str(ws.matches_path),
         "features_hash": features_hash,
         "jobs": jobs,
-        "options": {"match": dataclasses.asdict(mopts), "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
-                    "max_ransac_iterations": MAX_RANSAC_ITERATIONS, "usac": "USAC_MAGSAC"},
+        "options": {"match": dataclasses.asdict(mopts)},
+        "verification": {"E": "USAC_DEFAULT", "F": "USAC_MAGSAC", "H": "USAC_MAGSAC",
+                         "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
+                         "max_ransac_iterations": MAX_RANSAC_ITERATIONS,
+                         "max_depth_baselines": MAX_DEPTH_BASELINES},
         "counts": {
             "images": len(names),
             "pairs": written,
@@ -559,7 +566,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             "inliers_total": totals["inliers"],
             "inliers_mean_verified": (totals["inliers"] / totals["verified"]
                                       if totals["verified"] else 0.0),
-            **counts,
+            **configs,  # pairs per config: calibrated (E), uncalibrated (F), planar (H), ...
         },
         "timings": timings,
         "seconds_total": time.perf_counter() - t_start,
