@@ -27,6 +27,7 @@ import numpy as np
 from ..geometry import camera_models
 from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
 from ..geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust
+from ..geometry.similarity import robust_align
 from ..geometry.triangulation import (
     max_triangulation_angle,
     point_depths,
@@ -51,6 +52,7 @@ class MapperStats:
     initial_pair: tuple[str, str] | None = None
     pnp_failures: dict[str, int] = field(default_factory=dict)
     confirmed_registrations: list[str] = field(default_factory=list)
+    merged_models: int = 0
     local_ba: int = 0
     global_ba: list[dict[str, Any]] = field(default_factory=list)
 
@@ -463,6 +465,34 @@ class IncrementalMapper:
         angles = self._track_angles(keep) if len(keep) else np.zeros(0)
         self.triangulated[keep[angles < self.options.min_tri_angle]] = False
         return int(bad.sum())
+
+    # --- merging -------------------------------------------------------------------------
+    def merge_model(self, other: IncrementalMapper, min_common_points: int = 10) -> bool:
+        """Bring another model of the same graph into this one's frame, through the tracks
+        both triangulated (a robust similarity on their 3D points), and take its images and
+        points. Returns False, changing nothing, when too few common points agree."""
+        common = np.flatnonzero(self.triangulated & other.triangulated)
+        if len(common) < min_common_points:
+            return False
+        s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
+                                        seed=self.options.seed)
+        if inliers.sum() < max(min_common_points, 0.5 * len(common)):
+            return False
+        # X_self = s R X_other + t, so x_cam = s (R_o R^T) (X_self - t) / s + s t_o.
+        new_images = other.registered & ~self.registered
+        R_new = other.R[new_images] @ R.T
+        self.R[new_images] = R_new
+        self.t[new_images] = s * other.t[new_images] - R_new @ t
+        self.registered |= new_images
+        new_tracks = other.triangulated & ~self.triangulated
+        self.xyz[new_tracks] = s * other.xyz[new_tracks] @ R.T + t
+        self.triangulated |= new_tracks
+        self.elem_valid &= other.elem_valid
+        self.stats.merged_models += 1
+        self.filter_observations(np.flatnonzero(self.triangulated))
+        self.adjust_global_bundle()
+        self.retriangulate()
+        return True
 
     # --- models on disk -------------------------------------------------------------------
     def to_reconstruction(self) -> Reconstruction:

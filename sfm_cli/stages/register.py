@@ -29,9 +29,22 @@ RETRY_GROWTH = 1.2
 def reconstruct(mapper: IncrementalMapper, on_register: Callable[[int], None] | None = None
                 ) -> None:
     """Register images one at a time, best first: PnP, triangulation, local bundle
-    adjustment, and global adjustment with re-triangulation as the model grows."""
+    adjustment, and global adjustment with re-triangulation as the model grows. When no
+    image registers, a re-triangulation and global adjustment may make more points visible:
+    the loop goes on until a round registers nothing and adds no point."""
+    while True:
+        registered = _register_until_stuck(mapper, on_register)
+        added = mapper.retriangulate()
+        mapper.adjust_global_bundle()
+        if registered == 0 and added == 0:
+            break
+
+
+def _register_until_stuck(mapper: IncrementalMapper,
+                          on_register: Callable[[int], None] | None) -> int:
     tr = mapper.graph.tracks
     failed_at = np.zeros(mapper.graph.num_images)
+    registered = 0
     while True:
         sees = np.bincount(tr.elem_image[mapper.triangulated[tr.elem_track] & mapper.elem_valid],
                            minlength=mapper.graph.num_images)
@@ -39,6 +52,7 @@ def reconstruct(mapper: IncrementalMapper, on_register: Callable[[int], None] | 
             if failed_at[image] and sees[image] < RETRY_GROWTH * failed_at[image]:
                 continue
             if mapper.register_next_image(image):
+                registered += 1
                 mapper.triangulate_image(image)
                 mapper.adjust_local_bundle(image)
                 if mapper.needs_global_bundle():
@@ -49,19 +63,45 @@ def reconstruct(mapper: IncrementalMapper, on_register: Callable[[int], None] | 
                 break
             failed_at[image] = max(sees[image], 1)
         else:
-            break
-    mapper.retriangulate()
-    mapper.adjust_global_bundle()
+            return registered
 
 
 def seed_further_model(graph: CorrespondenceGraph, opts: dict[str, Any],
-                       allowed: np.ndarray) -> IncrementalMapper | None:
-    """A new model from the images no model holds yet, or None if no pair initialises."""
-    mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"], allowed)
+                       seed_images: np.ndarray) -> IncrementalMapper | None:
+    """A new model whose initial pair is among ``seed_images`` (those no model holds yet);
+    it may then grow into any image. None if no pair initialises."""
+    mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"], seed_images)
     if initialize(mapper) is None:
         return None
     triangulate_all(mapper)
+    mapper.allowed[:] = True
     return mapper
+
+
+def reconstruct_all(first: IncrementalMapper, opts: dict[str, Any],
+                    on_register: Callable[[int], None] | None = None
+                    ) -> list[IncrementalMapper]:
+    """Grow the first model; then seed further models from the images left out, grow them,
+    and merge each into an earlier model when they share enough points (the merged model
+    then grows again). Returns the models, largest first."""
+    reconstruct(first, on_register)
+    models = [first]
+    in_model = first.registered.copy()
+    for _ in range(opts["mapper"].max_models * 2):
+        further = seed_further_model(first.graph, opts, ~in_model)
+        if further is None:
+            break
+        reconstruct(further, on_register)
+        in_model |= further.registered
+        target = next((m for m in models if m.merge_model(further)), None)
+        if target is not None:
+            reconstruct(target, on_register)
+            in_model |= target.registered
+        elif further.num_registered >= opts["mapper"].min_model_size:
+            models.append(further)
+            if len(models) >= opts["mapper"].max_models:
+                break
+    return sorted(models, key=lambda m: -m.num_registered)
 
 
 def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
@@ -75,20 +115,8 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
         graph = load_correspondence_graph(ws, opts["match"].min_inliers)
         mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
         mapper.load_reconstruction(read_model(model))
-    mappers = []
     with timer("register"):
-        reconstruct(mapper, on_register)
-        mappers.append(mapper)
-        in_model = mapper.registered.copy()
-        while len(mappers) < opts["mapper"].max_models:
-            further = seed_further_model(graph, opts, ~in_model)
-            if further is None:
-                break
-            reconstruct(further, on_register)
-            in_model |= further.registered
-            if further.num_registered >= opts["mapper"].min_model_size:
-                mappers.append(further)
-    mappers.sort(key=lambda m: -m.num_registered)  # model 0 is the largest
+        mappers = reconstruct_all(mapper, opts, on_register)
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)
@@ -100,6 +128,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
                            "observations": rec.num_observations,
                            "initial_pair": list(m.stats.initial_pair or ()),
                            "local_ba": m.stats.local_ba, "global_ba": len(m.stats.global_ba),
+                           "merged_models": m.stats.merged_models,
                            "last_global_ba": (m.stats.global_ba or [None])[-1]})
     registered = np.zeros(graph.num_images, bool)
     for m in mappers:
