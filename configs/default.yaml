@@ -35,9 +35,9 @@ mapper:
   abs_pose_max_error: 8.0  # PnP RANSAC inlier threshold (px)
   abs_pose_min_inliers: 30  # an image needs this many PnP inliers to register
   abs_pose_min_inlier_ratio: 0.25  # and this fraction of its 2D-3D matches
+  abs_pose_min_inliers_confirmed: 12  # or this many, when the pose agrees with a verified two-view pose to a registered image (rotation within 2 deg, baseline direction within 10 deg)
   local_ba_images: 6  # local bundle adjustment: the new image and N-1 neighbours
   global_ba_growth: 0.1  # global bundle adjustment when the model grew by this
-  refine_intrinsics: false  # refine known intrinsics too (priors are always)
   min_model_size: 3  # keep further models with at least this many images
   max_models: 10  # stop seeding new models after this many
 
@@ -45,8 +45,8 @@ bundle_adjust:
   loss: cauchy  # robust loss: trivial, huber, soft_l1 or cauchy
   loss_scale: 1.0  # scale of the robust loss in pixels
   max_iterations: 100  # Levenberg-Marquardt iterations at most
-  max_reproj_error: 4.0  # after the first pass, drop observations above (px)
-  min_tri_angle: 1.5  # after the first pass, drop points below (deg)
+  filter_max_reproj_error: 2.0  # final filtering: drop observations with a larger error (px) and adjust again
+  filter_min_tri_angle: 1.5  # final filtering: drop points below this angle (deg)
   refine_focal: true  # refine focal lengths (for cameras whose K is a prior)
   refine_principal_point: false  # refine principal points
   refine_distortion: true  # refine distortion parameters

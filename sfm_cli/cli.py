@@ -1,8 +1,8 @@
 """The `sfm` command: a thin layer that parses options, calls one stage, prints a summary.
 
 Every option of a stage's dataclass in ``options.py`` becomes a flag (``max_image_size`` ->
-``--max-image-size``); a field of the same name in two sections of one command (``jobs``,
-``max_reproj_error``) is one flag that sets both. Flags override ``--config``; the effective
+``--max-image-size``); a field of the same name in two sections of one command (``jobs`` of
+detect and match) is one flag that sets both. Flags override ``--config``; the effective
 options are saved to ``WS/config.yaml``.
 """
 

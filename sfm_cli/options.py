@@ -124,7 +124,6 @@ class MapperOptions:
         "registered image (rotation within 2 deg, baseline direction within 10 deg)")
     local_ba_images: int = opt(6, "local bundle adjustment: the new image and N-1 neighbours")
     global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
-    refine_intrinsics: bool = opt(False, "refine known intrinsics too (priors are always)")
     min_model_size: int = opt(3, "keep further models with at least this many images")
     max_models: int = opt(10, "stop seeding new models after this many")
 
@@ -141,8 +140,9 @@ class BundleOptions:
     loss: str = opt("cauchy", "robust loss: trivial, huber, soft_l1 or cauchy")
     loss_scale: float = opt(1.0, "scale of the robust loss in pixels")
     max_iterations: int = opt(100, "Levenberg-Marquardt iterations at most")
-    max_reproj_error: float = opt(4.0, "after the first pass, drop observations above (px)")
-    min_tri_angle: float = opt(1.5, "after the first pass, drop points below (deg)")
+    filter_max_reproj_error: float = opt(
+        2.0, "final filtering: drop observations with a larger error (px) and adjust again")
+    filter_min_tri_angle: float = opt(1.5, "final filtering: drop points below this angle (deg)")
     refine_focal: bool = opt(True, "refine focal lengths (for cameras whose K is a prior)")
     refine_principal_point: bool = opt(False, "refine principal points")
     refine_distortion: bool = opt(True, "refine distortion parameters")

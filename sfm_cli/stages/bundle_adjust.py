@@ -35,8 +35,8 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
         graph = load_correspondence_graph(ws, opts["match"].min_inliers)
     # The final pass filters with the stage's own thresholds.
     mapper_opts = copy.copy(opts["mapper"])
-    mapper_opts.max_reproj_error = opts["bundle_adjust"].max_reproj_error
-    mapper_opts.min_tri_angle = opts["bundle_adjust"].min_tri_angle
+    mapper_opts.max_reproj_error = opts["bundle_adjust"].filter_max_reproj_error
+    mapper_opts.min_tri_angle = opts["bundle_adjust"].filter_min_tri_angle
     models = []
     recs = []
     for path in inputs:
