@@ -39,7 +39,6 @@ from ..options import BundleOptions, MapperOptions
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
 
-
 # A local adjustment only polishes a neighbourhood that the next global one revisits; as in
 # COLMAP, a few iterations give most of its benefit.
 LOCAL_BA_MAX_ITERATIONS = 25
