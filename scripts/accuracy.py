@@ -5,8 +5,9 @@
     python scripts/accuracy.py --json /tmp/accuracy.json
 
 Per data set and camera setting it runs (a) ``sfm run IMAGES -w WORK/<run>/ours ...`` (the
-model is ``ours/sparse/0``) and (b) pycolmap's extract_features / match_exhaustive /
-incremental_mapping with the same camera settings into ``WORK/<run>/ref`` (largest model),
+model is ``ours/sparse/0``) and (b) pycolmap's SIFT, exhaustive matching and incremental
+mapping through ``sfm_cli.reference`` (the code of ``sfm reference``) with the same camera
+settings into ``WORK/<run>/ref`` (model ``ref/reference/sparse/0``, the largest),
 times both, evaluates the poses with ``sfm_cli.evaluation`` and prints a markdown table.
 Work folders are recreated on every run. A failing system is a row with its error, not a crash.
 """
@@ -106,36 +107,25 @@ def run_ours(run: Run, ws: Path, timeout: float) -> dict[str, Any]:
 
 
 def run_pycolmap(run: Run, ws: Path, max_image_size: int) -> dict[str, Any]:
-    """pycolmap's SIFT + exhaustive matching + incremental mapping, with our camera settings."""
-    import pycolmap
+    """pycolmap's pipeline through ``sfm_cli.reference`` (as `sfm reference`), with our camera
+    settings (one camera, known intrinsics fixed); the model is ``ws/reference/sparse/0``."""
+    from sfm_cli import reference
+    from sfm_cli.io.colmap_model import read_model
+    from sfm_cli.options import default_options
+    from sfm_cli.workspace import Workspace
 
-    db = ws / "database.db"
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = run.camera_model
-    reader.camera_params = run.camera_params
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = max_image_size
-    pycolmap.extract_features(db, run.images, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction,
-                              device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    options = pycolmap.IncrementalPipelineOptions()
-    if run.camera_params:  # known intrinsics stay fixed, as in ours
-        options.ba_refine_focal_length = False
-        options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = False
-    (ws / "sparse").mkdir()
-    models = pycolmap.incremental_mapping(db, run.images, ws / "sparse", options)
-    if not models:
-        raise RuntimeError("pycolmap reconstructed no model")
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
-    poses = {}
-    for im in rec.images.values():
-        if im.has_pose:
-            m = im.cam_from_world().matrix()
-            poses[im.name] = (m[:, :3], m[:, 3])
-    return {"poses": poses, "points": rec.num_points3D(),
-            "reprojection_error": float(rec.compute_mean_reprojection_error())}
+    opts = default_options()
+    opts["camera"].camera_model = run.camera_model
+    opts["camera"].camera_params = run.camera_params
+    opts["camera"].single_camera = True
+    opts["detect"].max_image_size = max_image_size
+    report = reference.run(Workspace(ws), run.images, opts)
+    if report["failed"]:
+        raise RuntimeError(report["message"])
+    rec = read_model(reference.model_dir(Workspace(ws)))
+    return {"poses": {im.name: (im.R, im.t) for im in rec.images.values()},
+            "points": rec.num_points,
+            "reprojection_error": report["counts"]["mean_reprojection_error"]}
 
 
 # --- the table ------------------------------------------------------------------------------

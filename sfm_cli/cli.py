@@ -322,6 +322,33 @@ def _export(ws: Workspace, model: Path | None, format: str, output: Path, **_: A
 
 _model_param = _path_param("model", "model folder (default WS/sparse/0)")
 _command("info", _info, [_model_param], "Summary table of a model and of the stage times.")
+
+
+# --- report and viewer --------------------------------------------------------------------
+def _report(ws: Workspace, model: Path | None, output: Path | None, **_: Any):
+    from . import report
+
+    return report.run(ws, model=_final_model(ws, model), output=output)
+
+
+def _view(ws: Workspace, model: Path | None, **_: Any):
+    from . import viewer
+
+    viewer.run(ws, _final_model(ws, model))
+
+
+_command("report", _report,
+         [_model_param,
+          inspect.Parameter("output", inspect.Parameter.KEYWORD_ONLY, annotation=Path | None,
+                            default=typer.Option(None, "-o", "--output",
+                                                 help="HTML file to write (default "
+                                                      "WS/report.html)"))],
+         "A self-contained HTML report (figures embedded): cameras and points, error and "
+         "track-length histograms, stage times, per-image errors: WS/report.html.")
+_command("view", _view, [_model_param],
+         "Open an interactive open3d window with the points and camera frusta (needs a "
+         "display and the `viewer` extra).")
+
 _command("export", _export,
          [_model_param,
           inspect.Parameter("format", inspect.Parameter.KEYWORD_ONLY, annotation=str,
@@ -330,6 +357,77 @@ _command("export", _export,
           inspect.Parameter("output", inspect.Parameter.KEYWORD_ONLY, annotation=Path,
                             default=typer.Option(..., "-o", "--output", help="path to write"))],
          "Convert the final model: COLMAP text or binary, or PLY points.")
+
+
+# --- against pycolmap and ground truth ------------------------------------------------------
+STAGE_SECTIONS["reference"] = ["camera", "detect"]
+
+
+def _reference(ws: Workspace, opts: dict[str, Any], images: Path, mapper: str, **_: Any):
+    from . import reference
+
+    report = reference.run(ws, images, opts, mapper=mapper)
+    if report["failed"]:
+        raise SfmError(f"the reference failed: {report['message']} "
+                       f"(report: {ws.report_path('reference')})")
+    if report["cached"]:
+        log.info("the reference is up to date (same images and settings): %s",
+                 reference.model_dir(ws))
+    cached = "yes" if report["cached"] else "no"
+    return {**report, "counts": {**report["counts"], "mapper": mapper, "cached": cached}}
+
+
+def _compare(ws: Workspace, reference: Path | None, quiet: bool, **_: Any):
+    from .compare import print_tables, run
+
+    result = run(ws, reference)
+    if not quiet:
+        print_tables(result, Console())
+        console.print(f"wrote {ws.root / 'compare.json'}")
+
+
+def _evaluate(ws: Workspace, gt: Path, gt_format: str, model: Path | None,
+              output: Path | None, as_json: bool, quiet: bool, **_: Any):
+    import json
+
+    from .compare import json_safe
+    from .evaluate import print_table, run
+
+    result = run(ws, gt, gt_format, model, output)
+    if as_json:
+        print(json.dumps(json_safe(result), indent=2))
+    elif not quiet:
+        print_table(result, Console())
+        console.print(f"wrote {result['output']}")
+
+
+_command("reference", _reference,
+         [_path_param("images", "the image folder (searched recursively)", argument=True),
+          inspect.Parameter("mapper", inspect.Parameter.KEYWORD_ONLY, annotation=str,
+                            default=typer.Option("incremental", "--mapper",
+                                                 help="pycolmap's mapper: incremental or "
+                                                      "global (GLOMAP)"))],
+         "Run pycolmap's pipeline on the same images with the same camera settings, as the "
+         "yardstick: WS/reference/ (cached while images and settings are unchanged).")
+_command("compare", _compare,
+         [_path_param("reference", "COLMAP model to compare with, text or binary (default "
+                                   "WS/reference/sparse/0)")],
+         "Our final model side by side with the reference, after a robust similarity "
+         "alignment: WS/compare.json.")
+_command("evaluate", _evaluate,
+         [_path_param("gt", "ground truth: a file or folder", required=True),
+          inspect.Parameter("gt_format", inspect.Parameter.KEYWORD_ONLY, annotation=str,
+                            default=typer.Option("auto", "--gt-format",
+                                                 help="auto, colmap, strecha, middlebury or "
+                                                      "bundler")),
+          _path_param("model", "model folder to evaluate (default WS/sparse/0), e.g. "
+                               "WS/reference/sparse/0"),
+          _path_param("output", "JSON file to write (default WS/evaluation.json)"),
+          inspect.Parameter("as_json", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                            default=typer.Option(False, "--json",
+                                                 help="print the result as JSON on stdout"))],
+         "Accuracy against ground truth: pose errors after similarity alignment and "
+         "relative-pose AUC@1/3/5/10: WS/evaluation.json.")
 
 
 @app.command("version")

@@ -95,6 +95,17 @@ class Workspace:
         dirs = [p for p in root.iterdir() if p.is_dir() and p.name.isdigit()]
         return sorted(dirs, key=lambda p: int(p.name))
 
+    def final_model(self, model: Path | None = None) -> Path:
+        """``model`` if given, else the first final model, else the first registered one."""
+        if model is not None:
+            return self.require(Path(model), "run")
+        for root in (self.sparse_root, self.registered_root):
+            models = self.numbered_models(root)
+            if models:
+                return models[0]
+        raise SfmError(f"{self.sparse_dir(0)} does not exist: run `sfm run` or "
+                       "`sfm bundle-adjust`")
+
     def require(self, path: Path, producer: str) -> Path:
         """Return ``path`` if it exists, else raise an error naming the stage that makes it."""
         if not path.exists():

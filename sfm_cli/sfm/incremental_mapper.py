@@ -313,6 +313,14 @@ class IncrementalMapper:
             return False
         R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
         self.R[image], self.t[image] = R, t
+        cam = int(self.graph.image_camera[image])
+        if not self.graph.known_intrinsics[cam] and \
+                not self.registered[self.graph.image_camera == cam].any():
+            # The image's own camera, with only a prior focal: refine it with the pose.
+            free = np.zeros(self.graph.num_images, bool)
+            free[image] = True
+            self._bundle_adjust(elems[inliers], free, refine_intrinsics=True, fix_points=True,
+                                focal_only=True)
         self.registered[image] = True
         return True
 
@@ -394,7 +402,8 @@ class IncrementalMapper:
             or self.num_registered <= 5
 
     def _bundle_adjust(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
-                       loss_scale: float | None = None, max_iterations: int | None = None
+                       loss_scale: float | None = None, max_iterations: int | None = None,
+                       fix_points: bool = False, focal_only: bool = False
                        ) -> dict[str, Any] | None:
         if len(obs) == 0:
             return None
@@ -411,11 +420,11 @@ class IncrementalMapper:
                 refine_params.append(np.zeros(0, np.int64))
                 continue
             idx = []
-            if self.ba_options.refine_focal:
+            if self.ba_options.refine_focal or focal_only:
                 idx += list(camera_models.focal_indices(cam.model))
-            if self.ba_options.refine_principal_point:
+            if self.ba_options.refine_principal_point and not focal_only:
                 idx += list(camera_models.principal_point_indices(cam.model))
-            if self.ba_options.refine_distortion:
+            if self.ba_options.refine_distortion and not focal_only:
                 idx += list(camera_models.distortion_indices(cam.model))
             refine_params.append(np.array(sorted(idx), np.int64))
         fixed_scale_image, fixed_scale_coord = -1, 0
@@ -431,7 +440,8 @@ class IncrementalMapper:
             R=self.R[img_ids].copy(), t=self.t[img_ids].copy(),
             points=self.xyz[trk_ids].copy(),
             obs_image=obs_img, obs_point=obs_pt, obs_xy=self.elem_xy[obs],
-            fixed_images=~free_images[img_ids], fixed_points=None,
+            fixed_images=~free_images[img_ids],
+            fixed_points=np.ones(len(trk_ids), bool) if fix_points else None,
             refine_params=refine_params,
             fixed_scale_image=fixed_scale_image, fixed_scale_coord=fixed_scale_coord)
         ba = self.ba_options

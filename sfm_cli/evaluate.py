@@ -1,0 +1,97 @@
+"""Accuracy of a model against ground truth: ``sfm evaluate``.
+
+    sfm evaluate -w WS --gt PATH [--gt-format auto|colmap|strecha|middlebury|bundler]
+                 [--model PATH] [--output FILE] [--json]
+
+    result = run(ws, Path("data/gt"), "auto")          # WS/sparse/0 by default
+    result["rotation_error_deg"]["median"], result["auc"]["3"]
+
+Registered / total ground-truth images; after a robust similarity alignment of the camera
+centres (``sfm_cli.evaluation.evaluate_poses``), rotation and camera-centre errors (median,
+mean, max and per image, centres in ground-truth units) and the relative-pose AUC at 1, 3, 5
+and 10 degrees (unregistered images count as failures). ``--model`` evaluates any model, e.g.
+the reference ``WS/reference/sparse/0``, with the same code. Writes ``WS/evaluation.json``
+(or ``--output``; non-finite numbers as null). A ground truth that names images the workspace
+does not have (not in ``features.h5``, or not in the model when there is none) is an error.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from .compare import json_safe
+from .evaluation import AUC_THRESHOLDS, GT_FORMATS, detect_gt_format, evaluate_poses, read_gt
+from .io.colmap_model import read_model
+from .workspace import SfmError, Workspace
+
+FORMATS = ("auto", *GT_FORMATS)
+
+
+def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
+        output: Path | None = None) -> dict[str, Any]:
+    """Evaluate ``model`` (default ``WS/sparse/0``) against ``gt``; writes the JSON result."""
+    if fmt not in FORMATS:
+        raise SfmError(f"unknown ground-truth format {fmt!r}: the formats are "
+                       f"{', '.join(FORMATS)}")
+    gt = Path(gt)
+    if not gt.exists():
+        raise SfmError(f"ground truth {gt} does not exist")
+    fmt = detect_gt_format(gt) if fmt == "auto" else fmt
+    model_path = Path(model) if model is not None else ws.sparse_dir(0)
+    if not model_path.is_dir():
+        hint = "" if model is not None else f": run `sfm run IMAGES -w {ws.root}` first"
+        raise SfmError(f"{model_path} does not exist{hint}")
+    truth = read_gt(gt, fmt)
+    rec = read_model(model_path)
+    est = {im.name: (im.R, im.t) for im in rec.images.values()}
+    if ws.features_path.exists():
+        from .io.features import read_image_names
+
+        known, where = set(read_image_names(ws.features_path)), ws.features_path
+    else:
+        known, where = set(est), model_path
+    missing = sorted(set(truth) - known)
+    if missing:
+        raise SfmError(f"the ground truth {gt} names {len(missing)} image(s) that are not in "
+                       f"{where}: {', '.join(missing[:20])}" + (" ..." if len(missing) > 20
+                                                                else ""))
+    res = evaluate_poses(est, truth)
+    result = {"model": str(model_path), "gt": str(gt), "gt_format": fmt,
+              "unregistered": sorted(set(truth) - set(est)), **res,
+              "auc": {str(t): v for t, v in res["auc"].items()}}
+    result["output"] = str(Path(output) if output is not None else ws.root / "evaluation.json")
+    ws.write_json(Path(result["output"]), json_safe(result))
+    return result
+
+
+def print_table(result: dict[str, Any], console: Console) -> None:
+    def f(v: float, spec: str) -> str:
+        return "-" if v is None or not math.isfinite(v) else format(v, spec)
+
+    table = Table(title=f"{result['model']} against {result['gt']} ({result['gt_format']})",
+                  title_justify="left")
+    for col in ("", "median", "mean", "max"):
+        table.add_column(col, justify="left" if not col else "right",
+                         style="cyan" if not col else None)
+    table.add_row("registered", f"{result['num_registered']} / {result['num_gt']}", "", "")
+    table.add_row("alignment inliers", str(result["num_inliers"]), "", "")
+    for key, label, spec in (("rotation_error_deg", "rotation error (deg)", ".4f"),
+                             ("center_error", "centre error (gt units)", ".4g")):
+        table.add_row(label, *(f(result[key][s], spec) for s in ("median", "mean", "max")))
+    table.add_row("AUC @ " + " / ".join(f"{t}" for t in AUC_THRESHOLDS) + " deg",
+                  " / ".join(f"{result['auc'][str(t)]:.1f}" for t in AUC_THRESHOLDS), "", "")
+    if result["unregistered"]:
+        table.add_row("unregistered", ", ".join(result["unregistered"][:6])
+                      + (" ..." if len(result["unregistered"]) > 6 else ""), "", "")
+    console.print(table)
+    per = Table(title="per image", title_justify="left")
+    for col in ("image", "rotation error (deg)", "centre error"):
+        per.add_column(col, justify="left" if col == "image" else "right")
+    for name, e in result["per_image"].items():
+        per.add_row(name, f"{e['rotation_error_deg']:.4f}", f"{e['center_error']:.4g}")
+    console.print(per)
