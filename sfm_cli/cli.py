@@ -42,10 +42,10 @@ log = logging.getLogger("sfm_cli")
 STAGE_SECTIONS = {
     "detect": ["camera", "detect"],
     "match": ["match"],
-    "bootstrap": ["match", "mapper", "bundle_adjust"],
-    "triangulate": ["match", "mapper", "bundle_adjust"],
-    "register": ["match", "mapper", "bundle_adjust"],
-    "bundle-adjust": ["match", "mapper", "bundle_adjust"],
+    "bootstrap": ["mapper", "bundle_adjust"],
+    "triangulate": ["mapper", "bundle_adjust"],
+    "register": ["mapper", "bundle_adjust"],
+    "bundle-adjust": ["mapper", "bundle_adjust"],
 }
 STAGE_SECTIONS["run"] = list(SECTIONS)
 
@@ -266,21 +266,11 @@ _command("run", _run,
 
 
 # --- inspection -------------------------------------------------------------------------
-def _final_model(ws: Workspace, model: Path | None) -> Path:
-    if model is not None:
-        return model
-    for root in (ws.sparse_root, ws.registered_root):
-        models = Workspace.numbered_models(root)
-        if models:
-            return models[0]
-    raise SfmError(f"{ws.sparse_dir(0)} does not exist: run `sfm run` or `sfm bundle-adjust`")
-
-
 def _info(ws: Workspace, model: Path | None, **_: Any):
     from .io.colmap_model import read_model
     from .scene.statistics import mean_reprojection_error
 
-    path = _final_model(ws, model)
+    path = ws.final_model(model)
     rec = read_model(path)
     total = None
     if ws.features_path.exists():
@@ -310,7 +300,7 @@ def _export(ws: Workspace, model: Path | None, format: str, output: Path, **_: A
     from .io.colmap_model import read_model, write_model
     from .io.ply import write_ply
 
-    rec = read_model(_final_model(ws, model))
+    rec = read_model(ws.final_model(model))
     if format == "ply":
         write_ply(output, rec.xyz, rec.rgb)
     elif format in ("colmap-text", "colmap-bin"):
@@ -328,13 +318,13 @@ _command("info", _info, [_model_param], "Summary table of a model and of the sta
 def _report(ws: Workspace, model: Path | None, output: Path | None, **_: Any):
     from . import report
 
-    return report.run(ws, model=_final_model(ws, model), output=output)
+    return report.run(ws, model=ws.final_model(model), output=output)
 
 
 def _view(ws: Workspace, model: Path | None, **_: Any):
     from . import viewer
 
-    viewer.run(ws, _final_model(ws, model))
+    viewer.run(ws, ws.final_model(model))
 
 
 _command("report", _report,

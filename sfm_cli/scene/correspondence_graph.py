@@ -50,7 +50,7 @@ class CorrespondenceGraph:
         return index + 1
 
 
-def load_correspondence_graph(ws: Workspace, min_inliers: int = 15) -> CorrespondenceGraph:
+def load_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
     features = read_features(ws.require(ws.features_path, "detect"))
     matches = read_matches(ws.require(ws.matches_path, "match"))
     names = sorted(features.images)
@@ -67,7 +67,7 @@ def load_correspondence_graph(ws: Workspace, min_inliers: int = 15) -> Correspon
         if n0 not in index or n1 not in index:
             raise SfmError(f"{ws.matches_path}: pair {n0} {n1} names an image missing from "
                            f"{ws.features_path}: run `sfm match` again")
-        if m.model == "none" or len(m.inliers) < min_inliers:
+        if m.model == "none":  # the match stage's verdict: too few inliers
             continue
         pairs.append(VerifiedPair((index[n0], index[n1]), np.asarray(m.inliers, np.int64),
                                   m.config, int(m.num_h_inliers),

@@ -30,7 +30,7 @@ def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
     timer = Timer()
     output = output or ws.bootstrap_dir
     with timer("load"):
-        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+        graph = load_correspondence_graph(ws)
     mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
     with timer("initialize"):
         pair = initialize(mapper)

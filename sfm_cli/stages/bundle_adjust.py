@@ -32,7 +32,7 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
     if not inputs:
         raise SfmError(f"{model_root}: holds no model folders 0/, 1/, ...: run `sfm register`")
     with timer("load"):
-        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+        graph = load_correspondence_graph(ws)
     # The final pass filters with the stage's own thresholds.
     mapper_opts = copy.copy(opts["mapper"])
     mapper_opts.max_reproj_error = opts["bundle_adjust"].filter_max_reproj_error

@@ -52,7 +52,7 @@ def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
         log: logging.Logger | None = None) -> dict[str, Any]:
     log = log or logging.getLogger("sfm_cli")
     image_files = [images / name for name in list_images(images)]
-    mapper = ["match", "mapper", "bundle_adjust"]
+    mapper = ["mapper", "bundle_adjust"]
     steps = [
         (Step("detect", ["camera", "detect"], [images, *image_files], ws.features_path),
          lambda: detect.run(ws, images, opts, progress=progress)),

@@ -112,7 +112,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
     output_root = output or ws.registered_root
     with timer("load"):
         ws.require(model, "triangulate")
-        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+        graph = load_correspondence_graph(ws)
         mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
         mapper.load_reconstruction(read_model(model))
     with timer("register"):

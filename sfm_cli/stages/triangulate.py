@@ -32,7 +32,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
     output = output or ws.triangulated_dir
     with timer("load"):
         ws.require(model, "bootstrap")
-        graph = load_correspondence_graph(ws, opts["match"].min_inliers)
+        graph = load_correspondence_graph(ws)
         rec_in = read_model(model)
         mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
         mapper.load_reconstruction(rec_in)
