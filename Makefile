@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 SFM := $(VENV)/bin/sfm
 DEMO_WS := work/demo
 
-.PHONY: setup demo test lint accuracy clean
+.PHONY: setup demo test lint bench clean
 
 setup: $(VENV)/.installed
 
@@ -23,8 +23,8 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check sfm_cli tests scripts
 
-accuracy: setup
-	$(PY) scripts/accuracy.py
+bench: setup
+	$(PY) scripts/bench.py --repeat 3
 
 clean:
 	rm -rf work

@@ -212,7 +212,7 @@ files). Each face is warped by its plane-induced homography (`cv2.warpPerspectiv
 
 Checked with pycolmap 4.2.1 (SIFT, exhaustive matching, incremental mapping): all {n} images
 register, with rotation errors below 0.03 degrees, with the known K (`python
-scripts/accuracy.py --datasets sample_data --skip-ours`) and self-calibrated (f = 600.03).
+scripts/bench.py --datasets sample_data`) and self-calibrated (f = 600.03).
 """
 
 

@@ -1,0 +1,219 @@
+"""Benchmark: our pipeline beside pycolmap's, on the same machine in the same run.
+
+    python scripts/bench.py                                   # every set of configs/bench.yaml
+    python scripts/bench.py --datasets strecha-fountain-P11 --settings known_K --repeat 3
+
+For each data set and camera setting of the manifest it runs, alternating and ``--repeat``
+times, ``sfm run`` and ``sfm reference`` (pycolmap's extraction, exhaustive matching and
+incremental mapping with the same camera settings), each in a fresh workspace and as its own
+process tree, so wall time and peak memory (the largest process's RSS) are measured the same
+way for both. It then evaluates both final models against the ground truth with the same code
+(``sfm_cli.evaluation``) and writes ``bench/results.json`` and ``bench/results.md``: per set
+and system the median over repeats of the wall time per stage and in total, the ratio
+ours / pycolmap, peak memory, registered images, rotation and centre errors, AUC@1/3/5/10,
+points and mean reprojection error (our statistic on both models).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sfm_cli.evaluation import evaluate_poses, read_gt
+from sfm_cli.io.colmap_model import read_model
+from sfm_cli.scene.statistics import mean_reprojection_error
+
+ROOT = Path(__file__).resolve().parents[1]
+OUR_STAGES = {"features": ["detect"], "matching": ["match"],
+              "mapping": ["bootstrap", "triangulate", "register", "bundle_adjust"]}
+REFERENCE_STAGES = {"features": "extraction", "matching": "matching", "mapping": "mapping"}
+# Run a command as a child and report its peak RSS: the largest process of its tree.
+PEAK_RSS = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[1:]); "
+            "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
+            "sys.exit(rc)")
+
+
+def camera_args(entry: dict[str, Any], setting: str) -> list[str]:
+    if setting == "no_intrinsics":
+        return []
+    if "intrinsics" in entry:
+        return ["--intrinsics", str(ROOT / entry["intrinsics"]), "--camera-model", "PINHOLE"]
+    return ["--camera-params", entry["camera_params"], "--camera-model", "PINHOLE"]
+
+
+def run_system(system: str, entry: dict[str, Any], setting: str, ws: Path,
+               timeout: float) -> dict[str, Any]:
+    """One run in a fresh workspace: wall time, peak memory, stage times, the model."""
+    if ws.exists():
+        shutil.rmtree(ws)
+    command = "run" if system == "ours" else "reference"
+    cmd = [sys.executable, "-c", PEAK_RSS, sys.executable, "-m", "sfm_cli", command,
+           str(ROOT / entry["images"]), "-w", str(ws), *camera_args(entry, setting), "-q"]
+    start = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - start
+    lines = proc.stderr.strip().splitlines()
+    result: dict[str, Any] = {"wall_s": wall, "peak_mb": int(lines[-1]) / 1024 if lines else None}
+    if proc.returncode != 0:
+        result["error"] = (lines[-2] if len(lines) > 1 else "no output")[:200]
+        return result
+    if system == "ours":
+        result["stages"] = {part: sum(sum((_report(ws, s).get("timings") or {}).values())
+                                      for s in stages) for part, stages in OUR_STAGES.items()}
+        model = ws / "sparse" / "0"
+    else:
+        timings = _report(ws, "reference").get("timings", {})
+        result["stages"] = {part: timings.get(key, float("nan"))
+                            for part, key in REFERENCE_STAGES.items()}
+        model = ws / "reference" / "sparse" / "0"
+    result["model"] = str(model)
+    return result
+
+
+def _report(ws: Path, stage: str) -> dict[str, Any]:
+    path = ws / "reports" / f"{stage}.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def accuracy(model: Path, entry: dict[str, Any]) -> dict[str, Any]:
+    rec = read_model(model)
+    out: dict[str, Any] = {"registered": len(rec.images), "points": rec.num_points,
+                           "reprojection_error": mean_reprojection_error(rec)}
+    if "gt" in entry:
+        gt = read_gt(ROOT / entry["gt"])
+        ev = evaluate_poses({im.name: (im.R, im.t) for im in rec.images.values()}, gt)
+        factor = entry.get("centre_unit", ["", 1.0])[1]
+        out.update(total=ev["num_gt"], rotation_deg=ev["rotation_error_deg"]["median"],
+                   centre=ev["center_error"]["median"] * factor,
+                   auc={str(k): v for k, v in ev["auc"].items()})
+    return out
+
+
+def median(values: list[float]) -> float:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.median(values)) if values else float("nan")
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in runs if "error" not in r]
+    if not ok:
+        return {"error": runs[-1].get("error", "failed"), "repeats": len(runs)}
+    last = ok[-1]
+    return {"repeats": len(ok), "failures": len(runs) - len(ok),
+            "wall_s": median([r["wall_s"] for r in ok]),
+            "stages": {p: median([r["stages"][p] for r in ok]) for p in last["stages"]},
+            "peak_mb": max(r["peak_mb"] or 0 for r in ok),
+            **last["accuracy"]}
+
+
+def fmt(v: Any, digits: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+
+def markdown(results: list[dict[str, Any]]) -> str:
+    head = ["data set", "setting", "system", "features s", "matching s", "mapping s", "total s",
+            "ours / pycolmap", "peak MB", "registered", "rot err deg", "centre err",
+            "AUC@1/3/5/10", "points", "reproj px"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        for system in ("ours", "pycolmap"):
+            s = r[system]
+            cells = [r["dataset"], r["setting"], system]
+            if "error" in s:
+                lines.append("| " + " | ".join(cells + [f"FAILED: {s['error']}"]
+                                               + [""] * (len(head) - 4)) + " |")
+                continue
+            ratio = r.get("ratio") if system == "ours" else None
+            auc = "/".join(f"{s['auc'][k]:.0f}" for k in ("1", "3", "5", "10")) \
+                if "auc" in s else "-"
+            registered = f"{s['registered']}/{s['total']}" if "total" in s else \
+                str(s["registered"])
+            cells += [fmt(s["stages"]["features"], 1), fmt(s["stages"]["matching"], 1),
+                      fmt(s["stages"]["mapping"], 1), fmt(s["wall_s"], 1), fmt(ratio, 2),
+                      fmt(s["peak_mb"], 0), registered, fmt(s.get("rotation_deg"), 3),
+                      "-" if s.get("centre") is None else f"{s['centre']:.3g}", auc,
+                      str(s["points"]), fmt(s["reprojection_error"], 3)]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--manifest", type=Path, default=ROOT / "configs" / "bench.yaml")
+    parser.add_argument("--datasets", nargs="+", metavar="NAME", help="default: all")
+    parser.add_argument("--settings", nargs="+", choices=["known_K", "no_intrinsics"])
+    parser.add_argument("--repeat", type=int, default=3, help="alternating runs of each")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/sfm-bench"))
+    parser.add_argument("--output", type=Path, default=ROOT / "bench")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
+    args = parser.parse_args()
+
+    manifest = yaml.safe_load(args.manifest.read_text())
+    entries = [e for e in manifest["datasets"]
+               if not args.datasets or e["name"] in args.datasets]
+    results = []
+    for entry in entries:
+        if not (ROOT / entry["images"]).is_dir():
+            print(f"skipped {entry['name']}: {ROOT / entry['images']} is absent", file=sys.stderr)
+            continue
+        for setting in entry.get("settings", manifest["settings"]):
+            if args.settings and setting not in args.settings:
+                continue
+            runs: dict[str, list[dict[str, Any]]] = {"ours": [], "pycolmap": []}
+            for k in range(args.repeat):
+                # Alternate which system goes first, so drift in the machine's load is shared.
+                order = ("ours", "pycolmap") if k % 2 == 0 else ("pycolmap", "ours")
+                for system in order:
+                    ws = args.work / f"{entry['name']}-{setting}-{system}"
+                    print(f"{entry['name']} {setting} {system} #{k + 1}", file=sys.stderr,
+                          flush=True)
+                    run = run_system(system, entry, setting, ws, args.timeout)
+                    if "error" not in run:
+                        run["accuracy"] = accuracy(Path(run["model"]), entry)
+                    runs[system].append(run)
+            row: dict[str, Any] = {"dataset": entry["name"], "setting": setting,
+                                   "ours": summarise(runs["ours"]),
+                                   "pycolmap": summarise(runs["pycolmap"]), "runs": runs}
+            if "error" not in row["ours"] and "error" not in row["pycolmap"]:
+                row["ratio"] = row["ours"]["wall_s"] / row["pycolmap"]["wall_s"]
+            results.append(row)
+            _write(args.output, results, args)
+    print(markdown(results))
+    return 0
+
+
+def _write(output: Path, results: list[dict[str, Any]], args: argparse.Namespace) -> None:
+    import pycolmap
+
+    output.mkdir(parents=True, exist_ok=True)
+    machine = {"date": time.strftime("%Y-%m-%d"), "platform": platform.platform(),
+               "python": platform.python_version(), "cpus": _cpu_count(),
+               "pycolmap": pycolmap.__version__, "repeat": args.repeat}
+    (output / "results.json").write_text(json.dumps({"machine": machine, "results": results},
+                                                    indent=1, default=str))
+    (output / "results.md").write_text(
+        f"Measured {machine['date']} on {machine['platform']}, {machine['cpus']} cores, "
+        f"pycolmap {machine['pycolmap']}, median of {args.repeat} alternating repeats "
+        f"(`python scripts/bench.py --repeat {args.repeat}`).\n\n{markdown(results)}\n")
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
