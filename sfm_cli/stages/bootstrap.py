@@ -32,6 +32,7 @@ def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
     with timer("load"):
         graph = load_correspondence_graph(ws)
     mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
+    candidates = len(mapper.find_initial_pairs())
     with timer("initialize"):
         pair = initialize(mapper)
     if pair is None:
@@ -48,7 +49,7 @@ def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
         "timings": timer.seconds,
         "counts": {"images": graph.num_images, "verified_pairs": len(graph.pairs),
                    "tracks": graph.tracks.num_tracks, "points": rec.num_points,
-                   "candidate_pairs": len(mapper.find_initial_pairs()) + 2},
+                   "candidate_pairs": candidates},
         "initial_pair": list(mapper.stats.initial_pair or ()),
         "bundle_adjustment": mapper.stats.global_ba,
         "output": str(output),
