@@ -190,3 +190,8 @@ def test_tracks_are_sorted_by_track(seed):
     assert np.all(np.diff(tracks.elem_track) >= 0)
     assert tracks.track_start[-1] == len(tracks.elem_track)
     assert np.all(tracks.lengths() >= 2)
+
+
+def test_no_matches_make_no_tracks():
+    tracks = build_tracks(np.array([0, 5, 3]), np.zeros((0, 2), np.int64), [])
+    assert tracks.num_tracks == 0 and len(tracks.elem_track) == 0

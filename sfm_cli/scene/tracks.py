@@ -60,7 +60,8 @@ def build_tracks(num_keypoints: np.ndarray, pair_images: np.ndarray,
     order = np.lexsort((nodes, -degree[nodes], node_image[nodes], component[nodes]))
     nodes = nodes[order]
     comp, img = component[nodes], node_image[nodes]
-    first = np.r_[True, (comp[1:] != comp[:-1]) | (img[1:] != img[:-1])]
+    first = np.ones(len(nodes), dtype=bool)
+    first[1:] = (comp[1:] != comp[:-1]) | (img[1:] != img[:-1])
     nodes, comp = nodes[first], comp[first]
     # Components left with a single image are not tracks.
     sizes = np.bincount(comp, minlength=component.max(initial=0) + 1)
