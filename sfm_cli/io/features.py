@@ -270,12 +270,47 @@ def check_features_file(path: Path) -> None:
             ff.image(name, descriptors=False)
 
 
-class FeatureFile:
-    """Lazy read access to features.h5: ``with FeatureFile(p) as ff: ff.image(name)``."""
+class StageFile:
+    """An open HDF5 file of one stage; every error names the file and the stage making it."""
+
+    kind = ""
+    producer = ""
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self._f = open_h5(self.path, KIND, "detect")
+        self._f: h5py.File | None = open_h5(self.path, self.kind, self.producer)
+
+    def _group(self, name: str) -> h5py.Group:
+        g = self._f.get(name)
+        if not isinstance(g, h5py.Group):
+            raise SfmError(f"{self.path} is corrupted (no {name}/ group): "
+                           f"run `sfm {self.producer}`")
+        return g
+
+    def _corrupted(self, err: BaseException) -> SfmError:
+        return SfmError(f"{self.path} is corrupted ({type(err).__name__}: {err}): "
+                        f"run `sfm {self.producer}`")
+
+    def __enter__(self):  # returns the subclass instance
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+class FeatureFile(StageFile):
+    """Lazy read access to features.h5: ``with FeatureFile(p) as ff: ff.image(name)``."""
+
+    kind = KIND
+    producer = "detect"
+
+    def __init__(self, path: Path):
+        super().__init__(path)
         try:
             self._images = self._group("images")
             self._cameras = self._group("cameras")
@@ -288,27 +323,6 @@ class FeatureFile:
         except BaseException:
             self.close()
             raise
-
-    def _group(self, name: str) -> h5py.Group:
-        g = self._f.get(name)
-        if not isinstance(g, h5py.Group):
-            raise SfmError(f"{self.path} is corrupted (no {name}/ group): run `sfm detect`")
-        return g
-
-    def _corrupted(self, err: BaseException) -> SfmError:
-        return SfmError(f"{self.path} is corrupted ({type(err).__name__}: {err}): "
-                        f"run `sfm detect`")
-
-    def __enter__(self) -> FeatureFile:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
 
     def names(self) -> list[str]:
         return sorted(self._index)

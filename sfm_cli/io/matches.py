@@ -51,7 +51,7 @@ import numpy as np
 
 from .. import WORKSPACE_FORMAT_VERSION, __version__
 from ..workspace import SfmError
-from .features import _text, open_h5
+from .features import StageFile, _text
 
 KIND = "matches"
 MODELS = ("E", "F", "H", "none")
@@ -154,17 +154,16 @@ def write_matches(path: Path, pairs: Iterable[PairMatches], options: dict[str, A
     return n
 
 
-class MatchFile:
+class MatchFile(StageFile):
     """Read access to matches.h5: ``with MatchFile(p) as mf: mf.pair(name0, name1)``."""
 
+    kind = KIND
+    producer = "match"
+
     def __init__(self, path: Path):
-        self.path = Path(path)
-        self._f = open_h5(self.path, KIND, "match")
+        super().__init__(path)
         try:
-            g = self._f.get("pairs")
-            if not isinstance(g, h5py.Group):
-                raise SfmError(f"{self.path} is corrupted (no pairs/ group): run `sfm match`")
-            self._pairs = g
+            self._pairs = self._group("pairs")
             self.options = json.loads(_text(self._f.attrs.get("match_options", "{}")))
             self.features_hash = _text(self._f.attrs.get("features_hash", ""))
             self.attrs = {k: self._f.attrs[k] for k in self._f.attrs}
@@ -178,20 +177,6 @@ class MatchFile:
             self.close()
             raise
 
-    def _corrupted(self, err: BaseException) -> SfmError:
-        return SfmError(f"{self.path} is corrupted ({type(err).__name__}: {err}): "
-                        f"run `sfm match`")
-
-    def __enter__(self) -> MatchFile:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if getattr(self, "_f", None) is not None:
-            self._f.close()
-            self._f = None
 
     def keys(self) -> list[tuple[str, str]]:
         return sorted(self._index)
