@@ -40,8 +40,11 @@ from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
 
 # A local adjustment only polishes a neighbourhood that the next global one revisits; as in
-# COLMAP, a few iterations give most of its benefit.
+# COLMAP, a few iterations give most of its benefit. (templeSparseRing with known K: register
+# 2.57 s -> 1.78 s at a tolerance of 1e-3 instead of 1e-6, median rotation error 0.109 ->
+# 0.111 deg.)
 LOCAL_BA_MAX_ITERATIONS = 25
+LOCAL_BA_FUNCTION_TOLERANCE = 1e-3
 
 
 @dataclass
@@ -195,14 +198,15 @@ class IncrementalMapper:
     # --- triangulation --------------------------------------------------------------------
     def triangulate_tracks(self, tracks: np.ndarray) -> int:
         """Triangulate the given (untriangulated) tracks from their valid elements in
-        registered images: DLT, refinement, then the depth, error and angle checks. An
-        element with a large error is rejected and the point re-triangulated once."""
+        registered images: DLT, refinement, then the depth, error and angle checks. The worst
+        element of a point with a large error is rejected and the point re-triangulated, up
+        to twice."""
         tr = self.graph.tracks
         o = self.options
         todo = np.zeros(tr.num_tracks, dtype=bool)
         todo[tracks] = True
         todo &= ~self.triangulated
-        for _ in range(2):
+        for _ in range(3):
             elems = np.flatnonzero(todo[tr.elem_track] & self.registered[tr.elem_image]
                                    & self.elem_valid)
             counts = np.bincount(tr.elem_track[elems], minlength=tr.num_tracks)
@@ -220,8 +224,11 @@ class IncrementalMapper:
             bad = ~(err <= o.max_reproj_error)
             if not bad.any():
                 break
-            # Reject the bad elements and retry their points with the rest.
-            self.elem_valid[elems[bad]] = False
+            # One wrong element spoils the whole point: reject only the worst of each point
+            # and triangulate again from the rest.
+            order = np.lexsort((-np.where(bad, err, -1.0), local))
+            worst = order[np.r_[True, local[order][1:] != local[order][:-1]]]
+            self.elem_valid[elems[worst[bad[worst]]]] = False
         depth_ok = point_depths(X, local, self.R[img], self.t[img]) > 0
         all_front = np.bincount(local, weights=~depth_ok, minlength=len(track_ids)) == 0
         angle = max_triangulation_angle(X, local, self.centers()[img])
@@ -377,7 +384,8 @@ class IncrementalMapper:
         local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
         summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]], free,
                                       refine_intrinsics=False,
-                                      max_iterations=LOCAL_BA_MAX_ITERATIONS)
+                                      max_iterations=LOCAL_BA_MAX_ITERATIONS,
+                                      function_tolerance=LOCAL_BA_FUNCTION_TOLERANCE)
         self.stats.local_ba += 1
         self.filter_observations(np.flatnonzero(local_tracks))
         return summary
@@ -403,8 +411,8 @@ class IncrementalMapper:
 
     def _bundle_adjust(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
                        loss_scale: float | None = None, max_iterations: int | None = None,
-                       fix_points: bool = False, focal_only: bool = False
-                       ) -> dict[str, Any] | None:
+                       fix_points: bool = False, focal_only: bool = False,
+                       function_tolerance: float = 1e-6) -> dict[str, Any] | None:
         if len(obs) == 0:
             return None
         tr = self.graph.tracks
@@ -447,7 +455,8 @@ class IncrementalMapper:
         ba = self.ba_options
         summary = bundle_adjust(problem, BAOptions(
             loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
-            max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations)))
+            max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations),
+            function_tolerance=function_tolerance))
         self.R[img_ids], self.t[img_ids] = problem.R, problem.t
         self.xyz[trk_ids] = problem.points
         if any(len(r) for r in refine_params):
