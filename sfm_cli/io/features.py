@@ -149,7 +149,24 @@ def features_fingerprint(images: Iterable[tuple[str, str]], detect_options: dict
 
 
 # --- writing ------------------------------------------------------------------------------
-class FeatureWriter:
+class _H5Handle:
+    """An open h5py file in ``self._f``, closed once by ``close()`` or a ``with`` block."""
+
+    _f: h5py.File | None = None
+
+    def __enter__(self):  # returns the subclass instance
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+class FeatureWriter(_H5Handle):
     """Write features.h5 one image at a time (bounded memory), the cameras at the end.
 
         with FeatureWriter(tmp, detect_options) as w:
@@ -167,17 +184,6 @@ class FeatureWriter:
         self._f.attrs["sfm_cli_version"] = __version__
         self._f.attrs["detect_options"] = json.dumps(detect_options, sort_keys=True)
         self._images = self._f.create_group("images")
-
-    def __enter__(self) -> FeatureWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
 
     def add(self, im: ImageFeatures) -> None:
         if im.descriptors is None:
@@ -270,7 +276,7 @@ def check_features_file(path: Path) -> None:
             ff.image(name, descriptors=False)
 
 
-class StageFile:
+class StageFile(_H5Handle):
     """An open HDF5 file of one stage; every error names the file and the stage making it."""
 
     kind = ""
@@ -290,17 +296,6 @@ class StageFile:
     def _corrupted(self, err: BaseException) -> SfmError:
         return SfmError(f"{self.path} is corrupted ({type(err).__name__}: {err}): "
                         f"run `sfm {self.producer}`")
-
-    def __enter__(self):  # returns the subclass instance
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
 
 
 class FeatureFile(StageFile):

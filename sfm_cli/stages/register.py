@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from ..io.colmap_model import read_model, write_model
+from ..io.colmap_model import write_model
 from ..options import as_dict
-from ..scene.correspondence_graph import CorrespondenceGraph, load_correspondence_graph
+from ..scene.correspondence_graph import CorrespondenceGraph
 from ..sfm.incremental_mapper import IncrementalMapper
 from ..workspace import Timer, Workspace
 from .bootstrap import initialize
-from .triangulate import triangulate_all
+from .triangulate import load_mapper, triangulate_all
 
 # An image that failed PnP is tried again once it sees this much more of the model.
 RETRY_GROWTH = 1.2
@@ -111,10 +111,8 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
     model = model or ws.triangulated_dir
     output_root = output or ws.registered_root
     with timer("load"):
-        ws.require(model, "triangulate")
-        graph = load_correspondence_graph(ws)
-        mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
-        mapper.load_reconstruction(read_model(model))
+        mapper, _ = load_mapper(ws, opts, model, "triangulate")
+        graph = mapper.graph
     with timer("register"):
         mappers = reconstruct_all(mapper, opts, on_register)
     with timer("write"):

@@ -13,8 +13,20 @@ from typing import Any
 from ..io.colmap_model import read_model, write_model
 from ..options import as_dict
 from ..scene.correspondence_graph import load_correspondence_graph
+from ..scene.reconstruction import Reconstruction
 from ..sfm.incremental_mapper import IncrementalMapper
 from ..workspace import Timer, Workspace
+
+
+def load_mapper(ws: Workspace, opts: dict[str, Any], model: Path, producer: str
+                ) -> tuple[IncrementalMapper, Reconstruction]:
+    """A mapper over the workspace's correspondence graph, holding the model at ``model``."""
+    ws.require(model, producer)
+    rec = read_model(model)
+    mapper = IncrementalMapper(load_correspondence_graph(ws), opts["mapper"],
+                               opts["bundle_adjust"])
+    mapper.load_reconstruction(rec)
+    return mapper, rec
 
 
 def triangulate_all(mapper: IncrementalMapper) -> int:
@@ -31,11 +43,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
     model = model or ws.bootstrap_dir
     output = output or ws.triangulated_dir
     with timer("load"):
-        ws.require(model, "bootstrap")
-        graph = load_correspondence_graph(ws)
-        rec_in = read_model(model)
-        mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
-        mapper.load_reconstruction(rec_in)
+        mapper, rec_in = load_mapper(ws, opts, model, "bootstrap")
     with timer("triangulate"):
         added = triangulate_all(mapper)
     rec = mapper.to_reconstruction()
