@@ -316,6 +316,28 @@ _model_param = _path_param("model", "model folder (default WS/sparse/0)")
 _command("info", _info, [_model_param], "Summary table of a model and of the stage times.")
 
 
+def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any):
+    import json
+
+    from .doctor import print_report, run
+
+    report = run(ws)
+    if as_json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_report(report, Console(highlight=False, soft_wrap=True), quiet=quiet)
+    if not report["consistent"]:
+        raise typer.Exit(1)
+
+
+_command("doctor", _doctor,
+         [inspect.Parameter("as_json", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                            default=typer.Option(False, "--json",
+                                                 help="print the findings as JSON on stdout"))],
+         "Check the workspace's files against each other (versions, corruption, counts, "
+         "stale outputs, leftovers) and say which stage to re-run. Writes nothing.")
+
+
 # --- report and viewer --------------------------------------------------------------------
 def _report(ws: Workspace, model: Path | None, output: Path | None, **_: Any):
     from . import report

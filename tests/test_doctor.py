@@ -1,0 +1,163 @@
+"""`sfm doctor` through the real entry point: a healthy workspace, then one broken file at a
+time; each time the exit code, the file named and the stage to re-run."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from sfm_cli.io.colmap_model import read_model, write_model
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_data"
+K_FILE = SAMPLE / "K.txt"
+
+
+def sfm(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=ROOT)
+
+
+def doctor(ws: Path) -> tuple[int, list[str], str]:
+    """Exit code, the output lines, and the last line (the verdict)."""
+    proc = sfm("doctor", "-w", ws)
+    lines = proc.stdout.strip().splitlines()
+    return proc.returncode, lines, (lines[-1] if lines else proc.stderr)
+
+
+def problems(lines: list[str]) -> list[str]:
+    return [line for line in lines if line.startswith("problem")]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    ws = tmp_path_factory.mktemp("doctor") / "ws"
+    proc = sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", K_FILE, "-q")
+    assert proc.returncode == 0, proc.stderr
+    return ws
+
+
+@pytest.fixture
+def ws(built, tmp_path) -> Path:
+    copy = tmp_path / "ws"
+    shutil.copytree(built, copy)  # copy2: the timestamps are kept
+    return copy
+
+
+def snapshot(root: Path) -> dict[str, float]:
+    return {p.relative_to(root).as_posix(): p.stat().st_mtime_ns for p in root.rglob("*")}
+
+
+def test_healthy_workspace_is_consistent_and_untouched(ws):
+    before = snapshot(ws)
+    code, lines, verdict = doctor(ws)
+    assert code == 0, lines
+    assert verdict == "workspace is consistent"
+    assert not problems(lines)
+    for name in ("features.h5", "matches.h5", "stages/bootstrap/", "stages/triangulated/",
+                 "stages/registered/0/", "sparse/0/", "points.ply"):
+        assert any(line.startswith("ok") and f" {name}:" in line for line in lines), name
+    proc = sfm("doctor", "-w", ws, "--json")
+    report = json.loads(proc.stdout)
+    assert proc.returncode == 0 and report["consistent"] and report["rerun"] is None
+    assert {f["status"] for f in report["findings"]} == {"ok"}
+    assert snapshot(ws) == before, "doctor must write nothing into the workspace"
+
+
+def test_deleted_matches(ws):
+    (ws / "matches.h5").unlink()
+    code, lines, verdict = doctor(ws)
+    assert code == 1
+    assert any("matches.h5" in line and "missing" in line for line in problems(lines))
+    assert verdict.startswith("re-run: sfm match -w")
+
+
+@pytest.mark.parametrize("damage", ["superblock", "dataset"])
+def test_corrupted_features(ws, damage):
+    if damage == "superblock":  # the file no longer opens: detect starts afresh
+        with open(ws / "features.h5", "r+b") as f:
+            f.write(bytes(range(256)) * 16)  # the first 4 KiB
+    else:  # it opens, but one image is unreadable: detect's re-use would stop on it
+        with h5py.File(ws / "features.h5", "r+") as f:
+            del f["images/view03.jpg/colors"]
+    code, lines, verdict = doctor(ws)
+    assert code == 1
+    assert any(" features.h5:" in line and "corrupted" in line for line in problems(lines))
+    assert str(SAMPLE / "images") in verdict  # the folder detect read, from its report
+    if damage == "superblock":
+        assert verdict.startswith("re-run: sfm detect ")
+    else:
+        assert verdict.startswith(f"re-run: rm {ws / 'features.h5'} && sfm detect ")
+
+
+def test_features_of_another_image_subset_make_matches_stale(ws, tmp_path):
+    subset = tmp_path / "subset"
+    subset.mkdir()
+    for src in sorted((SAMPLE / "images").glob("*.jpg"))[:8]:
+        shutil.copy(src, subset / src.name)
+    proc = sfm("detect", subset, "-w", ws, "--intrinsics", K_FILE, "-q")
+    assert proc.returncode == 0, proc.stderr
+    code, lines, verdict = doctor(ws)
+    assert code == 1
+    assert any("matches.h5" in line and "features_hash" in line for line in problems(lines))
+    # The models name view08/view09, which the new features.h5 lacks: later, not earliest.
+    assert any("sparse/0/" in line and "not in features.h5" in line for line in problems(lines))
+    assert verdict.startswith("re-run: sfm match -w") and "sfm detect" not in verdict
+
+
+def test_model_with_a_keypoint_beyond_the_features(ws):
+    model = ws / "stages" / "triangulated"
+    rec = read_model(model)
+    image_id = int(rec.obs_image[0])
+    image = rec.images[image_id]
+    n = len(image.keypoints)
+    image.keypoints = np.vstack([image.keypoints, [[1.0, 1.0]]])
+    rec.obs_keypoint[0] = n  # a keypoint features.h5 does not have
+    write_model(rec, model)
+    code, lines, verdict = doctor(ws)
+    assert code == 1
+    bad = [line for line in problems(lines) if "stages/triangulated/" in line]
+    assert any("point2D" in line and f"point2D {n}" in line for line in bad), lines
+    assert verdict.startswith("re-run: sfm triangulate -w")
+
+
+@pytest.mark.parametrize("target", ["features.h5", "reports/triangulate.json"])
+def test_wrong_format_version(ws, target):
+    if target.endswith(".h5"):
+        with h5py.File(ws / target, "r+") as f:
+            f.attrs["format_version"] = 99
+        version, stage = "99", "detect"
+    else:
+        report = json.loads((ws / target).read_text())
+        report["format_version"] = 0
+        (ws / target).write_text(json.dumps(report))
+        version, stage = "0", "triangulate"
+    code, lines, verdict = doctor(ws)
+    assert code == 1
+    assert any(target in line and f"version {version}" in line for line in problems(lines))
+    assert verdict.startswith(f"re-run: sfm {stage} ")
+
+
+def test_leftover_temporary_files_are_harmless(ws):
+    (ws / ".tmp-matches.h5-4242424").write_bytes(b"half written")
+    (ws / "stages" / ".tmp-bootstrap-4242424").mkdir()
+    (ws / "stages" / ".tmp-bootstrap-4242424" / "cameras.bin").write_bytes(b"x")
+    code, lines, verdict = doctor(ws)
+    assert code == 0, lines
+    assert verdict == "workspace is consistent"
+    leftovers = [line for line in lines if line.startswith("note") and "leftover" in line]
+    assert any(".tmp-matches.h5-4242424" in line for line in leftovers)
+    assert any("stages/.tmp-bootstrap-4242424/" in line for line in leftovers)
+    assert not any("cameras.bin" in line for line in leftovers)  # not inside a leftover
+
+
+def test_missing_workspace(tmp_path):
+    proc = sfm("doctor", "-w", tmp_path / "absent")
+    assert proc.returncode == 1
+    assert "absent" in proc.stderr and "does not exist" in proc.stderr
+    assert not (tmp_path / "absent").exists()
