@@ -129,3 +129,55 @@ def refine_relative_pose(R: np.ndarray, t: np.ndarray, y0: np.ndarray, y1: np.nd
         if np.linalg.norm(step) < 1e-10:
             break
     return R, t
+
+
+def poses_from_homography(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (R, t) candidates (t of unit length) of a homography between normalised points,
+    ``y1 ~ H y0``; none for a homography of a pure rotation (no translation)."""
+    try:
+        _, Rs, ts, _ = cv2.decomposeHomographyMat(np.asarray(H, np.float64), np.eye(3))
+    except cv2.error:
+        return []
+    out = []
+    for R, t in zip(Rs, ts):
+        t = np.asarray(t, np.float64).reshape(3)
+        norm = np.linalg.norm(t)
+        if norm > 1e-9 and np.all(np.isfinite(R)):
+            out.append((np.asarray(R, np.float64), t / norm))
+    return out
+
+
+def prefer_homography_pose(R: np.ndarray, t: np.ndarray, in_front: np.ndarray, y0: np.ndarray,
+                           y1: np.ndarray, threshold: float, seed: int
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pose of an E's candidates, or a homography's when more correspondences fit it.
+
+    ``R, t`` is the pose chosen among the four candidates of an essential matrix and
+    ``in_front`` its cheirality mask over the (E inlier) normalised points ``y0, y1``. When
+    the points lie on a plane, the five-point RANSAC returns either of the two essential
+    matrices the plane allows (both fit every point, as [t]x H = [t]x R for both
+    decompositions of H), and the wrong one's best candidate still has 40-60 % of the points
+    in front: its four candidates do not contain the true pose. The decompositions of a
+    homography fitted to the same points do, and cheirality tells them apart (COLMAP takes
+    the pose of planar pairs from H for this reason). A homography candidate replaces the E
+    pose only when strictly more points satisfy its epipolar constraint (Sampson error <=
+    ``threshold``) and lie in front of both cameras, so a pose from a non-planar scene, which
+    no homography explains, is kept as it is.
+    """
+    best = (R, t, in_front)
+    if len(y0) < 8:
+        return best
+    cv2.setRNGSeed(seed)
+    try:
+        H, _ = cv2.findHomography(y0.astype(np.float64), y1.astype(np.float64), cv2.USAC_MAGSAC,
+                                  threshold, maxIters=10000, confidence=0.9999)
+    except cv2.error:
+        return best
+    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
+        return best
+    for R_h, t_h in poses_from_homography(H):
+        mask = cheirality_mask(R_h, t_h, y0, y1) & \
+            (sampson_error(essential_from_pose(R_h, t_h), y0, y1) <= threshold)
+        if mask.sum() > best[2].sum():
+            best = (R_h, t_h, mask)
+    return best

@@ -34,7 +34,7 @@ from ..geometry.triangulation import (
     refine_points,
     triangulate_dlt,
 )
-from ..geometry.two_view import estimate_essential, pose_from_essential
+from ..geometry.two_view import estimate_essential, pose_from_essential, prefer_homography_pose
 from ..options import BundleOptions, MapperOptions
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
@@ -130,7 +130,8 @@ class IncrementalMapper:
     # --- initial pair ---------------------------------------------------------------------
     def find_initial_pairs(self) -> list[tuple[int, int]]:
         """Candidate initial pairs, best first: many inliers, not explained by a homography,
-        enough triangulation angle, calibrated cameras preferred."""
+        enough triangulation angle, calibrated cameras preferred. Pairs a homography explains
+        come last, and only with a measured angle of at least ``init_min_tri_angle``."""
         o = self.options
         candidates = []
         for p in self.graph.pairs:
@@ -138,16 +139,24 @@ class IncrementalMapper:
             if not (self.allowed[i] and self.allowed[j]) or self.registered[[i, j]].any():
                 continue
             n = len(p.inliers)
-            if n < o.init_min_inliers or p.num_h_inliers > o.init_max_h_ratio * n:
+            if n < o.init_min_inliers:
                 continue
             angle = p.median_tri_angle_deg
+            # H-dominant: a plane seen with a baseline, or a pure rotation (a panorama). As in
+            # COLMAP (which takes planar pairs' pose from H and gates every initial pair by
+            # its triangulation angle), a planar pair may start the model, so that a planar
+            # scene reconstructs; a pure rotation has an angle of ~0 deg (NaN when no point
+            # was in front) and stays out. Planar pairs are tried after all others.
+            planar = p.num_h_inliers > o.init_max_h_ratio * n
+            if planar and not np.isfinite(angle):
+                continue
             if np.isfinite(angle) and angle < o.init_min_tri_angle:
                 continue
             calibrated = all(self.graph.known_intrinsics[int(self.graph.image_camera[k])]
                              for k in (i, j))
             # Angle helps up to ~15 deg; beyond that matches, not geometry, limit accuracy.
             quality = n * min(angle if np.isfinite(angle) else o.init_min_tri_angle, 15.0)
-            candidates.append((not calibrated, -quality, i, j))
+            candidates.append((planar, not calibrated, -quality, i, j))
         return [(i, j) for *_, i, j in sorted(candidates)]
 
     def register_initial_pair(self, i: int, j: int) -> bool:
@@ -163,6 +172,10 @@ class IncrementalMapper:
         if E is None or inliers.sum() < self.options.init_min_inliers:
             return False
         R, t, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
+        # A plane allows two essential matrices and RANSAC may return the wrong one: a
+        # homography's decompositions then fit more points (see prefer_homography_pose).
+        R, t, in_front = prefer_homography_pose(R, t, in_front, y0[inliers], y1[inliers],
+                                                threshold, seed=self.options.seed + 1)
         if in_front.sum() < self.options.init_min_inliers:
             return False
         self.R[i], self.t[i] = np.eye(3), np.zeros(3)

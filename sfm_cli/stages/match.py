@@ -28,7 +28,9 @@ USAC_MAGSAC, see ``USAC_E``):
 - the relative pose comes from cv2.recoverPose on the E inliers and the median triangulation
   angle from the bearing rays of the inliers in front of both cameras (and closer than 1000
   baselines, as COLMAP's cheirality check; OpenCV's default of 50 would leave out the far
-  points of small baselines and overestimate their angle).
+  points of small baselines and overestimate their angle). For a planar_or_panoramic pair the
+  pose is the homography decomposition's instead when more inliers fit it (a plane allows two
+  essential matrices; see :func:`sfm_cli.geometry.two_view.prefer_homography_pose`).
 
 Every RANSAC is seeded from the pair's names (``cv2.setRNGSeed`` before
 each estimation; OpenCV's USAC also starts from a fixed generator state), so a pair's result
@@ -51,6 +53,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import multiprocessing
 import time
 import zlib
@@ -63,6 +66,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..geometry.two_view import essential_from_pose, prefer_homography_pose
 from ..io.features import CameraPrior, FeatureFile
 from ..io.matches import MatchFile, PairMatches, write_matches
 from ..options import MatchOptions
@@ -205,6 +209,20 @@ class VerifyOptions:
     max_iterations: int = MAX_RANSAC_ITERATIONS
 
 
+def ransac_iterations(num_matches: int, min_inliers: int, sample_size: int,
+                      opts: VerifyOptions) -> int:
+    """RANSAC iterations that find, with ``opts.confidence``, a model of ``min_inliers`` of
+    ``num_matches`` if there is one: beyond them a pair with no such model is junk (few
+    putative matches, most of them wrong), and OpenCV would otherwise run all
+    ``max_iterations`` to learn that."""
+    ratio = min(1.0, min_inliers / max(num_matches, 1))
+    p_good = ratio**sample_size
+    if p_good >= 1.0:
+        return 1
+    needed = math.log(1.0 - opts.confidence) / math.log1p(-p_good)
+    return int(max(1, min(opts.max_iterations, math.ceil(needed))))
+
+
 def normalized_points(points: np.ndarray, cam: CameraPrior) -> np.ndarray:
     """COLMAP pixels (N, 2) -> normalised camera coordinates (N, 2), distortion removed."""
     points = np.asarray(points, np.float64).reshape(-1, 2)
@@ -260,7 +278,8 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
 
     if known:
         E, mask_e = _estimate(lambda: cv2.findEssentialMat(
-            y0, y1, eye, USAC_E, opts.confidence, thr_norm, opts.max_iterations), n)
+            y0, y1, eye, USAC_E, opts.confidence, thr_norm,
+            ransac_iterations(n, opts.min_inliers, 5, opts)), n)
         main_model, main_config, main_mask = "E", "calibrated", mask_e
         if E is not None:
             pm.E = E
@@ -273,7 +292,8 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
         main_matrix = E
     else:
         F, mask_f = _estimate(lambda: cv2.findFundamentalMat(
-            p0, p1, USAC_F, opts.max_error, opts.confidence, opts.max_iterations), n)
+            p0, p1, USAC_F, opts.max_error, opts.confidence,
+            ransac_iterations(n, opts.min_inliers, 7, opts)), n)
         main_model, main_config, main_mask, main_matrix = "F", "uncalibrated", mask_f, F
         pm.num_f_inliers = int(mask_f.sum())
         if F is not None:
@@ -283,7 +303,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
                 cv2.setRNGSeed(seed + 1)
                 E, mask_e = _estimate(lambda: cv2.findEssentialMat(
                     y0[f_idx], y1[f_idx], eye, USAC_E, opts.confidence, thr_norm,
-                    opts.max_iterations), len(f_idx))
+                    ransac_iterations(len(f_idx), opts.min_inliers, 5, opts)), len(f_idx))
                 if E is not None:
                     pm.E = E
                     E_idx = f_idx[mask_e]
@@ -292,7 +312,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
     n_main = int(main_mask.sum())
     cv2.setRNGSeed(seed + 2)
     H, mask_h = _estimate(lambda: cv2.findHomography(
-        p0, p1, USAC_H, opts.max_error, maxIters=opts.max_iterations,
+        p0, p1, USAC_H, opts.max_error, maxIters=ransac_iterations(n, opts.min_inliers, 4, opts),
         confidence=opts.confidence), n)
     pm.num_h_inliers = int(mask_h.sum())
     if H is not None:
@@ -319,7 +339,22 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
             R = None
         if R is not None:
             pm.R, pm.t = R, t.reshape(3) / (np.linalg.norm(t) or 1.0)
-            front = E_idx[_mask(mask_pose, len(E_idx))]
+            in_front = _mask(mask_pose, len(E_idx))
+            if pm.model == "H":
+                # A plane allows two essential matrices and the five-point RANSAC may return
+                # the wrong one, whose best candidate has only about half of the points in
+                # front: take the pose from the homography's decompositions when more points
+                # fit it (see prefer_homography_pose). A pure rotation keeps a near-zero
+                # triangulation angle whichever pose is taken (the angle depends on R only).
+                R_h, t_h, in_front_h = prefer_homography_pose(
+                    pm.R, pm.t, in_front, y0[E_idx], y1[E_idx], thr_norm, seed + 3)
+                if R_h is not pm.R:
+                    pm.R, pm.t, in_front = R_h, t_h, in_front_h
+                    pm.E = essential_from_pose(pm.R, pm.t)
+                    if known:
+                        F = K1i.T @ pm.E @ K0i
+                        pm.F = F / (np.linalg.norm(F) or 1.0)
+            front = E_idx[in_front]
             if len(front):
                 angles = triangulation_angles(y0[front], y1[front], pm.R)
                 pm.median_tri_angle_deg = float(np.median(angles))
@@ -423,11 +458,15 @@ def _camera_key(cam: CameraPrior) -> list[Any]:
     return [cam.model, [float(p) for p in cam.params], bool(cam.known)]
 
 
+# Part of every pair's key: a change of the verification's results invalidates re-use.
+VERIFIER_VERSION = 2
+
+
 def pair_key(name0: str, name1: str, hash0: str, hash1: str, cam0: CameraPrior,
              cam1: CameraPrior, detect_options: dict[str, Any],
              match_options: dict[str, Any]) -> str:
     data = [name0, name1, hash0, hash1, _camera_key(cam0), _camera_key(cam1), detect_options,
-            match_options]
+            match_options, VERIFIER_VERSION]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 

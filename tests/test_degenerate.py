@@ -1,0 +1,483 @@
+"""Degenerate two-view geometry on synthetic scenes with known answers.
+
+Every scene is built here with numpy: random 3D points, a known K, world-to-camera poses
+(``x_cam = R X + t``) and pixels in COLMAP's convention (the principal point of a W x H image
+is (W/2, H/2)), with Gaussian keypoint noise. The code under test is the real one: the match
+stage's :func:`verify_pair`, and the mapper (``find_initial_pairs``, ``register_initial_pair``
+and, for the multi-view cases, the stage functions bootstrap -> triangulate -> register ->
+bundle-adjust) on a workspace written with the project's own writers (features.h5 and
+matches.h5, the matches being the verdicts of ``verify_pair``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
+from sfm_cli.io.colmap_model import read_model
+from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
+from sfm_cli.io.matches import PairMatches, write_matches
+from sfm_cli.options import default_options
+from sfm_cli.scene.correspondence_graph import load_correspondence_graph
+from sfm_cli.sfm.incremental_mapper import IncrementalMapper
+from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
+from sfm_cli.stages.match import VerifyOptions, verify_pair
+from sfm_cli.workspace import SfmError, Workspace
+
+W, H = 640, 480
+FOCAL = 500.0
+K = np.array([[FOCAL, 0.0, W / 2], [0.0, FOCAL, H / 2], [0.0, 0.0, 1.0]])
+NOISE_PX = 0.7
+VERIFY = VerifyOptions(max_error=4.0)  # the match stage's default threshold
+
+
+# --- synthetic scenes -----------------------------------------------------------------------
+def look_at(C: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t) of a camera at C looking at target (world y down, as images)."""
+    C, target = np.asarray(C, float), np.asarray(target, float)
+    z = target - C
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ C
+
+
+def project(R: np.ndarray, t: np.ndarray, X: np.ndarray, focal: float = FOCAL
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) of world points and whether each is in front and inside the image."""
+    Xc = X @ R.T + t
+    z = Xc[:, 2]
+    uv = focal * Xc[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None] + [W / 2, H / 2]
+    inside = (z > 0.1) & (uv[:, 0] >= 1) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 1) \
+        & (uv[:, 1] <= H - 1)
+    return uv, inside
+
+
+@dataclass
+class View:
+    name: str
+    R: np.ndarray
+    t: np.ndarray
+    keypoints: np.ndarray  # (N, 2) noisy pixels
+    point: np.ndarray  # (N,) index of the 3D point each keypoint observes
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def make_views(X: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]], rng,
+               noise: float = NOISE_PX, focal: float = FOCAL) -> list[View]:
+    """Each camera sees the points inside its image, keypoints in a shuffled order."""
+    views = []
+    for k, (R, t) in enumerate(poses):
+        uv, inside = project(R, t, X, focal)
+        idx = rng.permutation(np.flatnonzero(inside))
+        kp = uv[idx] + rng.normal(0, noise, (len(idx), 2))
+        views.append(View(f"im{k:02d}.png", R, t, kp, idx))
+    return views
+
+
+def true_matches(v0: View, v1: View) -> np.ndarray:
+    """(K, 2) keypoint indices of the points both views observe."""
+    common, i0, i1 = np.intersect1d(v0.point, v1.point, return_indices=True)
+    return np.column_stack([i0, i1]).astype(np.int32)
+
+
+def camera(focal: float = FOCAL, known: bool = True) -> CameraPrior:
+    if known:
+        return CameraPrior(1, "PINHOLE", W, H, [focal, focal, W / 2, H / 2], "intrinsics_file",
+                           True)
+    return CameraPrior(1, "SIMPLE_RADIAL", W, H, [focal, W / 2, H / 2, 0.0], "default", False)
+
+
+def verify(v0: View, v1: View, putative: np.ndarray, cam: CameraPrior, seed: int = 3
+           ) -> PairMatches:
+    """The match stage's verification of one pair."""
+    return verify_pair(v0.keypoints, v1.keypoints, putative, cam, cam, VERIFY, seed,
+                       v0.name, v1.name)
+
+
+def relative_pose(v0: View, v1: View) -> tuple[np.ndarray, np.ndarray]:
+    """The true relative pose x1 = R x0 + t, t of unit length (zero for no baseline)."""
+    R = v1.R @ v0.R.T
+    t = v1.t - R @ v0.t
+    n = np.linalg.norm(t)
+    return R, t / n if n > 1e-12 else t
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def pose_errors(pm: PairMatches, v0: View, v1: View) -> tuple[float, float]:
+    """(rotation error, baseline direction error) in degrees of a verified pair's pose."""
+    R, t = relative_pose(v0, v1)
+    return float(rotation_angle_deg(pm.R, R)), angle_deg(pm.t, t)
+
+
+def write_workspace(root: Path, views: list[View], cam: CameraPrior,
+                    pairs: dict[tuple[int, int], np.ndarray] | None = None) -> Workspace:
+    """features.h5 and matches.h5 of the views, the matches verified by ``verify_pair``.
+
+    ``pairs`` maps (i, j) to putative matches; by default every pair with its true matches.
+    """
+    ws = Workspace(root)
+    ws.root.mkdir(parents=True, exist_ok=True)
+    if pairs is None:
+        pairs = {(i, j): true_matches(views[i], views[j])
+                 for i in range(len(views)) for j in range(i + 1, len(views))}
+    images = []
+    for k, v in enumerate(views):
+        n = len(v.keypoints)
+        kp = np.column_stack([v.keypoints, np.ones(n), np.zeros(n)]).astype(np.float32)
+        images.append(ImageFeatures(v.name, W, H, f"hash{k}", 1, float("nan"), kp,
+                                    np.zeros((n, 128), np.uint8), np.full((n, 3), 128, np.uint8)))
+    with ws.atomic_path(ws.features_path) as tmp:
+        features_hash = write_features(tmp, images, {1: cam}, {"synthetic": True})
+    verdicts = [verify(views[i], views[j], putative, cam, seed=7 + 31 * i + j)
+                for (i, j), putative in sorted(pairs.items())]
+    with ws.atomic_path(ws.matches_path) as tmp:
+        write_matches(tmp, verdicts, {"synthetic": True}, features_hash)
+    return ws
+
+
+def options(**mapper):
+    opts = default_options()
+    for key, value in mapper.items():
+        setattr(opts["mapper"], key, value)
+    return opts
+
+
+def mapper_of(ws: Workspace, opts=None) -> IncrementalMapper:
+    opts = opts or options()
+    return IncrementalMapper(load_correspondence_graph(ws), opts["mapper"], opts["bundle_adjust"])
+
+
+def reconstruct(ws: Workspace, opts=None):
+    """The pipeline's stages after matching: bootstrap, triangulate, register, bundle-adjust."""
+    opts = opts or options()
+    boot = bootstrap.run(ws, opts)
+    triangulate.run(ws, opts)
+    register.run(ws, opts)
+    bundle_adjust.run(ws, opts)
+    return boot, read_model(ws.sparse_dir(0))
+
+
+def model_errors(rec, views: list[View]) -> tuple[float, float]:
+    """Worst relative-rotation error and worst error of the centres (after a similarity
+    alignment, relative to the extent of the true centres) over the registered images."""
+    by_name = {v.name: v for v in views}
+    ims = sorted(rec.images.values(), key=lambda im: im.name)
+    rot = max(float(rotation_angle_deg(a.R @ b.R.T, by_name[a.name].R @ by_name[b.name].R.T))
+              for a in ims for b in ims if a.name < b.name)
+    from sfm_cli.geometry.similarity import align_similarity
+
+    C_est = np.array([-im.R.T @ im.t for im in ims])
+    C_true = np.array([by_name[im.name].center for im in ims])
+    s, R, t = align_similarity(C_est, C_true)
+    err = np.linalg.norm(C_est @ R.T * s + t - C_true, axis=1)
+    extent = np.linalg.norm(C_true - C_true.mean(0), axis=1).max()
+    return rot, float(err.max() / extent)
+
+
+def inlier_flags(putative: np.ndarray, pm: PairMatches) -> np.ndarray:
+    """Per putative match, whether the verification kept it."""
+    kept = {(int(a), int(b)) for a, b in pm.inliers}
+    return np.array([(int(a), int(b)) in kept for a, b in putative])
+
+
+def box_scene(rng, n=600):
+    return rng.uniform([-4, -3, 6], [4, 3, 12], (n, 3))
+
+
+# --- (a) pure rotation ----------------------------------------------------------------------
+def rotation_scene():
+    """Cameras 0 and 1 share their centre (10 deg apart); camera 2 has a 1.5 m baseline."""
+    rng = np.random.default_rng(0)
+    X = box_scene(rng)
+    poses = [look_at([0, 0, 0], [0, 0, 9]), look_at([0, 0, 0], [1.5, 0.3, 9]),
+             look_at([1.5, 0, 0.2], [0, 0, 9])]
+    return make_views(X, poses, rng)
+
+
+def test_pure_rotation_pair_is_panoramic_and_does_not_bootstrap(tmp_path):
+    """The pure-rotation pair has by far the most matches (the proper pairs keep 200), is
+    classified H-dominant with a near-zero triangulation angle, is not a candidate initial
+    pair, fails when forced, and the bootstrap takes a pair with a baseline."""
+    views = rotation_scene()
+    cam = camera()
+    pm = verify(views[0], views[1], true_matches(views[0], views[1]), cam)
+    assert pm.model == "H" and pm.config == "planar_or_panoramic"
+    assert pm.num_inliers > 0.95 * len(true_matches(views[0], views[1]))
+    assert pm.median_tri_angle_deg < 0.5  # rays are parallel after the rotation
+    assert rotation_angle_deg(pm.R, relative_pose(views[0], views[1])[0]) < 0.5
+
+    pairs = {(0, 1): true_matches(views[0], views[1]),
+             (0, 2): true_matches(views[0], views[2])[:200],
+             (1, 2): true_matches(views[1], views[2])[:200]}
+    ws = write_workspace(tmp_path / "ws", views, cam, pairs)
+    mapper = mapper_of(ws)
+    by_images = {p.images: p for p in mapper.graph.pairs}
+    assert len(by_images[(0, 1)].inliers) > 2 * len(by_images[(0, 2)].inliers)
+    candidates = mapper.find_initial_pairs()
+    assert (0, 1) not in candidates and candidates
+    assert not mapper.register_initial_pair(0, 1)  # forced: the angle check refuses it
+    assert not mapper.registered.any() and not mapper.triangulated.any()
+    pair = bootstrap.initialize(mapper)
+    assert pair in {(0, 2), (1, 2)}
+    i, j = pair
+    R_rel = mapper.R[j] @ mapper.R[i].T
+    R_true, t_true = relative_pose(views[i], views[j])
+    assert rotation_angle_deg(R_rel, R_true) < 0.5
+    assert angle_deg(mapper.t[j] - R_rel @ mapper.t[i], t_true) < 2.0
+
+
+def test_panorama_alone_is_refused_with_a_clear_error(tmp_path):
+    """Three cameras with one centre: no pair can start a model, and the stage says why."""
+    rng = np.random.default_rng(1)
+    X = box_scene(rng)
+    views = make_views(X, [look_at([0, 0, 0], target) for target in
+                           ([0, 0, 9], [1.2, 0, 9], [0.4, 1.0, 9])], rng)
+    ws = write_workspace(tmp_path / "ws", views, camera())
+    graph = load_correspondence_graph(ws)
+    assert len(graph.pairs) == 3
+    assert all(p.config == "planar_or_panoramic" for p in graph.pairs)
+    assert mapper_of(ws).find_initial_pairs() == []
+    with pytest.raises(SfmError, match="no image pair is a good initial pair.*no baseline"):
+        bootstrap.run(ws, options())
+
+
+# --- (b) planar scene -----------------------------------------------------------------------
+def planar_scene(seed: int = 0, n: int = 800):
+    """Points on a tilted plane 8 m away, six cameras spread over 4 m looking at it."""
+    rng = np.random.default_rng(seed)
+    normal = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    a = np.cross(normal, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    X = np.array([0, 0, 8.0]) + rng.uniform(-5, 5, (n, 1)) * a + rng.uniform(-4, 4, (n, 1)) * b
+    poses = [look_at([-2.0 + 0.8 * k, 0.3 * np.sin(k), 0.4 * np.cos(k)], [0.1 * k, 0, 8.0])
+             for k in range(6)]
+    return X, make_views(X, poses, rng)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_planar_pairs_give_the_true_relative_pose(seed):
+    """With known K every pair of the plane is H-dominant and its verified pose is the true
+    one. Before the homography candidates were weighed, pairs (0, 3), (0, 5) and (2, 3) got
+    the other essential matrix a plane allows (rotation errors of 5-29 deg)."""
+    _, views = planar_scene(seed)
+    cam = camera()
+    for i, j in [(0, 1), (0, 3), (0, 5), (2, 3), (1, 4)]:
+        pm = verify(views[i], views[j], true_matches(views[i], views[j]), cam)
+        assert pm.config == "planar_or_panoramic", (i, j)
+        rot, direction = pose_errors(pm, views[i], views[j])
+        assert rot < 1.0 and direction < 3.0, (i, j, rot, direction)
+        C_i, C_j = views[i].center, views[j].center
+        X_mid = np.array([0.05 * (i + j), 0, 8.0])
+        true_angle = angle_deg(X_mid - C_i, X_mid - C_j)
+        assert abs(pm.median_tri_angle_deg - true_angle) < 0.3 * true_angle + 0.5, (i, j)
+
+
+def test_planar_scene_reconstructs_from_a_planar_pair(tmp_path):
+    """A scene that is all plane has only H-dominant pairs; as in COLMAP, a planar pair with
+    enough triangulation angle starts the model, and all six views are recovered."""
+    _, views = planar_scene(0)
+    ws = write_workspace(tmp_path / "ws", views, camera())
+    boot, rec = reconstruct(ws)
+    graph = load_correspondence_graph(ws)
+    names = tuple(boot["initial_pair"])
+    pair = next(p for p in graph.pairs if tuple(graph.names[k] for k in p.images) == names)
+    assert pair.config == "planar_or_panoramic"
+    assert len(rec.images) == len(views)
+    rot, centre = model_errors(rec, views)
+    assert rot < 0.5 and centre < 0.02
+
+
+# --- (c) forward motion ---------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1])
+def test_forward_motion(seed, tmp_path):
+    """Camera 1 moves 2 m along the optical axis: the epipole is inside the image, near
+    its centre; the pose and the points (in front of both cameras) are recovered."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-5, -4, 5], [5, 4, 14], (800, 3))
+    R1 = angle_axis_to_rotmat(np.array([0.01, -0.02, 0.015]))
+    C1 = np.array([0.05, -0.03, 2.0])
+    views = make_views(X, [(np.eye(3), np.zeros(3)), (R1, -R1 @ C1)], rng)
+    epipole, inside = project(np.eye(3), np.zeros(3), C1[None])
+    assert inside[0] and np.linalg.norm(epipole[0] - [W / 2, H / 2]) < 50
+    matches = true_matches(*views)
+    pm = verify(views[0], views[1], matches, camera())
+    assert pm.config == "calibrated"
+    rot, direction = pose_errors(pm, *views)
+    assert rot < 1.0 and direction < 5.0
+    assert pm.num_inliers > 0.95 * len(matches)
+
+    ws = write_workspace(tmp_path / "ws", views, camera())
+    # The angles of forward motion are small (median ~3.7 deg): below the default 4 deg.
+    mapper = mapper_of(ws, options(init_min_tri_angle=2.0))
+    assert mapper.find_initial_pairs() == [(0, 1)]
+    assert mapper.register_initial_pair(0, 1)
+    R_true, t_true = relative_pose(*views)
+    assert rotation_angle_deg(mapper.R[1], R_true) < 1.0
+    assert angle_deg(mapper.t[1], t_true) < 5.0
+    Xs = mapper.xyz[mapper.triangulated]
+    assert len(Xs) > 0.8 * len(matches)
+    assert np.all(Xs[:, 2] > 0) and np.all((Xs @ mapper.R[1].T + mapper.t[1])[:, 2] > 0)
+    # The structure is right too, up to the scale of the unit baseline.
+    obs = mapper.observations()
+    tr = mapper.graph.tracks
+    obs = obs[tr.elem_image[obs] == 0]
+    truth = X[views[0].point[tr.elem_kp[obs]]]
+    est = mapper.xyz[tr.elem_track[obs]] * np.linalg.norm(C1)
+    assert np.median(np.linalg.norm(est - truth, axis=1) / truth[:, 2]) < 0.02
+
+
+# --- (d) focal prior wrong by a factor 2 ----------------------------------------------------
+def test_focal_prior_twice_the_truth_is_refined(tmp_path):
+    """Uncalibrated (the camera is not ``known``), prior focal 1000 px for a true 500 px:
+    verification, bootstrap, triangulation, registration and bundle adjustment (the stage
+    functions) bring the shared focal back to within 1 % of the truth."""
+    rng = np.random.default_rng(0)
+    target = np.array([0, 0, 10.0])
+    X = rng.uniform([-2.5, -2, -2.5], [2.5, 2, 2.5], (900, 3)) + target
+    poses = []
+    for k in range(8):
+        a = np.radians(-35 + 10 * k)
+        C = target + 10 * np.array([np.sin(a), 0.1 * np.sin(3 * a), -np.cos(a)])
+        poses.append(look_at(C, target + rng.normal(0, 0.3, 3)))
+    views = make_views(X, poses, rng)
+    prior = camera(2 * FOCAL, known=False)
+    ws = write_workspace(tmp_path / "ws", views, prior)
+    assert not load_correspondence_graph(ws).known_intrinsics[1]
+    _, rec = reconstruct(ws)
+    assert len(rec.images) == len(views)
+    focal = rec.cameras[1].params[0]
+    assert abs(focal / FOCAL - 1) < 0.01, focal
+    rot, centre = model_errors(rec, views)
+    assert rot < 0.5 and centre < 0.02
+
+
+# --- (e) 30 % outliers ----------------------------------------------------------------------
+@pytest.mark.parametrize("known", [True, False])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_thirty_percent_outliers_are_rejected(seed, known):
+    rng = np.random.default_rng(seed)
+    views = make_views(box_scene(rng), [look_at([0, 0, 0], [0, 0, 9]),
+                                        look_at([1.5, 0.2, 0.3], [0, 0, 9])], rng)
+    good = true_matches(*views)
+    n_out = int(round(0.3 / 0.7 * len(good)))  # 30 % of all the putative matches
+    bad = np.column_stack([rng.integers(0, len(v.keypoints), n_out) for v in views])
+    putative = np.vstack([good, bad]).astype(np.int32)
+    planted = np.r_[np.zeros(len(good), bool), np.ones(n_out, bool)]
+    planted &= views[0].point[putative[:, 0]] != views[1].point[putative[:, 1]]
+    order = rng.permutation(len(putative))
+    putative, planted = putative[order], planted[order]
+    assert 0.28 < planted.mean() < 0.31
+    pm = verify(views[0], views[1], putative, camera(known=known))
+    assert pm.config == ("calibrated" if known else "uncalibrated")
+    kept = inlier_flags(putative, pm)
+    # Random matches within the 4 px threshold of their epipolar line cannot be told from
+    # inliers: about 4 % of them here.
+    assert (~kept[planted]).mean() >= 0.9
+    assert kept[~planted].mean() >= 0.97
+    rot, direction = pose_errors(pm, *views)
+    assert rot < 1.0 and direction < 3.0
+
+
+# --- (f) repeated structure -----------------------------------------------------------------
+PERIOD = 1.2
+
+
+def facade(rng, along: str, n_cell: int = 60, copies: int = 9):
+    """A 40 cm deep relief of ``n_cell`` random points repeated ``copies`` times with a
+    period of 1.2 m along x (``along="x"``, the direction the cameras move in) or y, 10 m
+    away. Point ``p`` of copy ``m`` has index ``m * n_cell + p``."""
+    cell = rng.uniform([0, -2.5, -0.4], [PERIOD, 2.5, 0.4], (n_cell, 3))
+    X = np.concatenate([cell + [PERIOD * (m - copies // 2) - PERIOD / 2, 0, 10]
+                        for m in range(copies)])
+    return X if along == "x" else X[:, [1, 0, 2]]
+
+
+def shifted_matches(v0: View, v1: View, n_cell: int, fraction: float, rng
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The true matches with ``fraction`` of them replaced by the same point of the next
+    copy: consistent (they are a rigid motion of the scene) but wrong. Returns the
+    matches and which ones are wrong."""
+    index1 = {int(p): k for k, p in enumerate(v1.point)}
+    matches, wrong = [], []
+    for a, b in true_matches(v0, v1):
+        q = int(v0.point[a]) + n_cell
+        if rng.random() < fraction and q in index1:
+            matches.append((a, index1[q]))
+            wrong.append(True)
+        else:
+            matches.append((a, b))
+            wrong.append(False)
+    return np.array(matches, np.int32), np.array(wrong)
+
+
+def facade_views(along: str, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = facade(rng, along)
+    poses = [look_at([0.9 * k - 2.2, 0.1 * np.sin(k), 0.2 * np.cos(k)],
+                     [0.5 * (0.9 * k - 2.2), 0, 10]) for k in range(6)]
+    return make_views(X, poses, rng), rng
+
+
+def test_repeated_structure_along_the_baseline_is_not_detected_by_two_views():
+    """Known limitation, stated as what happens: shifted by one period ALONG the baseline,
+    a wrong match lies on (within a pixel or two of) its epipolar line, so no two-view test
+    can reject it: the verification keeps them all as inliers. They hardly bias the pose
+    (they fit the true epipolar geometry), but they would triangulate at a wrong depth; only
+    other views reject them (see the mapper test below)."""
+    views, rng = facade_views("x")
+    putative, wrong = shifted_matches(views[0], views[2], 60, 0.4, rng)
+    assert wrong.mean() > 0.3
+    pm = verify(views[0], views[2], putative, camera())
+    kept = inlier_flags(putative, pm)
+    assert kept[wrong].mean() > 0.9  # accepted: the limitation
+    rot, direction = pose_errors(pm, views[0], views[2])
+    assert rot < 1.5 and direction < 5.0
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: on a shallow (near-planar) "
+                   "repeated facade an essential matrix 10 deg off explains the true and the "
+                   "period-shifted matches together (90 % of all) better than the true one "
+                   "explains its 60 %: RANSAC takes the wrong geometry")
+def test_repeated_structure_across_the_baseline_is_rejected_by_two_views():
+    """Shifted by one period ACROSS the baseline, the wrong matches are off their epipolar
+    lines by far more than the threshold for a deep scene, but this facade is only 40 cm
+    deep at 10 m: not handled, the pair's pose is wrong by ~10 deg (rotation) and ~90 deg
+    (baseline direction), while the mapper still gets the model right (next test)."""
+    views, rng = facade_views("y")
+    putative, wrong = shifted_matches(views[0], views[2], 60, 0.4, rng)
+    pm = verify(views[0], views[2], putative, camera())
+    assert (~inlier_flags(putative, pm)[wrong]).mean() >= 0.9
+    rot, direction = pose_errors(pm, views[0], views[2])
+    assert rot < 1.0 and direction < 5.0
+
+
+@pytest.mark.parametrize("along", ["x", "y"])
+def test_repeated_structure_does_not_spoil_the_model(along, tmp_path):
+    """Six views of the repeated facade; pair (0, 2) has 40 % period-shifted matches (and,
+    across the baseline, a wrong verified pose). The other pairs constrain every view: the
+    model has every camera within 1 deg and 3 % of the true poses. What this does not show:
+    a scene where the wrong matches are in the majority of several pairs, which no
+    verification or mapper step here would detect."""
+    views, rng = facade_views(along)
+    pairs = {(i, j): true_matches(views[i], views[j])
+             for i in range(len(views)) for j in range(i + 1, len(views))}
+    pairs[(0, 2)], _ = shifted_matches(views[0], views[2], 60, 0.4, rng)
+    ws = write_workspace(tmp_path / "ws", views, camera(), pairs)
+    _, rec = reconstruct(ws)
+    assert len(rec.images) == len(views)
+    rot, centre = model_errors(rec, views)
+    assert rot < 1.0 and centre < 0.03
