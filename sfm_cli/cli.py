@@ -212,8 +212,12 @@ def _register(ws: Workspace, opts: dict[str, Any], input: Path | None, output: P
 
     with make_progress(quiet) as progress:
         task = progress.add_task("registering images", total=None)
-        return register.run(ws, opts, model=input, output=output, text=text,
-                            on_register=lambda _: progress.advance(task))
+        report = register.run(ws, opts, model=input, output=output, text=text,
+                              on_register=lambda _: progress.advance(task))
+    message = register.unregistered_message(report, ws.report_path("register"))
+    if message:
+        log.warning("%s", message)
+    return report
 
 
 def _bundle_adjust(ws: Workspace, opts: dict[str, Any], input: Path | None,

@@ -47,6 +47,12 @@ class Workspace:
         return self.root / "features.h5"
 
     @property
+    def detect_checkpoint_dir(self) -> Path:
+        """One file per image detected by an unfinished `sfm detect` (removed once
+        features.h5 is complete), so that an interrupted run resumes."""
+        return self.root / "checkpoints" / "detect"
+
+    @property
     def matches_path(self) -> Path:
         return self.root / "matches.h5"
 
@@ -102,15 +108,57 @@ class Workspace:
         for root in (self.sparse_root, self.registered_root):
             models = self.numbered_models(root)
             if models:
+                self.check_version(models[0])
                 return models[0]
         raise SfmError(f"{self.sparse_dir(0)} does not exist: run `sfm run` or "
                        "`sfm bundle-adjust`")
 
     def require(self, path: Path, producer: str) -> Path:
-        """Return ``path`` if it exists, else raise an error naming the stage that makes it."""
+        """Return ``path`` if it exists, else raise an error naming the stage that makes it.
+
+        A model folder of the layout (``stages/...``, ``sparse/``) must also have been
+        written by this layout version, as its stage report records (see check_version)."""
         if not path.exists():
             raise MissingInputError(path, producer)
+        self.check_version(path)
         return path
+
+    def _stage_outputs(self) -> dict[str, tuple[Path, str]]:
+        """report name -> (the model folder it describes, the command that writes it)."""
+        return {"bootstrap": (self.bootstrap_dir, "bootstrap"),
+                "triangulate": (self.triangulated_dir, "triangulate"),
+                "register": (self.registered_root, "register"),
+                "bundle_adjust": (self.sparse_root, "bundle-adjust")}
+
+    def check_version(self, path: Path) -> None:
+        """Raise SfmError if ``path`` is (inside) a model folder of this workspace whose stage
+        report was written by another layout version, or is unreadable. The model's point
+        tracks index keypoints of features.h5, so a model of another layout would be misread.
+        A folder without a report (a model from elsewhere) is not checked."""
+        try:
+            path = Path(path).resolve()
+        except OSError:
+            return
+        for stage, (folder, command) in self._stage_outputs().items():
+            folder = folder.resolve()
+            if path != folder and folder not in path.parents:
+                continue
+            report_path = self.report_path(stage)
+            if not report_path.exists():
+                return
+            try:
+                found = json.loads(report_path.read_text()).get("format_version")
+            except (OSError, ValueError, AttributeError) as err:
+                raise SfmError(f"{report_path} (the report of {folder}) is corrupted "
+                               f"({err}): re-run `sfm {command}`") from err
+            if found != WORKSPACE_FORMAT_VERSION:
+                found_text = ("records no layout version" if found is None else
+                              f"records layout version {found}")
+                raise SfmError(f"{folder} was written by another version of sfm-cli: "
+                               f"{report_path} {found_text}, this sfm-cli reads layout "
+                               f"version {WORKSPACE_FORMAT_VERSION}: re-run `sfm {command}` "
+                               f"(or `sfm run --force`)")
+            return
 
     # --- writing ------------------------------------------------------------------------
     @contextlib.contextmanager

@@ -19,7 +19,7 @@ from sfm_cli.io.features import (
     read_features,
     read_intrinsics_file,
 )
-from sfm_cli.io.images import list_images, read_image
+from sfm_cli.io.images import jpeg_reduction, list_images, read_image
 from sfm_cli.io.matches import check_matches_file, pair_group_name, read_matches
 from sfm_cli.options import CameraOptions, default_options
 from sfm_cli.stages import detect, match
@@ -146,7 +146,10 @@ def test_detect_skips_bad_files_and_writes_features(scene):
     assert fs.images["tiny.png"].num_keypoints == 0
     assert report["counts"]["keypoints_total"] == sum(im.num_keypoints for im in
                                                       fs.images.values())
-    assert set(report["timings"]) == {"list", "hash", "reuse", "detect", "cameras", "write"}
+    assert set(report["timings"]) == {"list", "hash", "reuse", "resume", "detect", "checkpoint",
+                                      "cameras", "write"}
+    assert report["counts"]["resumed"] == 0 and report["exif_orientation"] == {}
+    assert not scene["ws"].detect_checkpoint_dir.exists()  # removed once features.h5 is
     assert scene["ws"].report_path("detect").exists()
     with h5py.File(scene["ws"].features_path, "r") as f:
         assert f.attrs["format_version"] == WORKSPACE_FORMAT_VERSION
@@ -257,6 +260,55 @@ def test_keypoints_in_colmap_convention_at_full_resolution(tmp_path):
         assert d_full < 0.05
         assert d_half < 0.3
         assert 0.8 < s_half / s_full < 1.25  # the scale is in full-resolution pixels too
+
+
+def test_jpeg_reduction_choice():
+    # the largest of 2, 4, 8 keeping the larger side >= max_image_size, only from 2x larger
+    assert jpeg_reduction(12000, 9000, 3200) == 2
+    assert jpeg_reduction(12000, 9000, 1600) == 4
+    assert jpeg_reduction(9000, 12000, 1000) == 8
+    assert jpeg_reduction(12000, 9000, 1500) == 8  # exactly 1500 after reduction
+    assert jpeg_reduction(12001, 9000, 1501) == 8  # ceil(12001 / 8) = 1501
+    assert jpeg_reduction(6399, 4000, 3200) == 1  # less than twice as large
+    assert jpeg_reduction(640, 480, 3200) == 1
+
+
+def test_reduced_jpeg_decoding_keeps_the_keypoint_convention(tmp_path):
+    """A JPEG decoded at 1/r (libjpeg's DCT scaling) maps pixel centres as x_full = x_r * r.
+
+    The size is not a multiple of 8, so w / ceil(w / r) would be off by up to 0.9 px at the
+    right edge, and leaving out the +0.5 by 0.5 * (r - 1) px.
+    """
+    w, h = 2403, 1801
+    centres = [(400, 300), (1203, 901), (1900, 500), (700, 1500), (2100, 1400)]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.full((h, w), 200.0, np.float32)
+    for cx, cy in centres:
+        img -= 150 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 16.0 ** 2))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    images = tmp_path / "images"
+    images.mkdir()
+    write_rgb(images / "blobs.jpg", np.dstack([img] * 3), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cv2.imwrite(str(images / "gray.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cv2.imwrite(str(images / "full.png"), img)  # decoded at full resolution, the reference
+    # 601: reduced by 4 to exactly 601 x 451; 450: by 4, then resized; 301: by 8
+    for max_size, r in ((601, 4), (450, 4), (301, 8)):
+        ws = Workspace(tmp_path / f"ws{max_size}")
+        report = detect.run(ws, images, opts_with(detect__jobs=1,
+                                                  detect__max_image_size=max_size))
+        assert report["reduced_decoding"] == {"blobs.jpg": r, "gray.jpg": r}
+        fs = read_features(ws.features_path)
+        ref = fs.images["full.png"].keypoints
+        for name in ("blobs.jpg", "gray.jpg"):
+            im = fs.images[name]
+            assert (im.width, im.height) == (w, h)
+            for cx, cy in centres:
+                d = np.hypot(im.keypoints[:, 0] - (cx + 0.5), im.keypoints[:, 1] - (cy + 0.5))
+                i = int(d.argmin())
+                assert d[i] < 0.3, (name, max_size, cx, cy, d[i])
+                j = int(np.hypot(ref[:, 0] - (cx + 0.5), ref[:, 1] - (cy + 0.5)).argmin())
+                assert 0.9 < im.keypoints[i, 2] / ref[j, 2] < 1.1  # full-resolution scale
+                assert im.colors[i].max() < 128  # sampled on the blob in the reduced image
 
 
 # --- match --------------------------------------------------------------------------------

@@ -1,18 +1,28 @@
-"""Interrupted stages leave nothing a later stage would trust, and a fixed seed (and any
-number of jobs) gives byte-identical models."""
+"""Interrupted stages leave nothing a later stage would trust, an interrupted detect resumes
+from its checkpoint, and a fixed seed (and any number of jobs) gives byte-identical models."""
 
+import json
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from sfm_cli.io.features import checkpoint_key, read_features
+from sfm_cli.io.images import file_hash
+from sfm_cli.options import default_options
+from sfm_cli.stages import detect
+from sfm_cli.workspace import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data"
 RUN = ["run", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt", "-q"]
 MODEL_FILES = ["cameras.bin", "images.bin", "points3D.bin"]
+NUM_IMAGES = len(list((SAMPLE / "images").glob("*.jpg")))
 
 
 def sfm_cmd(*args):
@@ -81,3 +91,81 @@ def test_one_or_two_jobs_give_byte_identical_models(tmp_path, reference):
     ws = tmp_path / "ws"
     sfm(*RUN, "-w", ws, "--jobs", "1")
     assert model_bytes(ws) == reference
+
+
+def checkpoint_files(ws: Path) -> list[Path]:
+    return sorted(Workspace(ws).detect_checkpoint_dir.glob("*.npz"))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_detect_resumes_from_its_checkpoint(tmp_path, reference, sig):
+    ws = tmp_path / "ws"
+    # Two workers whatever the machine, so that the ten images take a few seconds and the
+    # signal lands while detection is under way; the checkpoint does not depend on jobs.
+    code = interrupt([*RUN, "--jobs", "2"], ws, sig, lambda: len(checkpoint_files(ws)) >= 2)
+    assert code != 0
+    assert not (ws / "features.h5").exists(), "detect finished before it was interrupted"
+    done = len(checkpoint_files(ws))
+    assert 2 <= done < NUM_IMAGES
+    if sig == signal.SIGINT:
+        assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
+    sfm(*RUN, "-w", ws)
+    counts = json.loads((ws / "reports" / "detect.json").read_text())["counts"]
+    assert counts["images"] == NUM_IMAGES and counts["reused"] == 0
+    assert counts["resumed"] == done  # every checkpoint written before the signal is used
+    assert counts["new"] == NUM_IMAGES - counts["resumed"]
+    assert not (ws / "checkpoints").exists(), "the checkpoint is removed once features.h5 is"
+    assert model_bytes(ws) == reference
+
+
+def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
+    images = tmp_path / "images"
+    images.mkdir()
+    for src in sorted((SAMPLE / "images").glob("*.jpg"))[:6]:
+        shutil.copy(src, images / src.name)
+    names = sorted(p.name for p in images.iterdir())
+    opts = default_options()
+    opts["detect"].jobs = 1
+    params = detect.detection_options(opts["detect"])
+    ws = Workspace(tmp_path / "ws")
+
+    # Interrupt (as Ctrl-C would) when the sixth image is about to be detected.
+    real_task = detect._detect_task
+
+    def task_then_interrupt(task):
+        if task[1] == names[5]:
+            raise KeyboardInterrupt
+        return real_task(task)
+
+    monkeypatch.setattr(detect, "_detect_task", task_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        detect.run(ws, images, opts)
+    monkeypatch.undo()
+    assert not ws.features_path.exists()
+    path = {n: ws.detect_checkpoint_dir / f"{checkpoint_key(n, file_hash(images / n), params)}.npz"
+            for n in names}
+    assert sorted(checkpoint_files(ws.root)) == sorted(path[n] for n in names[:5])
+
+    data = path[names[0]].read_bytes()
+    path[names[0]].write_bytes(data[: len(data) // 2])  # truncated
+    flipped = bytearray(path[names[1]].read_bytes())
+    flipped[len(flipped) // 2] ^= 0xFF  # one byte changed, in the descriptors
+    path[names[1]].write_bytes(bytes(flipped))
+    path[names[2]].write_bytes(b"")  # a rename that the disk lost the data of
+    shutil.copy(path[names[4]], path[names[3]])  # another image's checkpoint under this name
+    report = detect.run(ws, images, opts)
+    assert report["counts"]["resumed"] == 1  # names[4], the intact one
+    assert report["counts"]["new"] == 5 and report["counts"]["images"] == 6
+    assert not ws.detect_checkpoint_dir.exists()
+
+    fresh = Workspace(tmp_path / "fresh")
+    detect.run(fresh, images, opts)
+    a, b = read_features(fresh.features_path), read_features(ws.features_path)
+    assert a.features_hash == b.features_hash and list(a.images) == list(b.images)
+    for name, im in a.images.items():
+        other = b.images[name]
+        assert np.array_equal(im.keypoints, other.keypoints)
+        assert np.array_equal(im.descriptors, other.descriptors)
+        assert np.array_equal(im.colors, other.colors)
+        assert (im.width, im.height, im.camera_id) == (other.width, other.height,
+                                                         other.camera_id)

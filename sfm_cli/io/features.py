@@ -13,7 +13,8 @@ Layout (HDF5)::
         colors      (N, 3) uint8    RGB of the pixel under the keypoint
         attrs: name (the image path relative to the image folder, posix), width, height,
                content_hash (sha256 of the file), camera_id, exif_focal (pixels, NaN if none),
-               exif_make_model ("" if none)
+               exif_make_model ("" if none), exif_orientation (the EXIF Orientation tag,
+               1..8; 1 when absent; recorded only: the pixels are used as stored)
     /cameras/<camera_id>     one group per camera (ids 1, 2, ...)
         attrs: model (COLMAP name), width, height, params (float64, COLMAP's order),
                prior_source ("camera_params" | "intrinsics_file" | "exif" | "default"),
@@ -44,7 +45,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 from urllib.parse import quote
 
 import h5py
@@ -121,6 +122,7 @@ class ImageFeatures:
     descriptors: np.ndarray | None  # (N, 128) uint8 RootSIFT; None when not loaded
     colors: np.ndarray  # (N, 3) uint8 RGB
     exif_make_model: str = ""
+    exif_orientation: int = 1  # EXIF Orientation tag, recorded only (pixels used as stored)
 
     @property
     def num_keypoints(self) -> int:
@@ -201,6 +203,7 @@ class FeatureWriter(_H5Handle):
         g.attrs["camera_id"] = int(im.camera_id)
         g.attrs["exif_focal"] = float(im.exif_focal)
         g.attrs["exif_make_model"] = im.exif_make_model
+        g.attrs["exif_orientation"] = int(im.exif_orientation)
         self._hashes[im.name] = im.content_hash
 
     def finish(self, cameras: dict[int, CameraPrior],
@@ -232,6 +235,78 @@ def write_features(path: Path, images: Iterable[ImageFeatures], cameras: dict[in
         for im in images:
             w.add(im)
         return w.finish(cameras)
+
+
+# --- detection checkpoints ----------------------------------------------------------------
+# One small .npz per finished image, so that an interrupted `sfm detect` resumes (see
+# sfm_cli.stages.detect). Each is written under a temporary name and renamed, is named by
+# checkpoint_key and holds that key and a sha256 of its arrays: a file that is truncated,
+# corrupted, of another image version or of other options is never trusted.
+CHECKPOINT_VERSION = 1
+
+
+def checkpoint_key(name: str, content_hash: str, detect_options: dict[str, Any]) -> str:
+    """The file stem of an image's checkpoint: sha256 of the image name, its content hash,
+    the detection options and the layout versions."""
+    data = {"name": name, "content_hash": content_hash, "detect_options": detect_options,
+            "format_version": WORKSPACE_FORMAT_VERSION, "checkpoint_version": CHECKPOINT_VERSION}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def _arrays_digest(*arrays: np.ndarray) -> str:
+    digest = hashlib.sha256()
+    for a in arrays:
+        digest.update(f"{a.dtype.str}{a.shape}".encode())
+        digest.update(np.ascontiguousarray(a).data)
+    return digest.hexdigest()
+
+
+def write_checkpoint(file: BinaryIO, im: ImageFeatures, key: str) -> None:
+    """Write one image's features (all but the camera id) as .npz to the open ``file``.
+
+    The caller writes to a temporary name and renames (``ws.atomic_path``), so a checkpoint
+    under its final name is complete unless the disk lost it; :func:`read_checkpoint` checks.
+    """
+    if im.descriptors is None:
+        raise ValueError(f"{im.name}: descriptors are required to write a checkpoint")
+    kp = np.ascontiguousarray(im.keypoints, np.float32).reshape(-1, 4)
+    desc = np.ascontiguousarray(im.descriptors, np.uint8).reshape(-1, 128)
+    colors = np.ascontiguousarray(im.colors, np.uint8).reshape(-1, 3)
+    meta = {"key": key, "name": im.name, "width": int(im.width), "height": int(im.height),
+            "content_hash": im.content_hash,
+            "exif_focal": None if math.isnan(im.exif_focal) else float(im.exif_focal),
+            "exif_make_model": im.exif_make_model, "exif_orientation": int(im.exif_orientation),
+            "digest": _arrays_digest(kp, desc, colors)}
+    np.savez(file, keypoints=kp, descriptors=desc, colors=colors, meta=np.array(json.dumps(meta)))
+
+
+def read_checkpoint(path: Path, key: str) -> ImageFeatures | None:
+    """The features in checkpoint ``path`` if it is complete and the one of ``key``, else None.
+
+    None for a missing, truncated or corrupted file (zip CRCs and the arrays' sha256), or one
+    of another image, image version or detection options (``key``): the image is detected.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"][()]))
+            kp, desc, colors = z["keypoints"], z["descriptors"], z["colors"]
+        if not isinstance(meta, dict) or meta.get("key") != key:
+            return None
+        if (kp.dtype != np.float32 or desc.dtype != np.uint8 or colors.dtype != np.uint8
+                or kp.ndim != 2 or kp.shape[1] != 4 or desc.shape != (len(kp), 128)
+                or colors.shape != (len(kp), 3)
+                or meta.get("digest") != _arrays_digest(kp, desc, colors)):
+            return None
+        focal = meta["exif_focal"]
+        return ImageFeatures(
+            name=str(meta["name"]), width=int(meta["width"]), height=int(meta["height"]),
+            content_hash=str(meta["content_hash"]), camera_id=0,
+            exif_focal=math.nan if focal is None else float(focal),
+            keypoints=kp, descriptors=desc, colors=colors,
+            exif_make_model=str(meta["exif_make_model"]),
+            exif_orientation=int(meta["exif_orientation"]))
+    except Exception:  # any unreadable file (zip, JSON, missing key, ...) is not a checkpoint
+        return None
 
 
 # --- reading ------------------------------------------------------------------------------
@@ -343,7 +418,8 @@ class FeatureFile(StageFile):
                 content_hash=_text(a["content_hash"]), camera_id=int(a["camera_id"]),
                 exif_focal=float(a.get("exif_focal", math.nan)),
                 keypoints=kp, descriptors=desc, colors=colors,
-                exif_make_model=_text(a.get("exif_make_model", "")))
+                exif_make_model=_text(a.get("exif_make_model", "")),
+                exif_orientation=int(a.get("exif_orientation", 1)))
         except (KeyError, ValueError, OSError, TypeError) as err:
             raise self._corrupted(err) from err
 

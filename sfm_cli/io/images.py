@@ -3,18 +3,23 @@
     names = list_images(Path("images"))          # ["a/0001.jpg", "b.png", ...], sorted
     rgb = read_image(Path("images") / names[0])  # (H, W, 3) uint8 RGB or (H, W) uint8 gray
     focal = read_exif_focal(path, w, h)          # pixels, or None
-    exif = read_exif(path, w, h)                 # ExifInfo(focal_px, make, model)
+    exif = read_exif(path, w, h)                 # ExifInfo(focal_px, make, model, orientation)
     digest = file_hash(path)                     # sha256 hex of the file content
+    dec = decode_for_detection(data, path, 3200)  # JPEG: reduced by 2/4/8 when very large
 
 Pixels are returned as stored in the file: the EXIF orientation tag is NOT applied (COLMAP
-does not apply it either, so keypoints, cameras and COLMAP's files agree).
+does not apply it either, so keypoints, cameras and COLMAP's files agree). The tag is read
+(``ExifInfo.orientation``) only so that the detect stage can report the images it concerns.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import math
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +33,7 @@ IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"})
 # EXIF tags (numbers from the EXIF 2.3 specification).
 _TAG_MAKE = 0x010F
 _TAG_MODEL = 0x0110
+_TAG_ORIENTATION = 0x0112
 _TAG_EXIF_IFD = 0x8769
 _TAG_FOCAL_LENGTH = 0x920A
 _TAG_FOCAL_35MM = 0xA405
@@ -106,6 +112,105 @@ def decode_image(data: np.ndarray | bytes, path: Path | str = "<memory>") -> np.
     return np.ascontiguousarray(img)
 
 
+@dataclass
+class DecodedImage:
+    """Pixels for detection, possibly decoded at a reduced resolution.
+
+    ``pixels`` is as :func:`decode_image` returns it, of the file reduced by ``reduction``
+    (1, 2, 4 or 8) with libjpeg's DCT scaling: its pixel i covers the file's pixels
+    [i * r, (i + 1) * r), so COLMAP coordinates map exactly as ``x_full = x_reduced * r``
+    (the size is ``ceil(width / r)``, the last pixel covering what is left).
+    ``width`` and ``height`` are the file's full size, as stored (not rotated).
+    """
+
+    pixels: np.ndarray
+    width: int
+    height: int
+    reduction: int = 1
+
+
+# OpenCV's reduced JPEG decoding flags, largest reduction first.
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8, cv2.IMREAD_REDUCED_GRAYSCALE_8),
+            (4, cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+            (2, cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_REDUCED_GRAYSCALE_2))
+
+
+def jpeg_reduction(width: int, height: int, max_size: int) -> int:
+    """The largest of 2, 4, 8 that keeps the decoded larger side >= ``max_size``, else 1.
+
+    Only worth it (and only used) when the image is at least twice ``max_size``: detection
+    resizes to ``max_size`` anyway, so nothing below that resolution is ever looked at.
+    """
+    size = max(width, height)
+    if size < 2 * max_size:
+        return 1
+    for r, _, _ in _REDUCED:
+        if -(-size // r) >= max_size:  # libjpeg's scaled size is ceil(size / r)
+            return r
+    return 1
+
+
+Header = tuple[str, str, int, int]  # Pillow's format, mode, width, height
+
+
+def image_header(source: Path | str | np.ndarray | bytes) -> Header | None:
+    """(format, mode, width, height) from a file's header, pixels not loaded; None if Pillow
+    cannot read it (or refuses: more than twice its decompression-bomb limit).
+
+    Given a path, only the header is read from disk; given bytes, they are copied once.
+    """
+    from PIL import Image
+
+    src = io.BytesIO(bytes(source)) if isinstance(source, (bytes, np.ndarray)) else source
+    try:
+        with _quiet_bomb_check(), Image.open(src) as im:
+            return str(im.format or ""), str(im.mode), int(im.size[0]), int(im.size[1])
+    except Exception:  # any unreadable header: the caller decodes normally
+        return None
+
+
+def decode_for_detection(data: np.ndarray | bytes, path: Path | str, max_size: int,
+                         header: Header | None = None) -> DecodedImage:
+    """Decode for detection at ``max_size``: a JPEG at least twice that large is decoded
+    reduced (see :func:`jpeg_reduction`), so a 12000 x 9000 photo never exists at full
+    resolution in memory (324 MB as RGB, several copies on the way); others as
+    :func:`decode_image`. ``header`` is :func:`image_header` of the file (read from ``data``
+    when not given). Raises SfmError naming the file when it cannot be decoded."""
+    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, bytes) else data
+    if header is None and buf.size:
+        header = image_header(buf)
+    if header is not None and header[0] == "JPEG":
+        _, mode, width, height = header
+        r = jpeg_reduction(width, height, max_size)
+        if r > 1:
+            _, color_flag, gray_flag = next(f for f in _REDUCED if f[0] == r)
+            gray = mode == "L"  # a gray file stays (H, W) gray, as decode_image returns it
+            flags = (gray_flag if gray else color_flag) | cv2.IMREAD_IGNORE_ORIENTATION
+            try:
+                img = cv2.imdecode(buf, flags)
+            except cv2.error:
+                img = None
+            expected = (-(-height // r), -(-width // r))
+            if img is not None and img.shape[:2] == expected:
+                if not gray:
+                    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                return DecodedImage(np.ascontiguousarray(img), width, height, r)
+            # a decoder that did not reduce as libjpeg does: the exact mapping is unknown
+    img = decode_image(buf, path)
+    return DecodedImage(img, int(img.shape[1]), int(img.shape[0]), 1)
+
+
+@contextlib.contextmanager
+def _quiet_bomb_check() -> Iterator[None]:
+    """Silence Pillow's decompression-bomb warning: Pillow is only asked for the header
+    (size, EXIF); the pixels are decoded by OpenCV, reduced when large."""
+    from PIL import Image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        yield
+
+
 def _to_uint8(img: np.ndarray, path: Path | str) -> np.ndarray:
     if img.dtype == np.uint8:
         return img
@@ -141,6 +246,7 @@ class ExifInfo:
     focal_px: float | None  # focal length prior in pixels of the image as stored
     make: str
     model: str
+    orientation: int = 1  # EXIF Orientation (1..8), 1 when absent or invalid; NOT applied
 
     @property
     def make_model(self) -> str:
@@ -153,13 +259,14 @@ def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
     The focal length comes from, in order: FocalLengthIn35mmFilm (``f35 / 36 * max(w, h)``);
     FocalLength in mm with FocalPlaneXResolution and FocalPlaneResolutionUnit (rescaled when
     PixelXDimension says the image was resized); otherwise None. Values outside
-    [0.1, 20] x max(w, h) are ignored as nonsense.
+    [0.1, 20] x max(w, h) are ignored as nonsense. ``orientation`` is the Orientation tag
+    (0x0112) of IFD0, recorded but never applied to the pixels.
     """
     from PIL import Image
 
     try:
         src = io.BytesIO(source) if isinstance(source, bytes) else source
-        with Image.open(src) as im:
+        with _quiet_bomb_check(), Image.open(src) as im:
             exif = im.getexif()
     except Exception:  # not readable by Pillow, or a malformed EXIF block: no prior
         return ExifInfo(None, "", "")
@@ -170,7 +277,10 @@ def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
     except Exception:
         sub = {}
     tags = {**dict(exif), **dict(sub)}
-    return ExifInfo(_focal_from_tags(tags, width, height), make, model)
+    orientation = _number(exif.get(_TAG_ORIENTATION))
+    # 1..8 are the only defined values; anything else is a broken tag, read as "as stored"
+    orientation = int(orientation) if orientation in range(1, 9) else 1
+    return ExifInfo(_focal_from_tags(tags, width, height), make, model, orientation)
 
 
 def read_exif_focal(path: Path, width: int, height: int) -> float | None:

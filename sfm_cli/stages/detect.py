@@ -5,8 +5,21 @@
 - Images whose content hash is unchanged since the last run (with the same detection options)
   are re-used from the existing features.h5; the others are detected, in parallel over images
   (``detect.jobs`` processes), results in input order so that a run is deterministic.
+- Every image detected is also saved in ``ws.detect_checkpoint_dir`` (one .npz per image, see
+  :func:`sfm_cli.io.features.write_checkpoint`, named by image name, content hash and detection
+  options), so that a run interrupted by Ctrl-C or a kill resumes: the next run takes those
+  images from the checkpoint (``counts.resumed``) exactly as it re-uses unchanged ones from
+  features.h5, and features.h5 has the same content as that of an uninterrupted run. A
+  checkpoint file that does not verify is ignored (the image is detected again); the folder
+  is removed once features.h5 is in place.
 - Unreadable files (not an image, truncated, empty) are skipped with a warning and listed in
   the report's ``skipped_files``; fewer than two usable images is an error.
+- Pixels are used as stored (COLMAP's convention): images whose EXIF orientation is not 1 are
+  listed in the report's ``exif_orientation`` and named in one warning, not rotated.
+- A JPEG at least twice ``max_image_size`` is decoded reduced by 2, 4 or 8 (libjpeg's DCT
+  scaling, :func:`sfm_cli.io.images.decode_for_detection`; the report's ``reduced_decoding``),
+  so a 12000 x 9000 photo never exists at full resolution in memory; keypoints, width and
+  height are still those of the full-resolution file, colours come from the reduced image.
 - Cameras are assigned to images after detection (see :func:`sfm_cli.io.features.assign_cameras`);
   they are recomputed on every run since they depend on the camera options only.
 
@@ -34,11 +47,13 @@ OpenCV/BLAS threads): a script that calls ``run`` with jobs > 1 needs the usual
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
 import multiprocessing
 import os
+import shutil
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -55,8 +70,11 @@ from ..io.features import (
     ImageFeatures,
     ImageSize,
     assign_cameras,
+    checkpoint_key,
+    read_checkpoint,
+    write_checkpoint,
 )
-from ..io.images import decode_image, file_hash, list_images, read_exif
+from ..io.images import decode_for_detection, file_hash, image_header, list_images, read_exif
 from ..options import CameraOptions, DetectOptions
 from ..workspace import SfmError, Timer, Workspace
 
@@ -129,17 +147,30 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.sqrt(d) * 512.0), 0, 255).astype(np.uint8)
 
 
-def detect_array(img: np.ndarray, params: dict[str, Any]
+def detect_array(img: np.ndarray, params: dict[str, Any],
+                 full_size: tuple[int, int] | None = None, reduction: int = 1
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors."""
-    h, w = img.shape[:2]
+    """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors.
+
+    ``img`` may be the file decoded at 1/``reduction`` of its ``full_size`` (w, h) (see
+    :class:`sfm_cli.io.images.DecodedImage`); keypoints are in full-resolution pixels anyway
+    and colors are sampled from ``img``.
+    """
+    h_img, w_img = img.shape[:2]
+    w, h = full_size if full_size is not None else (w_img, h_img)
     gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     max_size = int(params["max_image_size"])
     if max(w, h) > max_size:
+        # the detection size depends on the full size only, so a reduced decode detects on
+        # an image of the same size as a full decode would
         scale = max_size / max(w, h)
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    sx, sy = w / gray.shape[1], h / gray.shape[0]
+        if size != (w_img, h_img):
+            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    # COLMAP coordinates scale exactly by src/dst for cv2.resize and by r for libjpeg's
+    # reduction (ceil(w / r) pixels: w / w_img would be off when r does not divide w)
+    sx = reduction * w_img / gray.shape[1]
+    sy = reduction * h_img / gray.shape[0]
     n_max = int(params["max_num_features"])
     sift = cv2.SIFT_create(nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
                            contrastThreshold=float(params["peak_threshold"]) * N_OCTAVE_LAYERS,
@@ -159,8 +190,9 @@ def detect_array(img: np.ndarray, params: dict[str, Any]
     kp[:, 1] = (raw[:, 1] + 0.5) * sy
     kp[:, 2] = raw[:, 2] / 2.0 * (sx + sy) / 2.0  # OpenCV's size is the diameter 2 sigma
     kp[:, 3] = np.deg2rad(raw[:, 3])
-    ix = np.clip(np.floor(kp[:, 0]).astype(np.int64), 0, w - 1)
-    iy = np.clip(np.floor(kp[:, 1]).astype(np.int64), 0, h - 1)
+    # the pixel of img under the keypoint: x_full / r in img's COLMAP coordinates
+    ix = np.clip(np.floor(kp[:, 0] / reduction).astype(np.int64), 0, w_img - 1)
+    iy = np.clip(np.floor(kp[:, 1] / reduction).astype(np.int64), 0, h_img - 1)
     colors = img[iy, ix]
     if colors.ndim == 1:
         colors = np.repeat(colors[:, None], 3, axis=1)
@@ -200,18 +232,22 @@ def _detect_task(task: tuple[str, str, dict[str, Any], int]) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         data = np.fromfile(path, dtype=np.uint8)
-        img = decode_image(data, path)
+        # the header from the file, not from data: no copy of a large file's bytes
+        dec = decode_for_detection(data, path, int(params["max_image_size"]),
+                                   image_header(Path(path)))
     except (SfmError, OSError) as err:
         return {"name": name, "error": str(err)}
-    h, w = img.shape[:2]
+    del data  # the compressed bytes are not needed during SIFT
+    w, h = dec.width, dec.height
     exif = read_exif(Path(path), w, h)
     t1 = time.perf_counter()
     try:
-        kp, desc, colors = detect_array(img, params)
+        kp, desc, colors = detect_array(dec.pixels, params, (w, h), dec.reduction)
     except cv2.error as err:
         return {"name": name, "error": f"{path}: SIFT failed: {err}"}
     return {"name": name, "width": w, "height": h, "keypoints": kp, "descriptors": desc,
             "colors": colors, "exif_focal": exif.focal_px, "exif_make_model": exif.make_model,
+            "exif_orientation": exif.orientation, "decode_reduction": dec.reduction,
             "decode_seconds": t1 - t0, "sift_seconds": time.perf_counter() - t1}
 
 
@@ -283,9 +319,12 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                         reuse[name] = im
         elif ws.features_path.exists():
             log.info("re-detecting all images: %s", why_not)
-        to_detect = [n for n in hashes if n not in reuse]
-        jobs = resolve_jobs(det.jobs, len(to_detect))
-        bar = progress_task(progress, "detect", len(to_detect))
+        # Images detected by an interrupted run, if their checkpoint is intact (read below).
+        checkpoints = ws.detect_checkpoint_dir
+        keys = {n: checkpoint_key(n, hashes[n], params) for n in hashes if n not in reuse}
+        resumed: list[str] = []
+        orientation: dict[str, int] = {}
+        reductions: dict[str, int] = {}
 
         # Results are written as they come (bounded memory); camera ids are set at the end.
         with ws.atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
@@ -299,6 +338,8 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 focal = None if math.isnan(im.exif_focal) else im.exif_focal
                 sizes[im.name] = ImageSize(im.name, im.width, im.height, focal,
                                            im.exif_make_model)
+                if im.exif_orientation != 1:
+                    orientation[im.name] = im.exif_orientation
 
             t0 = time.perf_counter()
             for name in reuse:
@@ -308,7 +349,31 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 old.close()
                 old = None
 
+            # Resume exactly as the re-use above, one image at a time: the same arrays go into
+            # features.h5 as if they had just been detected.
+            t0, written_before = time.perf_counter(), t_write
+            for name, key in keys.items():
+                path = checkpoints / f"{key}.npz"
+                if not path.is_file():
+                    continue
+                im = read_checkpoint(path, key)
+                if im is None or im.name != name or im.content_hash != hashes[name]:
+                    log.warning("ignoring the damaged checkpoint %s of %s: detecting it again",
+                                path, name)
+                    continue
+                add(im)
+                resumed.append(name)
+            timer.seconds["resume"] = time.perf_counter() - t0 - (t_write - written_before)
+            if resumed:
+                log.info("resuming an interrupted detect: %d image(s) from %s", len(resumed),
+                         checkpoints)
+            to_detect = [n for n in keys if n not in sizes]
+            jobs = resolve_jobs(det.jobs, len(to_detect))
+            bar = progress_task(progress, "detect", len(to_detect))
+            t_checkpoint = 0.0
+
             def take(name: str, r: dict[str, Any]) -> None:
+                nonlocal t_checkpoint
                 bar.advance()
                 worker["decode"] += r.get("decode_seconds", 0.0)
                 worker["sift"] += r.get("sift_seconds", 0.0)
@@ -316,11 +381,23 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                     skipped.append({"file": name, "reason": r["error"]})
                     log.warning("skipping %s", r["error"])
                     return
-                add(ImageFeatures(
+                im = ImageFeatures(
                     name=name, width=r["width"], height=r["height"], content_hash=hashes[name],
                     camera_id=0, keypoints=r["keypoints"], descriptors=r["descriptors"],
                     colors=r["colors"], exif_make_model=r["exif_make_model"],
-                    exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"]))
+                    exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
+                    exif_orientation=r["exif_orientation"])
+                if r["decode_reduction"] > 1:
+                    reductions[name] = r["decode_reduction"]
+                add(im)
+                # The checkpoint last: once it exists, features.h5's temporary file has the
+                # image too, and a kill from here on loses nothing of it.
+                t1 = time.perf_counter()
+                checkpoints.mkdir(parents=True, exist_ok=True)
+                with ws.atomic_path(checkpoints / f"{keys[name]}.npz") as part, \
+                        open(part, "wb") as f:
+                    write_checkpoint(f, im, keys[name])
+                t_checkpoint += time.perf_counter() - t1
 
             t0, written_before = time.perf_counter(), t_write
             if jobs == 1:
@@ -332,10 +409,21 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 ctx = multiprocessing.get_context("spawn")
                 with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
-                    for fut in as_completed(futures):
-                        take(futures[fut], fut.result())
-            # the writes of the results are counted in "write", not here
-            timer.seconds["detect"] = time.perf_counter() - t0 - (t_write - written_before)
+                    try:
+                        for fut in as_completed(futures):
+                            # pop: a finished future holds its result (all the descriptors)
+                            # for as long as it is referenced
+                            take(futures.pop(fut), fut.result())
+                    except BaseException:
+                        # Ctrl-C or an error: do not wait for the queued images, only for
+                        # the running ones (the pool's exit joins the workers)
+                        for fut in futures:
+                            fut.cancel()
+                        raise
+            # the writes of the results are counted in "write" and "checkpoint", not here
+            timer.seconds["detect"] = (time.perf_counter() - t0 - (t_write - written_before)
+                                       - t_checkpoint)
+            timer.seconds["checkpoint"] = t_checkpoint
 
             usable = [n for n in hashes if n in sizes]  # in name order
             skipped.sort(key=lambda s: s["file"])
@@ -350,10 +438,18 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             t0 = time.perf_counter()
             features_hash = writer.finish(cameras, camera_of)
             t_write += time.perf_counter() - t0
+        # features.h5 is in place: the checkpoints are not needed any more
+        t0 = time.perf_counter()
+        _remove_checkpoints(ws)
+        t_write += time.perf_counter() - t0
     finally:
         if old is not None:
             old.close()
     timer.seconds["write"] = t_write
+    if orientation:
+        log.warning("%d image(s) have an EXIF orientation other than 1 (%s): their pixels are "
+                    "used as stored, not rotated (as COLMAP does)", len(orientation),
+                    ", ".join(f"{n}: {v}" for n, v in sorted(orientation.items())))
 
     counts_kp = np.array(list(num_kp.values()), dtype=np.int64)
     timings = dict(timer.seconds)  # disjoint parts: they add up to the stage's time
@@ -369,8 +465,9 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "counts": {
             "files": len(names),
             "images": len(usable),
-            "new": len(usable) - len(reuse),
+            "new": len(usable) - len(reuse) - len(resumed),
             "reused": len(reuse),
+            "resumed": len(resumed),
             "skipped": len(skipped),
             "keypoints_total": int(counts_kp.sum()),
             "keypoints_mean": float(counts_kp.mean()) if len(counts_kp) else 0.0,
@@ -381,6 +478,8 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         },
         "cameras": [_camera_summary(cam, camera_of) for cam in cameras.values()],
         "keypoints_per_image": num_kp,
+        "exif_orientation": dict(sorted(orientation.items())),
+        "reduced_decoding": dict(sorted(reductions.items())),
         "skipped_files": skipped,
         "timings": timings,
         "seconds_total": time.perf_counter() - t_start,
@@ -388,6 +487,14 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
     }
     ws.write_report(STAGE, report)
     return report
+
+
+def _remove_checkpoints(ws: Workspace) -> None:
+    """Remove the checkpoint folder, and its parent when nothing else is in it."""
+    folder = ws.detect_checkpoint_dir
+    shutil.rmtree(folder, ignore_errors=True)
+    with contextlib.suppress(OSError):  # not empty (another stage's) or already gone
+        folder.parent.rmdir()
 
 
 def _camera_summary(cam: CameraPrior, camera_of: dict[str, int]) -> dict[str, Any]:

@@ -131,16 +131,60 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
     registered = np.zeros(graph.num_images, bool)
     for m in mappers:
         registered |= m.registered
+    pnp_failures = {k: v for m in mappers for k, v in m.stats.pnp_failures.items()}
     report = {
         "timings": timer.seconds,
         "counts": {"images": graph.num_images, "registered": int(registered.sum()),
-                   "models": len(mappers)},
+                   "unregistered": int((~registered).sum()), "models": len(mappers)},
         "models": models,
         "unregistered_images": [n for n, r in zip(graph.names, registered) if not r],
-        "pnp_failures": {k: v for m in mappers for k, v in m.stats.pnp_failures.items()},
+        "unregistered_reasons": unregistered_reasons(graph, registered, pnp_failures,
+                                                     opts["mapper"].min_model_size),
+        "pnp_failures": pnp_failures,
         "confirmed_by_two_view": [n for m in mappers for n in m.stats.confirmed_registrations],
         "input": str(model), "output": str(output_root),
         "options": as_dict(opts),
     }
     ws.write_report("register", report)
     return report
+
+
+def unregistered_reasons(graph: CorrespondenceGraph, registered: np.ndarray,
+                         pnp_failures: dict[str, int], min_model_size: int) -> dict[str, str]:
+    """Why each image is in no model, for the report: a name -> a short explanation."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = graph.num_images
+    ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
+    adjacency = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
+    _, group = connected_components(adjacency, directed=False)
+    degree = np.bincount(ij.ravel(), minlength=n)
+    reasons = {}
+    for i in np.flatnonzero(~registered):
+        name = graph.names[i]
+        members = group == group[i]
+        if degree[i] == 0:
+            reasons[name] = "no verified pair with any other image"
+        elif not registered[members].any():
+            size = int(members.sum())
+            reasons[name] = (f"its group of {size} images connected by verified pairs "
+                             "shares none with the models"
+                             + (f" and is smaller than min_model_size={min_model_size}"
+                                if size < min_model_size else " and made no model"))
+        elif name in pnp_failures:
+            reasons[name] = f"PnP failed ({pnp_failures[name]} tries)"
+        else:
+            reasons[name] = "too few of its matches are triangulated points of a model"
+    return reasons
+
+
+def unregistered_message(report: dict[str, Any], report_path: Path) -> str | None:
+    """One line for the user about the images in no model, or None if every image is in one."""
+    names = report.get("unregistered_images") or []
+    if not names:
+        return None
+    shown = ", ".join(names[:10]) + (f", ... ({len(names) - 10} more)" if len(names) > 10
+                                     else "")
+    return (f"{len(names)} of {report['counts']['images']} images were not registered (they "
+            f"are in no model): {shown}; the list and the reasons are in {report_path}")
