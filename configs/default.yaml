@@ -48,6 +48,7 @@ bundle_adjust:
   filter_max_reproj_error: 2.0  # final filtering: drop observations with a larger error (px) and adjust again
   filter_min_tri_angle: 1.5  # final filtering: drop points below this angle (deg)
   refine_focal: true  # refine focal lengths (for cameras whose K is a prior)
-  refine_principal_point: false  # refine principal points
+  refine_principal_point: false  # refine principal points in every adjustment
+  principal_point_max_std: 1.0  # final adjustment: refine a prior's principal point where the data determine it to this standard deviation (px); 0: never
   refine_distortion: true  # refine distortion parameters
   refine_intrinsics: false  # refine known intrinsics too

@@ -144,15 +144,19 @@ class BundleOptions:
         2.0, "final filtering: drop observations with a larger error (px) and adjust again")
     filter_min_tri_angle: float = opt(1.5, "final filtering: drop points below this angle (deg)")
     refine_focal: bool = opt(True, "refine focal lengths (for cameras whose K is a prior)")
-    refine_principal_point: bool = opt(False, "refine principal points")
+    refine_principal_point: bool = opt(False, "refine principal points in every adjustment")
+    principal_point_max_std: float = opt(
+        1.0, "final adjustment: refine a prior's principal point where the data determine it "
+        "to this standard deviation (px); 0: never")
     refine_distortion: bool = opt(True, "refine distortion parameters")
     refine_intrinsics: bool = opt(False, "refine known intrinsics too")
 
     def check(self) -> None:
         if self.loss not in ("trivial", "huber", "soft_l1", "cauchy"):
             raise SfmError(f"unknown loss {self.loss!r}")
-        if self.loss_scale <= 0 or self.max_iterations < 1:
-            raise SfmError("loss_scale > 0 and max_iterations >= 1 are required")
+        if self.loss_scale <= 0 or self.max_iterations < 1 or self.principal_point_max_std < 0:
+            raise SfmError("loss_scale > 0, max_iterations >= 1 and principal_point_max_std >= 0 "
+                           "are required")
 
 
 SECTIONS: dict[str, type] = {

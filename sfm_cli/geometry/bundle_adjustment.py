@@ -604,9 +604,9 @@ def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
                          shape=(n_buffer, 3 * len(h.T)))
 
 
-def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
-    """The LM step (dc (C,), dp (3, Pf + 1)) for damping lambda; LinAlgError if S is not
-    SPD."""
+def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
+    """The reduced camera system S dc = rhs for damping lambda, with what back-substitution
+    needs: (S, rhs, L, h, B^T); S and B^T are None when no camera unknown is free."""
     n_cols = lay.num_cols
     V = lin.V.copy()
     for i in (0, 3, 5):  # the diagonal entries
@@ -614,7 +614,7 @@ def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, n
     L = _inverse_factor(V)
     h = _times_upper(L, lin.g_points, transpose=True)  # L^T g_p
     if n_cols == 0:
-        return np.zeros(0), -_times_upper(L, h)
+        return None, np.zeros(0), L, h, None
     B_T = _coupling(lin, lay, L, h)
     # B^T [B | dummy | h] in one product: B^T h rides along in the last column.
     G = B_T @ B_T.T
@@ -625,11 +625,23 @@ def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, n
     U = lin.U
     if sp.issparse(U):
         S = (U + sp.diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
-        delta_cams = _solve_spd_sparse(S, rhs)
     else:
         S = U - B_T_B
         S[np.diag_indices(n_cols)] += _damped(np.diagonal(U), lam)
-        delta_cams = _solve_spd_dense(S, rhs)
+    return S, rhs, L, h, B_T
+
+
+def _solve_spd(S: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+    return _solve_spd_sparse(S, rhs) if sp.issparse(S) else _solve_spd_dense(S, rhs)
+
+
+def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """The LM step (dc (C,), dp (3, Pf + 1)) for damping lambda; LinAlgError if S is not
+    SPD."""
+    S, rhs, L, h, B_T = _reduced_system(lin, lay, lam)
+    if S is None:
+        return np.zeros(0), -_times_upper(L, h)
+    delta_cams = _solve_spd(S, rhs)
     B_dc = B_T.T @ np.concatenate([delta_cams, [0.0, 0.0]])  # B^T dc, per point
     return delta_cams, -_times_upper(L, h + B_dc.reshape(-1, 3).T)
 
@@ -771,6 +783,36 @@ def bundle_adjust(problem: BAProblem, options: BAOptions | None = None) -> BASum
         if radius < _MIN_RADIUS:
             return summary(lin.cost, iteration, "trust region radius below its minimum")
     return summary(lin.cost, options.max_iterations, "max iterations")
+
+
+def intrinsics_std(problem: BAProblem, options: BAOptions | None = None) -> list[np.ndarray]:
+    """Standard deviation (in the parameters' units) of each refined intrinsic, per camera in
+    the order of ``refine_params``: sqrt of the diagonal of sigma^2 (J^T J)^-1 with the points
+    marginalised (the inverse of the undamped reduced camera system), sigma^2 the weighted
+    residuals' variance. At a minimum of the cost it says how well the data determine each
+    parameter; inf where the system is singular."""
+    options = options or BAOptions()
+    _check(problem, options)
+    lay = _build_layout(problem)
+    state = _State.of(problem)
+    lin = _linearize(state, lay, options)
+    std = [np.full(len(r), np.inf) for r in problem.refine_params]
+    # A whisper of damping keeps an unfixed gauge direction (e.g. the scale) from making S
+    # singular; it does not couple with the intrinsics.
+    S = _reduced_system(lin, lay, 1e-10)[0]
+    if S is None:
+        return std
+    dof = max(lin.r.size - lay.num_cols - 3 * lay.num_free_points, 1)
+    sigma2 = float(np.sum(lin.r**2)) / dof
+    for c, cols in enumerate(lay.intr_cols):  # per camera, then per refined parameter
+        for k, col in enumerate(cols[:len(problem.refine_params[c])]):
+            unit = np.zeros(lay.num_cols)
+            unit[col] = 1.0
+            try:
+                std[c][k] = np.sqrt(sigma2 * max(_solve_spd(S, unit)[col], 0.0))
+            except np.linalg.LinAlgError:
+                pass
+    return std
 
 
 def reprojection_errors(problem: BAProblem) -> np.ndarray:

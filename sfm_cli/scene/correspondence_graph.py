@@ -10,6 +10,7 @@ order, and written to models with ``image_id = index + 1`` so ids are stable acr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -50,9 +51,31 @@ class CorrespondenceGraph:
         return index + 1
 
 
+def _file_identity(path: Path) -> tuple[str, int, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns
+
+
+# `sfm run` loads the same graph in four stages of one process: the last one is kept, keyed
+# by both files' identity (a rewritten file has a new inode or mtime), and never modified.
+_LAST_LOADED: tuple[tuple, CorrespondenceGraph] | None = None
+
+
 def load_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
-    features = read_features(ws.require(ws.features_path, "detect"))
-    matches = read_matches(ws.require(ws.matches_path, "match"))
+    """The graph of the workspace's features.h5 and matches.h5 (the same object again while
+    neither file changed)."""
+    global _LAST_LOADED
+    key = (_file_identity(ws.require(ws.features_path, "detect")),
+           _file_identity(ws.require(ws.matches_path, "match")))
+    if _LAST_LOADED is None or _LAST_LOADED[0] != key:
+        _LAST_LOADED = None  # the old graph's memory is free before the new one is read
+        _LAST_LOADED = key, _read_correspondence_graph(ws)
+    return _LAST_LOADED[1]
+
+
+def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
+    features = read_features(ws.features_path)
+    matches = read_matches(ws.matches_path)
     names = sorted(features.images)
     index = {name: i for i, name in enumerate(names)}
     cameras = {cid: Camera(cid, c.model, c.width, c.height, np.asarray(c.params, np.float64))

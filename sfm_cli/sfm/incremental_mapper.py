@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry import camera_models
 from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
-from ..geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust
+from ..geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust, intrinsics_std
 from ..geometry.similarity import robust_align
 from ..geometry.triangulation import (
     max_triangulation_angle,
@@ -82,6 +82,8 @@ class IncrementalMapper:
         self.xyz = np.zeros((tr.num_tracks, 3))
         self.triangulated = np.zeros(tr.num_tracks, dtype=bool)
         self.gauge: tuple[int, int] | None = None
+        # cameras whose principal point is refined with the focal (see refine_principal_points)
+        self.principal_point_cameras: set[int] = set()
         self.num_reg_at_last_global_ba = 0
         self.stats = MapperStats()
         self._normalize_elements()
@@ -417,6 +419,42 @@ class IncrementalMapper:
         self.filter_observations(np.flatnonzero(self.triangulated))
         return summary
 
+    def refine_principal_points(self, max_std: float) -> dict[str, Any]:
+        """Refine the principal point of a prior (not known) camera only where the data
+        determine it: both coordinates' standard deviation, with the points marginalised, at
+        most ``max_std`` px. A wide field of view over a deep scene pins it down (Strecha's
+        3072 x 2048: 0.3-0.9 px); a narrow one cannot tell it from a rotation
+        (templeSparseRing: ~5 px), and it stays put. The deviations are those of the current
+        model, so a camera that fails costs no adjustment. Then adjusts the accepted ones."""
+        candidates = {c for c in self.cameras
+                      if not self.graph.known_intrinsics[c]} - self.principal_point_cameras
+        free = self.registered.copy()
+        if self.gauge is not None:
+            free[self.gauge[0]] = False
+        obs = self.observations()
+        result: dict[str, Any] = {"max_std_px": max_std, "cameras": {}}
+        if not candidates or len(obs) == 0:
+            return result
+        problem, _, _, cam_ids = self._ba_problem(obs, free, True,
+                                                  principal_point_cameras=candidates)
+        ba = self.ba_options
+        stds = intrinsics_std(problem, BAOptions(loss=ba.loss, loss_scale=ba.loss_scale))
+        for c, refined, std in zip(cam_ids, problem.refine_params, stds):
+            if c not in candidates:
+                continue
+            pp = list(camera_models.principal_point_indices(self.cameras[c].model))
+            pp_std = [float(std[list(refined).index(k)]) for k in pp]
+            keep = bool(np.all(np.isfinite(pp_std)) and max(pp_std) <= max_std)
+            result["cameras"][c] = {"std_px": pp_std, "refined": keep}
+            if keep:
+                self.principal_point_cameras.add(c)
+        if any(r["refined"] for r in result["cameras"].values()):
+            result["adjustment"] = self.adjust_global_bundle()
+            for c, r in result["cameras"].items():
+                pp = camera_models.principal_point_indices(self.cameras[c].model)
+                r["principal_point"] = [float(self.cameras[c].params[k]) for k in pp]
+        return result
+
     def needs_global_bundle(self) -> bool:
         last = max(self.num_reg_at_last_global_ba, 1)
         return self.num_registered >= last * (1 + self.options.global_ba_growth) + 1 \
@@ -428,11 +466,35 @@ class IncrementalMapper:
                        function_tolerance: float = 1e-6) -> dict[str, Any] | None:
         if len(obs) == 0:
             return None
+        problem, img_ids, trk_ids, cam_ids = self._ba_problem(
+            obs, free_images, refine_intrinsics, fix_points, focal_only)
+        ba = self.ba_options
+        summary = bundle_adjust(problem, BAOptions(
+            loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
+            max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations),
+            function_tolerance=function_tolerance))
+        self.R[img_ids], self.t[img_ids] = problem.R, problem.t
+        self.xyz[trk_ids] = problem.points
+        if any(len(r) for r in problem.refine_params):
+            for c, params in zip(cam_ids, problem.camera_params):
+                self.cameras[c].params = np.asarray(params, np.float64)
+            self._normalize_elements()
+        return summary.as_dict()
+
+    def _ba_problem(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
+                    fix_points: bool = False, focal_only: bool = False,
+                    principal_point_cameras: set[int] | frozenset = frozenset()
+                    ) -> tuple[BAProblem, np.ndarray, np.ndarray, list[int]]:
+        """The adjustment of the observations ``obs``, with the image, track and camera ids
+        of its images, points and cameras. Principal points are refined for the cameras of
+        ``principal_point_cameras`` and ``self.principal_point_cameras`` (or every prior's,
+        by the options)."""
         tr = self.graph.tracks
         img_ids, obs_img = np.unique(tr.elem_image[obs], return_inverse=True)
         trk_ids, obs_pt = np.unique(tr.elem_track[obs], return_inverse=True)
         cam_ids = sorted({int(self.graph.image_camera[i]) for i in img_ids})
         cam_index = {c: k for k, c in enumerate(cam_ids)}
+        pp_cameras = self.principal_point_cameras | set(principal_point_cameras)
         refine_params = []
         for c in cam_ids:
             cam = self.cameras[c]
@@ -443,7 +505,7 @@ class IncrementalMapper:
             idx = []
             if self.ba_options.refine_focal or focal_only:
                 idx += list(camera_models.focal_indices(cam.model))
-            if self.ba_options.refine_principal_point and not focal_only:
+            if (self.ba_options.refine_principal_point or c in pp_cameras) and not focal_only:
                 idx += list(camera_models.principal_point_indices(cam.model))
             if self.ba_options.refine_distortion and not focal_only:
                 idx += list(camera_models.distortion_indices(cam.model))
@@ -465,18 +527,7 @@ class IncrementalMapper:
             fixed_points=np.ones(len(trk_ids), bool) if fix_points else None,
             refine_params=refine_params,
             fixed_scale_image=fixed_scale_image, fixed_scale_coord=fixed_scale_coord)
-        ba = self.ba_options
-        summary = bundle_adjust(problem, BAOptions(
-            loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
-            max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations),
-            function_tolerance=function_tolerance))
-        self.R[img_ids], self.t[img_ids] = problem.R, problem.t
-        self.xyz[trk_ids] = problem.points
-        if any(len(r) for r in refine_params):
-            for c, params in zip(cam_ids, problem.camera_params):
-                self.cameras[c].params = np.asarray(params, np.float64)
-            self._normalize_elements()
-        return summary.as_dict()
+        return problem, img_ids, trk_ids, cam_ids
 
     # --- filtering ------------------------------------------------------------------------
     def filter_observations(self, tracks: np.ndarray) -> int:

@@ -1,7 +1,9 @@
 """Stage `bundle-adjust`: final global bundle adjustment of every registered model.
 
-Robust adjustment, then the observations with a large reprojection error and the points
-with a small triangulation angle are dropped and the model adjusted again. Reads
+Robust adjustment; then the principal points of cameras with a prior (not a known K) are
+refined where the data determine them (see ``IncrementalMapper.refine_principal_points``);
+then the observations with a large reprojection error and the points with a small
+triangulation angle are dropped and the model adjusted again. Reads
 ``stages/registered/<k>/``; writes ``sparse/<k>/`` and ``points.ply`` (of model 0, the
 largest, with colours sampled from the images at detection).
 """
@@ -45,6 +47,10 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
             mapper.load_reconstruction(read_model(path))
         with timer("bundle_adjust"):
             first = mapper.adjust_global_bundle()
+            principal_points = None
+            if opts["bundle_adjust"].principal_point_max_std > 0:
+                principal_points = mapper.refine_principal_points(
+                    opts["bundle_adjust"].principal_point_max_std)
             mapper.retriangulate()
             second = mapper.adjust_global_bundle()
         rec = mapper.to_reconstruction()
@@ -54,7 +60,7 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
                        "mean_track_length": rec.mean_track_length(),
                        "mean_reprojection_error": float(rec.errors.mean()) if rec.num_points
                        else None,
-                       "passes": [first, second]})
+                       "passes": [first, second], "principal_points": principal_points})
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)

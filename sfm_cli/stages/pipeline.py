@@ -8,10 +8,14 @@ touching ``matches.h5`` re-runs only the stages after it.
 from __future__ import annotations
 
 import logging
+import os
+import resource
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .. import WORKSPACE_FORMAT_VERSION
 from ..io.images import list_images
 from ..options import as_dict
 from ..workspace import Workspace
@@ -39,6 +43,8 @@ def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
     report = ws.read_report(step.name)
     if report is None or not step.output.exists():
         return False
+    if report.get("format_version") != WORKSPACE_FORMAT_VERSION:
+        return False  # written by another layout version: redo it
     wanted = {s: v for s, v in as_dict(opts).items() if s in step.sections}
     recorded = {s: v for s, v in report.get("options", {}).items() if s in step.sections}
     if wanted != recorded:
@@ -47,10 +53,50 @@ def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
     return _mtime(step.output) >= newest_input
 
 
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux), so that start-up and imports count."""
+    try:
+        start_ticks = int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[19])
+        boot = next(float(line.split()[1]) for line in open("/proc/stat")
+                    if line.startswith("btime"))
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+    return time.time() - (boot + start_ticks / os.sysconf("SC_CLK_TCK"))
+
+
+def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: float
+            ) -> dict[str, Any]:
+    """Where the time of this `sfm run` went: each stage that ran and its parts (seconds and
+    share of the stages' total), the largest parts first, the time outside the stages, CPU
+    time and the peak memory (largest resident set) of this process and of its workers."""
+    stage_total = sum(sum(p.values()) for p in parts.values())
+    share = (lambda x: round(100.0 * x / stage_total, 1)) if stage_total > 0 else (lambda x: 0.0)
+    largest = sorted(((f"{stage}.{part}", seconds) for stage, p in parts.items()
+                      for part, seconds in p.items()), key=lambda item: -item[1])
+    own, workers = resource.getrusage(resource.RUSAGE_SELF), \
+        resource.getrusage(resource.RUSAGE_CHILDREN)
+    age = _process_age()
+    return {
+        "ran": ran,
+        "stages": {stage: {"seconds": sum(p.values()), "percent": share(sum(p.values())),
+                           "parts": p} for stage, p in parts.items() if stage in ran},
+        "largest_parts": [{"part": name, "seconds": seconds, "percent": share(seconds)}
+                          for name, seconds in largest[:8]],
+        "seconds": {"stages": stage_total, "run": run_seconds,
+                    "process": age, "outside_stages": run_seconds - stage_total,
+                    "start_up_and_imports": None if age is None else age - run_seconds},
+        "cpu_seconds": {"user": own.ru_utime + workers.ru_utime,
+                        "system": own.ru_stime + workers.ru_stime},
+        "peak_rss_mb": {"process": own.ru_maxrss / 1024, "largest_worker": workers.ru_maxrss
+                        / 1024},
+    }
+
+
 def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
         text: bool = False, progress: Any = None,
         log: logging.Logger | None = None) -> dict[str, Any]:
     log = log or logging.getLogger("sfm_cli")
+    started = time.perf_counter()
     image_files = [images / name for name in list_images(images)]
     mapper = ["mapper", "bundle_adjust"]
     steps = [
@@ -69,6 +115,7 @@ def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
     ]
     ran, skipped = [], []
     timings: dict[str, float] = {}
+    parts: dict[str, dict[str, float]] = {}
     for step, run_step in steps:
         if not force and is_up_to_date(ws, step, opts):
             log.info("%s is up to date: skipped", step.name)
@@ -79,17 +126,29 @@ def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
             ran.append(step.name)
         report = ws.read_report(step.name) or {}
         timings[step.name] = sum(report.get("timings", {}).values())
+        parts[step.name] = report.get("timings", {}) if step.name in ran else {}
     final = ws.read_report("bundle_adjust") or {}
     registered = ws.read_report("register") or {}
     models = final.get("models", [])
+    unregistered = registered.get("unregistered_images", [])
     counts = {"images": registered.get("counts", {}).get("images", 0),
               "registered": registered.get("counts", {}).get("registered", 0),
+              "unregistered": len(unregistered),
               "models": len(models),
               "points": models[0]["points"] if models else 0}
     if models and models[0].get("mean_reprojection_error") is not None:
         counts["mean reprojection error (px)"] = round(models[0]["mean_reprojection_error"], 3)
     report = {"timings": timings, "counts": counts, "ran": ran, "skipped": skipped,
-              "unregistered_images": registered.get("unregistered_images", []),
+              "unregistered_images": unregistered,
               "options": as_dict(opts)}
     ws.write_report("run", report)
+    ws.write_report("profile", profile(parts, ran, time.perf_counter() - started))
+    if len(models) > 1:
+        log.info("the images make %d separate models (no points in common, each in its own "
+                 "coordinate frame): %s", len(models),
+                 ", ".join(f"{ws.sparse_dir(k)} ({m['images']} images)"
+                           for k, m in enumerate(models)))
+    message = register.unregistered_message(registered, ws.report_path("register"))
+    if message:
+        log.warning("%s", message)
     return report
