@@ -202,7 +202,15 @@ class Workspace:
         path = self.report_path(stage)
         if not path.exists():
             return None
-        return json.loads(path.read_text())
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            raise SfmError(f"{path} is not a readable report ({err}): run `sfm "
+                           f"{stage.replace('_', '-')}` again (or `sfm run`)") from err
+        if not isinstance(report, dict):
+            raise SfmError(f"{path} is not a report (not a JSON object): run `sfm "
+                           f"{stage.replace('_', '-')}` again (or `sfm run`)")
+        return report
 
 
 def _remove(path: Path) -> None:

@@ -352,3 +352,50 @@ def test_huge_jpeg_is_detected_in_bounded_memory(tmp_path):
     # keypoints in full-resolution pixels, spread over the whole image
     assert huge.keypoints[:, 0].max() > 9000 and huge.keypoints[:, 0].max() <= 12000
     assert huge.keypoints[:, 1].max() > 6000 and huge.keypoints[:, 1].max() <= 9000
+
+
+# --- damaged parts of earlier outputs are redone, not trusted and not fatal -----------------
+def test_damaged_image_in_features_is_detected_again(matched_ws, tmp_path):
+    import h5py
+
+    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    with h5py.File(ws / "features.h5", "a") as f:
+        victim = sorted(f["images"])[1]
+        del f["images"][victim]["descriptors"]
+    proc = sfm("detect", matched_ws.parent / "imgs", "-w", ws, "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert victim in proc.stderr and "re-detecting" in proc.stderr
+    report = json.loads((ws / "reports" / "detect.json").read_text())
+    assert report["counts"]["reused"] == 2 and report["counts"]["new"] == 1
+    with h5py.File(ws / "features.h5") as f:
+        assert f["images"][victim]["descriptors"].shape[0] > 0
+
+
+def test_damaged_pair_in_matches_is_computed_again(matched_ws, tmp_path):
+    import h5py
+
+    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    with h5py.File(ws / "matches.h5", "a") as f:
+        victim = sorted(f["pairs"])[0]
+        del f["pairs"][victim]["putative"]
+    proc = sfm("match", "-w", ws, "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert "recomputing pair" in proc.stderr
+    counts = json.loads((ws / "reports" / "match.json").read_text())["counts"]
+    assert counts["pairs_computed"] == 1 and counts["pairs_reused"] == counts["pairs"] - 1
+    with h5py.File(ws / "matches.h5") as f:
+        assert "putative" in f["pairs"][victim]
+
+
+def test_damaged_report_makes_run_redo_the_stage_and_info_say_so(matched_ws, tmp_path):
+    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    report = ws / "reports" / "match.json"
+    report.write_text('{"stage": "match", "timings": {')  # cut short
+    proc = sfm("run", matched_ws.parent / "imgs", "-w", ws, "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(report.read_text())["stage"] == "match"
+    assert json.loads((ws / "reports" / "run.json").read_text())["ran"][0] == "match"
+    report.write_text("[]")
+    proc = sfm("info", "-w", ws)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert str(report) in _one_line(proc.stderr) and "sfm match" in proc.stderr

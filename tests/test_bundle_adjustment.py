@@ -346,3 +346,129 @@ def test_bad_input_is_refused(scene: Scene) -> None:
     problem.refine_params = [np.array([4])]
     with pytest.raises(ValueError, match="out of range"):
         bundle_adjust(problem, BAOptions())
+
+
+# --- intrinsics_std -------------------------------------------------------------------------------
+
+STD_PARAMS = np.array([1300.0, 1300.0, 800.0, 600.0])  # PINHOLE, a 1600 x 1200 image
+STD_REFINE = np.array([0, 1, 2, 3])  # fx, fy, cx, cy
+TRIVIAL = BAOptions(loss="trivial")
+
+
+def std_problem(n_points: int = 300, narrow: float = 1.0, seed: int = 0) -> BAProblem:
+    """Exact PINHOLE projections: 8 cameras on an 80-degree arc (+-2 up and down) looking at
+    points in a 5 x 3.6 x 4 box; ``narrow`` times the focal and the distances (the same
+    image size and triangulation angles, a field of view ``narrow`` times narrower). Image
+    0 and one coordinate of image 1 hold the gauge; the four intrinsics are refined."""
+    rng = np.random.default_rng(seed)
+    angles = np.radians(np.linspace(-40, 40, 8))
+    centers = narrow * np.column_stack([6 * np.sin(angles), 2 * np.sin(3 * angles),
+                                        -6 * np.cos(angles)])
+    R = np.stack([look_at(c, np.zeros(3)) for c in centers])
+    t = -(R @ centers[:, :, None])[:, :, 0]
+    points = rng.uniform([-2.5, -1.8, -2.0], [2.5, 1.8, 2.0], (n_points, 3))
+    params = STD_PARAMS * [narrow, narrow, 1, 1]
+    obs_image = np.repeat(np.arange(8), n_points)
+    obs_point = np.tile(np.arange(n_points), 8)
+    x_cam = (R[obs_image] @ points[obs_point][:, :, None])[:, :, 0] + t[obs_image]
+    xy = cm.project("PINHOLE", params, x_cam)
+    seen = np.all((xy > 0) & (xy < [1600, 1200]), axis=1)
+    return BAProblem(
+        camera_models=["PINHOLE"], camera_params=[params], image_camera=np.zeros(8, np.int64),
+        R=R, t=t, points=points, obs_image=obs_image[seen], obs_point=obs_point[seen],
+        obs_xy=xy[seen], fixed_images=np.arange(8) == 0, fixed_points=None,
+        refine_params=[STD_REFINE.copy()], fixed_scale_image=1,
+        fixed_scale_coord=int(np.argmax(np.abs(t[1]))))
+
+
+def noisy_copy(problem: BAProblem, seed: int, noise: float = 1.0) -> BAProblem:
+    rng = np.random.default_rng(seed)
+    return dataclasses.replace(
+        problem, R=problem.R.copy(), t=problem.t.copy(), points=problem.points.copy(),
+        camera_params=[p.copy() for p in problem.camera_params],
+        obs_xy=problem.obs_xy + rng.normal(0, noise, problem.obs_xy.shape))
+
+
+def adjusted_std(problem: BAProblem, seed: int, noise: float = 1.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(refined intrinsics, their predicted std) after adjusting one noise draw, started at
+    the truth (least squares: the minimum, not a robust approximation of it)."""
+    draw = noisy_copy(problem, seed, noise)
+    summary = bundle_adjust(draw, dataclasses.replace(TRIVIAL, function_tolerance=1e-10))
+    assert summary.termination != "max iterations"
+    std = ba.intrinsics_std(draw, TRIVIAL)
+    assert len(std) == 1 and std[0].shape == (4,)
+    return draw.camera_params[0][STD_REFINE], std[0]
+
+
+def test_intrinsics_std_is_the_marginal_covariance_of_the_normal_equations() -> None:
+    """On a small problem with three models, held points and images, robust weights and an
+    unrefined camera: sqrt(sigma^2 diag((J^T J)^-1)) of the full (not reduced) system, J by
+    central differences, sigma^2 the weighted residuals' variance over the dof."""
+    for loss in ("trivial", "cauchy"):
+        problem = small_mixed_problem()
+        options = BAOptions(loss=loss, loss_scale=2.0)
+        H, _, lay, state = numeric_normal_equations(problem, options)
+        r = ba._residuals(state, lay)
+        _, rho1 = ba.robust_loss(loss, np.sum(r**2, axis=0), options.loss_scale)
+        sigma2 = np.sum(r**2 * rho1) / (r.size - lay.num_cols - 3 * lay.num_free_points)
+        cov = np.diag(np.linalg.inv(H))
+        std = ba.intrinsics_std(problem, options)
+        assert [len(s) for s in std] == [len(r) for r in problem.refine_params] == [2, 6, 0]
+        for c, cols in enumerate(lay.intr_cols):
+            expected = np.sqrt(sigma2 * cov[cols[:len(problem.refine_params[c])]])
+            np.testing.assert_allclose(std[c], expected, rtol=1e-5)
+        # The problem is left as it was.
+        np.testing.assert_array_equal(problem.camera_params[0],
+                                      small_mixed_problem().camera_params[0])
+
+
+@pytest.mark.parametrize("noise", [1.0, 2.5])
+def test_intrinsics_std_is_calibrated(noise: float) -> None:
+    """Over 30 noise draws (least squares), the spread of the refined fx, fy, cx, cy is what
+    intrinsics_std predicts, and the prediction follows the noise level (sigma is estimated
+    from the residuals, not assumed to be 1 px)."""
+    problem = std_problem()
+    estimates, predicted = zip(*(adjusted_std(problem, 100 + k, noise) for k in range(30)))
+    estimates, predicted = np.array(estimates), np.array(predicted)
+    empirical = np.sqrt(np.mean((estimates - STD_PARAMS[STD_REFINE]) ** 2, axis=0))
+    mean_predicted = predicted.mean(axis=0)
+    print(f"\nnoise {noise}: empirical {np.round(empirical, 3)}, "
+          f"predicted {np.round(mean_predicted, 3)}")
+    # Sampling error of a 30-draw spread: ~13 %.
+    assert np.all((0.7 < empirical / mean_predicted) & (empirical / mean_predicted < 1.4))
+    # One draw's prediction is stable (sigma^2 from ~4700 residuals).
+    assert np.all(predicted.std(axis=0) < 0.1 * mean_predicted)
+    # At 1 px: ~1.2 px focal, ~2.5 px cx, ~4 px cy.
+    assert np.all(mean_predicted > 0.5 * noise) and np.all(mean_predicted < 10 * noise)
+
+
+def test_intrinsics_std_shrinks_as_one_over_sqrt_of_the_points() -> None:
+    few = adjusted_std(std_problem(300), seed=7)[1]
+    many = adjusted_std(std_problem(1200), seed=7)[1]  # the same 300 points and 900 more
+    ratio = many / few
+    print(f"\nstd 300 points {np.round(few, 3)}, 1200 {np.round(many, 3)}: {np.round(ratio, 3)}")
+    assert np.all((0.35 < ratio) & (ratio < 0.65))
+
+
+def test_principal_point_std_of_a_narrow_field_of_view_is_much_larger() -> None:
+    """Five times the focal (and the distance): the principal point is hardly told from a
+    rotation any more."""
+    wide = adjusted_std(std_problem(), seed=11)[1]
+    narrow = adjusted_std(std_problem(narrow=5.0), seed=11)[1]
+    print(f"\nstd wide {np.round(wide, 3)}, narrow {np.round(narrow, 3)}")
+    assert np.all(narrow[2:] > 3 * wide[2:])
+    assert np.all(np.isfinite(narrow))
+
+
+def test_intrinsics_std_of_an_unconstrained_parameter_is_huge_or_infinite() -> None:
+    """A refined camera no image uses: nothing determines its parameters."""
+    problem = small_mixed_problem()
+    problem.camera_models.append("PINHOLE")
+    problem.camera_params.append(np.array([1290.0, 1295, 800, 600]))
+    problem.refine_params.append(np.array([0, 2]))
+    std = ba.intrinsics_std(problem, BAOptions())
+    determined = ba.intrinsics_std(small_mixed_problem(), BAOptions())
+    # The rest is unaffected, but for sigma^2 (two more unknowns in the dof: 0.4 %).
+    np.testing.assert_allclose(std[0], determined[0], rtol=1e-2)
+    assert np.all(std[3] > 1e6 * np.max(determined[0]))

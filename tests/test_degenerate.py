@@ -11,7 +11,7 @@ matches.h5, the matches being the verdicts of ``verify_pair``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -481,3 +481,185 @@ def test_repeated_structure_does_not_spoil_the_model(along, tmp_path):
     assert len(rec.images) == len(views)
     rot, centre = model_errors(rec, views)
     assert rot < 1.0 and centre < 0.03
+
+
+# --- (g) principal point off the image centre -----------------------------------------------
+PP_TRUE = np.array([W / 2 + 25, H / 2 - 15])
+
+
+def offset_views(X: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]], rng, focal: float,
+                 pp: np.ndarray = PP_TRUE) -> list[View]:
+    """As ``make_views``, through a camera whose principal point is ``pp``."""
+    views = []
+    for k, (R, t) in enumerate(poses):
+        Xc = X @ R.T + t
+        z = Xc[:, 2]
+        uv = focal * Xc[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None] + pp
+        inside = (z > 0.1) & np.all((uv >= 1) & (uv <= [W - 1, H - 1]), axis=1)
+        idx = rng.permutation(np.flatnonzero(inside))
+        kp = uv[idx] + rng.normal(0, NOISE_PX, (len(idx), 2))
+        views.append(View(f"im{k:02d}.png", R, t, kp, idx))
+    return views
+
+
+def principal_point_scene(focal: float, seed: int = 0, n: int = 1500) -> list[View]:
+    """Eight cameras on a 60-degree arc (and a little up and down) around a deep box of
+    points that fills the images: as deep as it is far (depths 0.4 to 1.5 times the
+    distance), the distance scaled with the focal so that the images look alike."""
+    rng = np.random.default_rng(seed)
+    dist = 12.0 * focal / (0.6 * W)
+    target = np.array([0, 0, dist])
+    half = 0.5 * W / focal * dist  # the half width an image covers at the target
+    X = rng.uniform([-1.2 * half, -0.9 * half, -0.6 * dist],
+                    [1.2 * half, 0.9 * half, 0.5 * dist], (n, 3)) + target
+    poses = []
+    for k in range(8):
+        a = np.radians(-30 + 60 * k / 7)
+        C = target + dist * np.array([np.sin(a), 0.5 * np.sin(3 * a), -np.cos(a)])
+        poses.append(look_at(C, target + rng.normal(0, 0.02 * dist, 3)))
+    return offset_views(X, poses, rng, focal)
+
+
+class Registered:
+    """A workspace after bootstrap, triangulate and register (a focal prior 10 % off, the
+    principal point at the image centre), on which the bundle-adjust stage is run with
+    different options (each run replaces sparse/ and the report; the results are cached)."""
+
+    def __init__(self, root: Path, focal: float):
+        self.focal = focal
+        self.views = principal_point_scene(focal)
+        self.ws = write_workspace(root, self.views, camera(1.1 * focal, known=False))
+        assert not load_correspondence_graph(self.ws).known_intrinsics[1]
+        opts = options()
+        bootstrap.run(self.ws, opts)
+        triangulate.run(self.ws, opts)
+        register.run(self.ws, opts)
+        registered = read_model(self.ws.registered_dir(0))
+        np.testing.assert_array_equal(registered.cameras[1].params[1:3], [W / 2, H / 2])
+        self._runs: dict[tuple, tuple] = {}
+
+    def adjust(self, **bundle):
+        """(the stage's report of model 0, the final model) with these bundle_adjust options."""
+        key = tuple(sorted(bundle.items()))
+        if key not in self._runs:
+            opts = options()
+            for name, value in bundle.items():
+                setattr(opts["bundle_adjust"], name, value)
+            report = bundle_adjust.run(self.ws, opts)
+            self._runs[key] = report["models"][0], read_model(self.ws.sparse_dir(0))
+        return self._runs[key]
+
+
+@pytest.fixture(scope="module")
+def wide_field(tmp_path_factory) -> Registered:
+    """Focal 0.6 x the image width (a 94-degree field of view)."""
+    return Registered(tmp_path_factory.mktemp("wide") / "ws", 0.6 * W)
+
+
+@pytest.fixture(scope="module")
+def narrow_field(tmp_path_factory) -> Registered:
+    """Focal 4 x the image width (a 14-degree field of view)."""
+    return Registered(tmp_path_factory.mktemp("narrow") / "ws", 4.0 * W)
+
+
+def principal_point(rec) -> np.ndarray:
+    return np.asarray(rec.cameras[1].params[1:3], dtype=float)
+
+
+def test_wide_field_principal_point_is_refined(wide_field):
+    """A wide field of view over a deep scene determines the principal point to well under a
+    pixel: the report says refined, the camera moves from the image centre most of the way
+    to the truth, 29 px away, and the poses are better for it."""
+    entry, rec = wide_field.adjust()
+    assert len(rec.images) == len(wide_field.views)
+    pp = entry["principal_points"]
+    assert pp["max_std_px"] == 1.0
+    cam = pp["cameras"][1]
+    assert cam["refined"] is True
+    assert len(cam["std_px"]) == 2 and all(0 < s <= 1.0 for s in cam["std_px"])
+    assert len(cam["principal_point"]) == 2 and np.all(np.isfinite(cam["principal_point"]))
+    error = np.linalg.norm(principal_point(rec) - PP_TRUE)
+    assert error < 0.25 * np.linalg.norm(PP_TRUE - [W / 2, H / 2]), principal_point(rec)
+    assert abs(rec.cameras[1].params[0] / wide_field.focal - 1) < 0.005
+    rot, centre = model_errors(rec, wide_field.views)
+    _, off = wide_field.adjust(principal_point_max_std=0.0)
+    rot_off, centre_off = model_errors(off, wide_field.views)
+    assert rot < 0.5 * rot_off and centre < centre_off
+
+
+def test_wide_field_principal_point_is_recovered_within_3_px(wide_field):
+    entry, rec = wide_field.adjust()
+    std = np.array(entry["principal_points"]["cameras"][1]["std_px"])
+    error = principal_point(rec) - PP_TRUE
+    assert np.linalg.norm(error) < 3.0, error
+    assert np.all(np.abs(error) < 4 * std), (error, std)
+
+
+def test_wide_field_principal_point_with_every_observation_kept(wide_field):
+    """With the final filter at the mapper's 4 px (no observation dropped before the
+    principal point moves), the refined principal point is the truth within 3 px and
+    within 4 of its predicted standard deviations."""
+    entry, rec = wide_field.adjust(filter_max_reproj_error=4.0)
+    cam = entry["principal_points"]["cameras"][1]
+    assert cam["refined"] is True
+    error = principal_point(rec) - PP_TRUE
+    assert np.linalg.norm(error) < 3.0, error
+    assert np.all(np.abs(error) < 4 * np.array(cam["std_px"])), (error, cam["std_px"])
+
+
+def test_principal_point_refinement_off_keeps_the_centre(wide_field):
+    entry, rec = wide_field.adjust(principal_point_max_std=0.0)
+    assert entry["principal_points"] is None
+    np.testing.assert_array_equal(principal_point(rec), [W / 2, H / 2])
+    # The focal and the distortion are refined still.
+    assert rec.cameras[1].params[0] != pytest.approx(1.1 * wide_field.focal, rel=0.01)
+
+
+def test_narrow_field_principal_point_is_not_refined(narrow_field, wide_field):
+    """A 14-degree field of view cannot tell the principal point from a rotation: its std is
+    several pixels, so neither the default 1 px nor a tiny 0.01 px accept it; the camera
+    keeps the centre and the model is exactly the one without the refinement."""
+    _, off = narrow_field.adjust(principal_point_max_std=0.0)
+    for max_std in (1.0, 0.01):
+        entry, rec = narrow_field.adjust(principal_point_max_std=max_std)
+        pp = entry["principal_points"]
+        assert pp["max_std_px"] == max_std
+        cam = pp["cameras"][1]
+        assert cam["refined"] is False
+        std = np.array(cam["std_px"])
+        assert std.shape == (2,) and np.all(np.isfinite(std)) and np.all(std > 1.0), std
+        np.testing.assert_array_equal(principal_point(rec), [W / 2, H / 2])
+        assert len(rec.images) == len(off.images) == len(narrow_field.views)
+        np.testing.assert_array_equal(rec.cameras[1].params, off.cameras[1].params)
+        for k, im in rec.images.items():
+            np.testing.assert_array_equal(im.R, off.images[k].R)
+            np.testing.assert_array_equal(im.t, off.images[k].t)
+        np.testing.assert_array_equal(rec.xyz, off.xyz)
+    # The std is that of the field of view: the wide one's is several times smaller.
+    wide_std = wide_field.adjust()[0]["principal_points"]["cameras"][1]["std_px"]
+    assert np.all(std > 4 * np.array(wide_std)), (std, wide_std)
+
+
+def test_narrow_field_principal_point_is_refined_when_any_std_is_accepted(narrow_field):
+    """The gate is what keeps the centre: accepting any std, the principal point moves
+    (towards the truth, within a few of its large standard deviations)."""
+    entry, rec = narrow_field.adjust(principal_point_max_std=1e6)
+    cam = entry["principal_points"]["cameras"][1]
+    assert cam["refined"] is True
+    error = principal_point(rec) - PP_TRUE
+    assert np.linalg.norm(error) < 0.5 * np.linalg.norm(PP_TRUE - [W / 2, H / 2]), error
+    assert np.all(np.abs(error) < 3 * np.array(cam["std_px"])), (error, cam["std_px"])
+
+
+def test_principal_point_of_a_known_camera_is_never_refined(wide_field):
+    """Only priors are candidates: with K known, nothing is refined, whatever max_std."""
+    mapper = mapper_of(wide_field.ws)
+    # a copy of the graph: the loaded one is shared with later loads of the workspace
+    mapper.graph = replace(mapper.graph,
+                           known_intrinsics={**mapper.graph.known_intrinsics, 1: True})
+    mapper.load_reconstruction(read_model(wide_field.ws.registered_dir(0)))
+    params = mapper.cameras[1].params.copy()
+    result = mapper.select_principal_points(1e6)
+    assert result["cameras"] == {}
+    np.testing.assert_array_equal(mapper.cameras[1].params, params)
+    assert mapper.principal_point_cameras == set()

@@ -99,5 +99,22 @@ def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
     tracks = build_tracks(np.array([len(k) for k in keypoints], np.int64),
                           np.array([p.images for p in pairs], np.int64).reshape(-1, 2),
                           [p.inliers for p in pairs])
-    return CorrespondenceGraph(names, image_camera, keypoints, colors, cameras, known,
-                               pairs, tracks)
+    graph = CorrespondenceGraph(names, image_camera, keypoints, colors, cameras, known,
+                                pairs, tracks)
+    _freeze(graph)
+    return graph
+
+
+def _freeze(value: object) -> None:
+    """Make every array of the graph read-only: it is shared by the loads of one process."""
+    if isinstance(value, np.ndarray):
+        value.setflags(write=False)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            _freeze(item)
+    elif isinstance(value, dict):
+        for item in value.values():
+            _freeze(item)
+    elif hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            _freeze(getattr(value, name))

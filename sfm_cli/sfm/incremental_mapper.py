@@ -82,7 +82,7 @@ class IncrementalMapper:
         self.xyz = np.zeros((tr.num_tracks, 3))
         self.triangulated = np.zeros(tr.num_tracks, dtype=bool)
         self.gauge: tuple[int, int] | None = None
-        # cameras whose principal point is refined with the focal (see refine_principal_points)
+        # cameras whose principal point is refined with the focal (see select_principal_points)
         self.principal_point_cameras: set[int] = set()
         self.num_reg_at_last_global_ba = 0
         self.stats = MapperStats()
@@ -419,13 +419,12 @@ class IncrementalMapper:
         self.filter_observations(np.flatnonzero(self.triangulated))
         return summary
 
-    def refine_principal_points(self, max_std: float) -> dict[str, Any]:
-        """Refine the principal point of a prior (not known) camera only where the data
-        determine it: both coordinates' standard deviation, with the points marginalised, at
-        most ``max_std`` px. A wide field of view over a deep scene pins it down (Strecha's
-        3072 x 2048: 0.3-0.9 px); a narrow one cannot tell it from a rotation
-        (templeSparseRing: ~5 px), and it stays put. The deviations are those of the current
-        model, so a camera that fails costs no adjustment. Then adjusts the accepted ones."""
+    def select_principal_points(self, max_std: float) -> dict[str, Any]:
+        """Choose the prior (not known) cameras whose principal point the next adjustments
+        refine: those the data determine, both coordinates' standard deviation (points
+        marginalised, at the current model) at most ``max_std`` px. A wide field of view over
+        a deep scene pins it down (Strecha's 3072 x 2048: 0.3-0.9 px); a narrow one cannot
+        tell it from a rotation (templeSparseRing: 7-13 px), and it stays put."""
         candidates = {c for c in self.cameras
                       if not self.graph.known_intrinsics[c]} - self.principal_point_cameras
         free = self.registered.copy()
@@ -448,11 +447,6 @@ class IncrementalMapper:
             result["cameras"][c] = {"std_px": pp_std, "refined": keep}
             if keep:
                 self.principal_point_cameras.add(c)
-        if any(r["refined"] for r in result["cameras"].values()):
-            result["adjustment"] = self.adjust_global_bundle()
-            for c, r in result["cameras"].items():
-                pp = camera_models.principal_point_indices(self.cameras[c].model)
-                r["principal_point"] = [float(self.cameras[c].params[k]) for k in pp]
         return result
 
     def needs_global_bundle(self) -> bool:

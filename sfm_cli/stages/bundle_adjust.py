@@ -1,8 +1,8 @@
 """Stage `bundle-adjust`: final global bundle adjustment of every registered model.
 
-Robust adjustment; then the principal points of cameras with a prior (not a known K) are
-refined where the data determine them (see ``IncrementalMapper.refine_principal_points``);
-then the observations with a large reprojection error and the points with a small
+The principal points of cameras with a prior (not a known K) are refined where the data
+determine them (see ``IncrementalMapper.select_principal_points``); a robust adjustment, then
+the observations with a large reprojection error and the points with a small
 triangulation angle are dropped and the model adjusted again. Reads
 ``stages/registered/<k>/``; writes ``sparse/<k>/`` and ``points.ply`` (of model 0, the
 largest, with colours sampled from the images at detection).
@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from ..geometry.camera_models import principal_point_indices
 from ..io.colmap_model import read_model, write_model
 from ..io.ply import write_ply
 from ..options import as_dict
@@ -46,13 +47,20 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
         with timer("load"):
             mapper.load_reconstruction(read_model(path))
         with timer("bundle_adjust"):
-            first = mapper.adjust_global_bundle()
+            # Chosen before the first pass filters at the final threshold: a principal point
+            # still at the prior would lose the peripheral observations it spoils, and the one
+            # refined on the rest would be pulled towards the prior.
             principal_points = None
             if opts["bundle_adjust"].principal_point_max_std > 0:
-                principal_points = mapper.refine_principal_points(
+                principal_points = mapper.select_principal_points(
                     opts["bundle_adjust"].principal_point_max_std)
+            first = mapper.adjust_global_bundle()
             mapper.retriangulate()
             second = mapper.adjust_global_bundle()
+            for c, entry in (principal_points or {}).get("cameras", {}).items():
+                if entry["refined"]:
+                    entry["principal_point"] = [float(mapper.cameras[c].params[k]) for k in
+                                                principal_point_indices(mapper.cameras[c].model)]
         rec = mapper.to_reconstruction()
         recs.append(rec)
         models.append({"input": str(path), "images": len(rec.images), "points": rec.num_points,

@@ -314,7 +314,11 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         if old is not None:
             for name, digest in hashes.items():
                 if name in old:
-                    im = old.image(name, descriptors=False)
+                    try:
+                        im = old.image(name, descriptors=False)
+                    except SfmError as err:  # a damaged image of the old file: detect it
+                        log.warning("re-detecting %s: %s", name, err)
+                        continue
                     if im.content_hash == digest:
                         reuse[name] = im
         elif ws.features_path.exists():
@@ -342,8 +346,15 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                     orientation[im.name] = im.exif_orientation
 
             t0 = time.perf_counter()
-            for name in reuse:
-                add(old.image(name, descriptors=True))
+            for name in list(reuse):
+                try:
+                    im = old.image(name, descriptors=True)
+                except SfmError as err:  # damaged descriptors: detect the image again
+                    log.warning("re-detecting %s: %s", name, err)
+                    del reuse[name]
+                    keys[name] = checkpoint_key(name, hashes[name], params)
+                    continue
+                add(im)
             timer.seconds["reuse"] = time.perf_counter() - t0 - t_write  # reading the old file
             if old is not None:
                 old.close()

@@ -507,20 +507,27 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             log.info("recomputing all pairs: %s", err)
 
     tasks: list[dict[str, Any]] = []
-    reuse: set[tuple[str, str]] = set()
+    reused: dict[tuple[str, str], PairMatches] = {}
+    read_seconds = 0.0
     for a, b in pairs:
         cam0, cam1 = cameras[images[a].camera_id], cameras[images[b].camera_id]
         key = pair_key(a, b, images[a].content_hash, images[b].content_hash, cam0, cam1,
                        detect_options, match_opts)
         if old is not None and old.pair_key(a, b) == key:
-            reuse.add((a, b))
-            continue
+            try:  # read now: a damaged pair is computed again rather than failing later
+                t0 = time.perf_counter()
+                reused[a, b] = old.pair(a, b)
+                read_seconds += time.perf_counter() - t0
+                continue
+            except SfmError as err:
+                log.warning("recomputing pair %s %s: %s", a, b, err)
         tasks.append({"name0": a, "name1": b, "cam0": cam0, "cam1": cam1, "key": key,
                       "ratio": mopts.ratio, "mutual": mopts.mutual, "verify": verify,
                       "seed": pair_seed(a, b, seed)})
 
     jobs = resolve_jobs(mopts.jobs, len(tasks))
-    stats = {"matching": 0.0, "verification": 0.0, "wait": 0.0, "reuse": 0.0}
+    num_reused = len(reused)
+    stats = {"matching": 0.0, "verification": 0.0, "wait": 0.0, "reuse": read_seconds}
     configs = {c: 0 for c in ("calibrated", "uncalibrated", "planar_or_panoramic", "degenerate")}
     totals = {"putative": 0, "inliers": 0, "verified": 0, "with_pose": 0}
     bar = progress_task(progress, "match", len(pairs))
@@ -548,8 +555,8 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         it = computed()
         for a, b in pairs:
             t0 = time.perf_counter()
-            if (a, b) in reuse:
-                pm = old.pair(a, b)
+            if (a, b) in reused:
+                pm = reused.pop((a, b))
                 stats["reuse"] += time.perf_counter() - t0
             else:
                 pm, t_match, t_verify = next(it)
@@ -584,7 +591,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
     timings["matching"] = stats["wait"] * share
     timings["verification"] = stats["wait"] * (1.0 - share)
     timings["reuse"] = stats["reuse"]
-    timings["write"] = max(0.0, wall - stats["wait"] - stats["reuse"])
+    timings["write"] = max(0.0, wall - stats["wait"] - (stats["reuse"] - read_seconds))
     report = {
         "matches_path": str(ws.matches_path),
         "features_hash": features_hash,
@@ -598,7 +605,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             "images": len(names),
             "pairs": written,
             "pairs_computed": len(tasks),
-            "pairs_reused": len(reuse),
+            "pairs_reused": num_reused,
             "verified_pairs": totals["verified"],
             "pairs_with_pose": totals["with_pose"],
             "putative_total": totals["putative"],

@@ -18,7 +18,7 @@ from typing import Any
 from .. import WORKSPACE_FORMAT_VERSION
 from ..io.images import list_images
 from ..options import as_dict
-from ..workspace import Workspace
+from ..workspace import SfmError, Workspace
 from . import bootstrap, bundle_adjust, detect, match, register, triangulate
 
 
@@ -40,7 +40,10 @@ def _mtime(path: Path) -> float:
 
 
 def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
-    report = ws.read_report(step.name)
+    try:
+        report = ws.read_report(step.name)
+    except SfmError:  # a damaged report: the stage is redone and writes a new one
+        return False
     if report is None or not step.output.exists():
         return False
     if report.get("format_version") != WORKSPACE_FORMAT_VERSION:
