@@ -54,7 +54,6 @@ class Finding:
     check: str
     message: str
     stage: str | None = None  # the stage whose re-run fixes a problem
-    delete_first: bool = False  # the stage would stop on the old file: delete it before
 
     def as_dict(self) -> dict[str, Any]:
         """The finding as JSON, with the command that fixes it."""
@@ -105,18 +104,13 @@ class _Checker:
     def note(self, path: Path, check: str, message: str) -> None:
         self.findings.append(Finding("note", self.rel(path), check, message))
 
-    def problem(self, path: Path, check: str, message: str, stage: str,
-                delete_first: bool = False) -> None:
-        if delete_first:
-            message += (f"; `sfm {stage}` re-uses what it can of the old file and would stop "
-                        "on this error: delete the file before re-running it")
-        self.findings.append(Finding("problem", self.rel(path), check, message, stage,
-                                     delete_first))
+    def problem(self, path: Path, check: str, message: str, stage: str) -> None:
+        self.findings.append(Finding("problem", self.rel(path), check, message, stage))
 
     def unreadable(self, path: Path, err: SfmError, stage: str, opened: bool) -> None:
-        """An h5 file that does not open, or (``opened``) opens but has unreadable parts."""
-        self.problem(path, "opens" if not opened else "readable", _reason(err), stage,
-                     delete_first=opened)
+        """An h5 file that does not open, or (``opened``) opens but has unreadable parts (the
+        stage re-does what it cannot re-read)."""
+        self.problem(path, "opens" if not opened else "readable", _reason(err), stage)
 
     # --- the layout ---------------------------------------------------------------------
     def main_output(self, stage: str) -> Path:
@@ -159,6 +153,17 @@ class _Checker:
         return rec.parts[-len(parts):] == parts
 
     # --- reports ------------------------------------------------------------------------------
+    def report_of(self, stage: str, key: str, path: Path) -> dict[str, Any] | None:
+        """The stage's report (see load_report) when the file it describes (its ``key``) is
+        ``path``; None with a note when it describes another file (another --output)."""
+        report = self.load_report(stage)
+        recorded = (report or {}).get(key)
+        if recorded and not self.same_place(recorded, path):
+            self.note(self.ws.report_path(stage.replace("-", "_")), "report",
+                      f"describes {recorded} (another --output): not compared")
+            return None
+        return report
+
     def load_report(self, stage: str, quiet: bool = False) -> dict[str, Any] | None:
         """The stage's report if it is readable and of this layout version (recorded if not)."""
         name = stage.replace("-", "_")
@@ -332,12 +337,8 @@ def check_features(c: _Checker) -> _Features | None:
 
 def check_detect_report(c: _Checker, feats: _Features) -> None:
     """reports/detect.json against features.h5, and the image folder it names."""
-    report = c.load_report("detect")
+    report = c.report_of("detect", "features_path", c.ws.features_path)
     if report is None:
-        return
-    recorded = report.get("features_path")
-    if recorded and not c.same_place(recorded, c.ws.features_path):
-        c.note(c.ws.report_path("detect"), "report", f"describes {recorded}: not compared")
         return
     counts = report.get("counts", {})
     per_image = report.get("keypoints_per_image")
@@ -484,12 +485,8 @@ def check_made_from_features(c: _Checker, info: _Matches, feats: _Features) -> b
 
 def check_match_report(c: _Checker, info: _Matches, feats: _Features | None) -> None:
     """reports/match.json against matches.h5 (image count only when it is not stale)."""
-    report = c.load_report("match")
+    report = c.report_of("match", "matches_path", c.ws.matches_path)
     if report is None:
-        return
-    recorded = report.get("matches_path")
-    if recorded and not c.same_place(recorded, c.ws.matches_path):
-        c.note(c.ws.report_path("match"), "report", f"describes {recorded}: not compared")
         return
     counts = report.get("counts", {})
     c.compare_counts("match", report, [
@@ -597,13 +594,8 @@ def check_model_stage(c: _Checker, stage: str, feats: _Features | None,
     c.check_newer(stage, output, [previous])
     if stage == "bundle-adjust":
         check_ply(c, recs[0])
-    report = c.load_report(stage)
+    report = c.report_of(stage, "output", output)
     if report is None:
-        return
-    recorded = report.get("output")
-    if recorded and not c.same_place(recorded, output):
-        c.note(ws.report_path(stage.replace("-", "_")), "report",
-               f"describes {recorded} (another --output): not compared")
         return
     counts = report.get("counts", {})
     rows: list[tuple[str, Any, Any]] = []
@@ -671,25 +663,21 @@ def run(ws: Workspace) -> dict[str, Any]:
     stage = min((f.stage for f in problems if f.stage), key=STAGES.index, default=None)
     return {"workspace": str(ws.root), "format_version": WORKSPACE_FORMAT_VERSION,
             "consistent": not problems, "problems": len(problems), "rerun": stage,
-            "command": rerun_command(ws, stage, sorted({f.file for f in problems
-                                                        if f.stage == stage and f.delete_first})),
+            "command": rerun_command(ws, stage),
             "findings": [f.as_dict() for f in c.findings]}
 
 
-def rerun_command(ws: Workspace, stage: str | None, delete: list[str] | None = None
-                  ) -> str | None:
-    """What to type: delete what the stage cannot re-read, the stage, then `sfm run`."""
+def rerun_command(ws: Workspace, stage: str | None) -> str | None:
+    """What to type: the stage, then `sfm run` for the later ones."""
     if stage is None:
         return None
     try:
         report = ws.read_report("detect") or {}
-    except (OSError, ValueError):
+    except SfmError:
         report = {}
     images = shlex.quote(str(report.get("images_dir") or "IMAGES"))
     root = shlex.quote(str(ws.root))
     first = f"sfm {stage}" + (f" {images}" if stage == "detect" else "") + f" -w {root}"
-    if delete:
-        first = f"rm {' '.join(shlex.quote(str(ws.root / d)) for d in delete)} && {first}"
     if stage == STAGES[-1]:
         return first
     return f"{first}, then `sfm run {images} -w {root}` redoes the later stages"

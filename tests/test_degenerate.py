@@ -23,6 +23,7 @@ from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
 from sfm_cli.io.matches import PairMatches, write_matches
 from sfm_cli.options import default_options
 from sfm_cli.scene.correspondence_graph import load_correspondence_graph
+from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
 from sfm_cli.stages.match import VerifyOptions, verify_pair
@@ -502,7 +503,8 @@ def offset_views(X: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]], rng,
     return views
 
 
-def principal_point_scene(focal: float, seed: int = 0, n: int = 1500) -> list[View]:
+def principal_point_scene(focal: float, seed: int = 0, n: int = 1500,
+                          pp: np.ndarray = PP_TRUE) -> list[View]:
     """Eight cameras on a 60-degree arc (and a little up and down) around a deep box of
     points that fills the images: as deep as it is far (depths 0.4 to 1.5 times the
     distance), the distance scaled with the focal so that the images look alike."""
@@ -517,7 +519,7 @@ def principal_point_scene(focal: float, seed: int = 0, n: int = 1500) -> list[Vi
         a = np.radians(-30 + 60 * k / 7)
         C = target + dist * np.array([np.sin(a), 0.5 * np.sin(3 * a), -np.cos(a)])
         poses.append(look_at(C, target + rng.normal(0, 0.02 * dist, 3)))
-    return offset_views(X, poses, rng, focal)
+    return offset_views(X, poses, rng, focal, pp)
 
 
 class Registered:
@@ -525,9 +527,9 @@ class Registered:
     principal point at the image centre), on which the bundle-adjust stage is run with
     different options (each run replaces sparse/ and the report; the results are cached)."""
 
-    def __init__(self, root: Path, focal: float):
+    def __init__(self, root: Path, focal: float, pp: np.ndarray = PP_TRUE):
         self.focal = focal
-        self.views = principal_point_scene(focal)
+        self.views = principal_point_scene(focal, pp=pp)
         self.ws = write_workspace(root, self.views, camera(1.1 * focal, known=False))
         assert not load_correspondence_graph(self.ws).known_intrinsics[1]
         opts = options()
@@ -560,6 +562,13 @@ def wide_field(tmp_path_factory) -> Registered:
 def narrow_field(tmp_path_factory) -> Registered:
     """Focal 4 x the image width (a 14-degree field of view)."""
     return Registered(tmp_path_factory.mktemp("narrow") / "ws", 4.0 * W)
+
+
+@pytest.fixture(scope="module")
+def centred_field(tmp_path_factory) -> Registered:
+    """As wide_field, with the true principal point at the image centre (the prior's)."""
+    return Registered(tmp_path_factory.mktemp("centred") / "ws", 0.6 * W,
+                      pp=np.array([W / 2, H / 2]))
 
 
 def principal_point(rec) -> np.ndarray:
@@ -640,10 +649,32 @@ def test_narrow_field_principal_point_is_not_refined(narrow_field, wide_field):
     assert np.all(std > 4 * np.array(wide_std)), (std, wide_std)
 
 
-def test_narrow_field_principal_point_is_refined_when_any_std_is_accepted(narrow_field):
-    """The gate is what keeps the centre: accepting any std, the principal point moves
-    (towards the truth, within a few of its large standard deviations)."""
+def test_centred_principal_point_is_not_moved_by_noise(centred_field, wide_field):
+    """Determined as well as the wide field's, but the data would move it only within its
+    noise (less than 3 std): it stays exactly at the centre, the prior."""
+    entry, rec = centred_field.adjust()
+    cam = entry["principal_points"]["cameras"][1]
+    std, step = np.array(cam["std_px"]), np.array(cam["step_px"])
+    assert cam["refined"] is False and np.all(std < 1.0), cam
+    assert np.max(np.abs(step) / std) < 3.0, cam
+    np.testing.assert_array_equal(principal_point(rec), [W / 2, H / 2])
+    # the offset scene's step is significant and towards the truth (one Gauss-Newton step
+    # from the prior: most of the way, the poses and the focal absorbing some of it)
+    moved = wide_field.adjust()[0]["principal_points"]["cameras"][1]
+    step, offset = np.array(moved["step_px"]), PP_TRUE - [W / 2, H / 2]
+    assert np.max(np.abs(step) / np.array(moved["std_px"])) > 10.0, moved
+    assert step @ offset / (np.linalg.norm(step) * np.linalg.norm(offset)) > 0.95, step
+    assert 0.5 < np.linalg.norm(step) / np.linalg.norm(offset) < 1.5, step
+
+
+def test_narrow_field_principal_point_is_refined_when_any_std_is_accepted(narrow_field,
+                                                                         monkeypatch):
+    """The gates are what keep the centre: accepting any std and any step, the principal
+    point moves (towards the truth, within a few of its large standard deviations)."""
+    monkeypatch.setattr(incremental_mapper, "PRINCIPAL_POINT_MIN_SIGNIFICANCE", 0.0)
+    narrow_field._runs.clear()  # the cached runs were made with the gate
     entry, rec = narrow_field.adjust(principal_point_max_std=1e6)
+    narrow_field._runs.clear()
     cam = entry["principal_points"]["cameras"][1]
     assert cam["refined"] is True
     error = principal_point(rec) - PP_TRUE

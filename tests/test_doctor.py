@@ -82,17 +82,18 @@ def test_corrupted_features(ws, damage):
     if damage == "superblock":  # the file no longer opens: detect starts afresh
         with open(ws / "features.h5", "r+b") as f:
             f.write(bytes(range(256)) * 16)  # the first 4 KiB
-    else:  # it opens, but one image is unreadable: detect's re-use would stop on it
+    else:  # it opens, but one image is unreadable: detect re-detects that image
         with h5py.File(ws / "features.h5", "r+") as f:
             del f["images/view03.jpg/colors"]
     code, lines, verdict = doctor(ws)
     assert code == 1
     assert any(" features.h5:" in line and "corrupted" in line for line in problems(lines))
     assert str(SAMPLE / "images") in verdict  # the folder detect read, from its report
-    if damage == "superblock":
-        assert verdict.startswith("re-run: sfm detect ")
-    else:
-        assert verdict.startswith(f"re-run: rm {ws / 'features.h5'} && sfm detect ")
+    assert verdict.startswith("re-run: sfm detect ")
+    # The advice works: detect re-does what it cannot re-read, the rest stays consistent.
+    assert sfm("detect", SAMPLE / "images", "-w", ws, "-q").returncode == 0
+    code, lines, verdict = doctor(ws)
+    assert code == 0 and verdict == "workspace is consistent", lines
 
 
 def test_features_of_another_image_subset_make_matches_stale(ws, tmp_path):

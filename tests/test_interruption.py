@@ -72,18 +72,22 @@ def test_interrupted_detect_then_run_gives_the_same_model(tmp_path, reference, s
     assert model_bytes(ws) == reference
 
 
-def test_killed_register_then_run_gives_the_same_model(tmp_path, reference):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, reference, sig):
     ws = tmp_path / "ws"
     for stage in (("detect", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt"), ("match",),
                   ("bootstrap",), ("triangulate",)):
         sfm(*stage, "-w", ws, "-q")
-    # Kill register half-way: once its first model folder is being written or after 1 s.
+    # Interrupt register half-way (it takes a few seconds on sample_data).
     start = time.time()
-    code = interrupt(["register", "-q"], ws, signal.SIGKILL, lambda: time.time() - start > 1.0)
-    assert code != 0
+    code = interrupt(["register", "-q"], ws, sig, lambda: time.time() - start > 1.0)
+    assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL)
     assert not (ws / "stages" / "registered" / "0" / "images.bin").exists()
-    proc = sfm(*RUN[:-1], "-w", ws)
-    assert "skipped" in proc.stderr or "up to date" in proc.stderr
+    if sig == signal.SIGINT:
+        assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
+    sfm(*RUN[:-1], "-w", ws)
+    run_report = json.loads((ws / "reports" / "run.json").read_text())
+    assert run_report["ran"] == ["register", "bundle_adjust"]
     assert model_bytes(ws) == reference
 
 

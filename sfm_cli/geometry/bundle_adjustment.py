@@ -790,29 +790,42 @@ def intrinsics_std(problem: BAProblem, options: BAOptions | None = None) -> list
     the order of ``refine_params``: sqrt of the diagonal of sigma^2 (J^T J)^-1 with the points
     marginalised (the inverse of the undamped reduced camera system), sigma^2 the weighted
     residuals' variance. At a minimum of the cost it says how well the data determine each
-    parameter; inf where the system is singular."""
+    parameter; huge where they do not."""
+    return intrinsics_step_and_std(problem, options)[1]
+
+
+def intrinsics_step_and_std(problem: BAProblem, options: BAOptions | None = None
+                            ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The Gauss-Newton step of each refined intrinsic from the problem's current state (how
+    far the data would move it, the other unknowns following) and its standard deviation
+    (see :func:`intrinsics_std`), per camera in the order of ``refine_params``."""
     options = options or BAOptions()
     _check(problem, options)
     lay = _build_layout(problem)
-    state = _State.of(problem)
-    lin = _linearize(state, lay, options)
+    lin = _linearize(_State.of(problem), lay, options)
+    step = [np.zeros(len(r)) for r in problem.refine_params]
     std = [np.full(len(r), np.inf) for r in problem.refine_params]
     # A whisper of damping keeps an unfixed gauge direction (e.g. the scale) from making S
     # singular; it does not couple with the intrinsics.
-    S = _reduced_system(lin, lay, 1e-10)[0]
+    S, rhs = _reduced_system(lin, lay, 1e-10)[:2]
     if S is None:
-        return std
+        return step, std
     dof = max(lin.r.size - lay.num_cols - 3 * lay.num_free_points, 1)
     sigma2 = float(np.sum(lin.r**2)) / dof
+    try:
+        delta = _solve_spd(S, rhs)
+    except np.linalg.LinAlgError:
+        return step, std
     for c, cols in enumerate(lay.intr_cols):  # per camera, then per refined parameter
         for k, col in enumerate(cols[:len(problem.refine_params[c])]):
+            step[c][k] = delta[col]
             unit = np.zeros(lay.num_cols)
             unit[col] = 1.0
             try:
                 std[c][k] = np.sqrt(sigma2 * max(_solve_spd(S, unit)[col], 0.0))
             except np.linalg.LinAlgError:
                 pass
-    return std
+    return step, std
 
 
 def reprojection_errors(problem: BAProblem) -> np.ndarray:

@@ -26,7 +26,12 @@ import numpy as np
 
 from ..geometry import camera_models
 from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
-from ..geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust, intrinsics_std
+from ..geometry.bundle_adjustment import (
+    BAOptions,
+    BAProblem,
+    bundle_adjust,
+    intrinsics_step_and_std,
+)
 from ..geometry.similarity import robust_align
 from ..geometry.triangulation import (
     max_triangulation_angle,
@@ -45,6 +50,10 @@ from ..scene.reconstruction import Camera, Image, Reconstruction
 # 0.111 deg.)
 LOCAL_BA_MAX_ITERATIONS = 25
 LOCAL_BA_FUNCTION_TOLERANCE = 1e-3
+
+# A prior's principal point is refined only when the data would move it by this many of its
+# standard deviations: below that the move is noise (see select_principal_points).
+PRINCIPAL_POINT_MIN_SIGNIFICANCE = 3.0
 
 
 @dataclass
@@ -422,9 +431,12 @@ class IncrementalMapper:
     def select_principal_points(self, max_std: float) -> dict[str, Any]:
         """Choose the prior (not known) cameras whose principal point the next adjustments
         refine: those the data determine, both coordinates' standard deviation (points
-        marginalised, at the current model) at most ``max_std`` px. A wide field of view over
-        a deep scene pins it down (Strecha's 3072 x 2048: 0.3-0.9 px); a narrow one cannot
-        tell it from a rotation (templeSparseRing: 7-13 px), and it stays put."""
+        marginalised, at the current model) at most ``max_std`` px, and that the data would
+        move significantly, by at least PRINCIPAL_POINT_MIN_SIGNIFICANCE of those standard
+        deviations in one coordinate. A wide field of view over a deep scene pins it down
+        (Strecha's 3072 x 2048: 0.3-0.9 px, moved by ~20 px); a narrow one cannot tell it
+        from a rotation (templeSparseRing: 7-13 px); and a principal point at the image
+        centre (sample_data's) moves within its noise: both stay put."""
         candidates = {c for c in self.cameras
                       if not self.graph.known_intrinsics[c]} - self.principal_point_cameras
         free = self.registered.copy()
@@ -437,14 +449,18 @@ class IncrementalMapper:
         problem, _, _, cam_ids = self._ba_problem(obs, free, True,
                                                   principal_point_cameras=candidates)
         ba = self.ba_options
-        stds = intrinsics_std(problem, BAOptions(loss=ba.loss, loss_scale=ba.loss_scale))
-        for c, refined, std in zip(cam_ids, problem.refine_params, stds):
+        steps, stds = intrinsics_step_and_std(problem, BAOptions(loss=ba.loss,
+                                                                 loss_scale=ba.loss_scale))
+        for c, refined, step, std in zip(cam_ids, problem.refine_params, steps, stds):
             if c not in candidates:
                 continue
-            pp = list(camera_models.principal_point_indices(self.cameras[c].model))
-            pp_std = [float(std[list(refined).index(k)]) for k in pp]
-            keep = bool(np.all(np.isfinite(pp_std)) and max(pp_std) <= max_std)
-            result["cameras"][c] = {"std_px": pp_std, "refined": keep}
+            pp = [list(refined).index(k)
+                  for k in camera_models.principal_point_indices(self.cameras[c].model)]
+            pp_std, pp_step = std[pp], step[pp]
+            keep = bool(np.all(np.isfinite(pp_std)) and pp_std.max() <= max_std
+                        and np.max(np.abs(pp_step) / pp_std) >= PRINCIPAL_POINT_MIN_SIGNIFICANCE)
+            result["cameras"][c] = {"std_px": pp_std.tolist(), "step_px": pp_step.tolist(),
+                                    "refined": keep}
             if keep:
                 self.principal_point_cameras.add(c)
         return result
