@@ -48,8 +48,11 @@ def reference(tmp_path_factory):
 
 def interrupt(args, ws: Path, sig: int, when) -> int:
     """Start ``sfm args``, send ``sig`` once ``when()`` holds, return the exit code."""
+    # SIGINT's default action for the child, even where this test runs with SIGINT ignored
+    # (a background job): Python then raises KeyboardInterrupt as in a terminal.
     proc = subprocess.Popen(sfm_cmd(*args, "-w", ws), cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while not when() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
