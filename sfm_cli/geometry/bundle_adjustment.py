@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -632,7 +633,11 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
 
 
 def _solve_spd(S: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
-    return _solve_spd_sparse(S, rhs) if sp.issparse(S) else _solve_spd_dense(S, rhs)
+    """S^-1 rhs (rhs (n,) or (n, k)); LinAlgError if S is not SPD or the result not finite."""
+    delta = _spd_solver(S)(rhs)
+    if not np.all(np.isfinite(delta)):
+        raise np.linalg.LinAlgError("non-finite step")
+    return delta
 
 
 def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -652,34 +657,36 @@ def _jacobi_scale(diagonal: np.ndarray) -> np.ndarray:
     return 1.0 / np.sqrt(np.maximum(diagonal, 1e-300))
 
 
-def _solve_spd_dense(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Cholesky solve of the Jacobi-scaled system."""
-    scale = _jacobi_scale(np.diagonal(S))
-    S_scaled = S * scale[:, None] * scale[None, :]
-    # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
-    S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
-    factor = scipy.linalg.cho_factor(S_scaled, lower=False, overwrite_a=True,
-                                     check_finite=False)
-    delta = scale * scipy.linalg.cho_solve(factor, rhs * scale, check_finite=False)
-    if not np.all(np.isfinite(delta)):
-        raise np.linalg.LinAlgError("non-finite step")
-    return delta
+def _spd_solver(S: np.ndarray | sp.csc_matrix) -> Callable[[np.ndarray], np.ndarray]:
+    """S factored once: a function rhs (n,) or (n, k) -> S^-1 rhs. The system is Jacobi-
+    scaled; dense S by Cholesky, sparse by SuperLU with a fill-reducing ordering for SPD
+    matrices (pivots on the diagonal). LinAlgError if S is not SPD (or exactly singular)."""
+    sparse = sp.issparse(S)
+    scale = _jacobi_scale(S.diagonal() if sparse else np.diagonal(S))
+    if sparse:
+        S = S.copy()
+        S.data *= scale[S.indices] * np.repeat(scale, np.diff(S.indptr))
+        try:
+            lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A",
+                                          diag_pivot_thresh=0.0)
+        except RuntimeError as err:  # exactly singular
+            raise np.linalg.LinAlgError(str(err)) from err
+        solve = lu.solve
+    else:
+        S_scaled = S * scale[:, None] * scale[None, :]
+        # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
+        S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
+        factor = scipy.linalg.cho_factor(S_scaled, lower=False, overwrite_a=True,
+                                         check_finite=False)
 
+        def solve(rhs: np.ndarray) -> np.ndarray:
+            return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
 
-def _solve_spd_sparse(S: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
-    """SuperLU solve of the Jacobi-scaled system, with a fill-reducing ordering for SPD
-    matrices (pivots on the diagonal)."""
-    scale = _jacobi_scale(S.diagonal())
-    S = S.copy()
-    S.data *= scale[S.indices] * np.repeat(scale, np.diff(S.indptr))
-    try:
-        lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0)
-        delta = scale * lu.solve(rhs * scale)
-    except RuntimeError as err:  # exactly singular
-        raise np.linalg.LinAlgError(str(err)) from err
-    if not np.all(np.isfinite(delta)):
-        raise np.linalg.LinAlgError("non-finite step")
-    return delta
+    def scaled_solve(rhs: np.ndarray) -> np.ndarray:
+        column = scale.reshape(-1, *([1] * (np.ndim(rhs) - 1)))  # rhs's rows
+        return column * solve(rhs * column)
+
+    return scaled_solve
 
 
 def _model_cost_change(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray,
@@ -812,19 +819,22 @@ def intrinsics_step_and_std(problem: BAProblem, options: BAOptions | None = None
         return step, std
     dof = max(lin.r.size - lay.num_cols - 3 * lay.num_free_points, 1)
     sigma2 = float(np.sum(lin.r**2)) / dof
+    # One factorisation: the step's right-hand side and a unit column per refined intrinsic.
+    cols = [cols[:len(r)] for cols, r in zip(lay.intr_cols, problem.refine_params)]
+    flat = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    units = np.zeros((lay.num_cols, len(flat)))
+    units[flat, np.arange(len(flat))] = 1.0
     try:
-        delta = _solve_spd(S, rhs)
+        solved = _spd_solver(S)(np.column_stack([rhs, units]))
     except np.linalg.LinAlgError:
         return step, std
-    for c, cols in enumerate(lay.intr_cols):  # per camera, then per refined parameter
-        for k, col in enumerate(cols[:len(problem.refine_params[c])]):
-            step[c][k] = delta[col]
-            unit = np.zeros(lay.num_cols)
-            unit[col] = 1.0
-            try:
-                std[c][k] = np.sqrt(sigma2 * max(_solve_spd(S, unit)[col], 0.0))
-            except np.linalg.LinAlgError:
-                pass
+    if not np.all(np.isfinite(solved[:, 0])):
+        return step, std
+    sd = np.sqrt(sigma2 * np.maximum(solved[flat, 1 + np.arange(len(flat))], 0.0))
+    sd[~np.isfinite(sd)] = np.inf
+    bounds = np.cumsum([len(c) for c in cols])[:-1]
+    step = [solved[c, 0] for c in cols]
+    std = list(np.split(sd, bounds))
     return step, std
 
 

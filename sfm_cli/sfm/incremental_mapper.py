@@ -416,9 +416,7 @@ class IncrementalMapper:
 
     def adjust_global_bundle(self, loss_scale: float | None = None) -> dict[str, Any] | None:
         """Adjust every registered image and point; intrinsics as the options say."""
-        free = self.registered.copy()
-        if self.gauge is not None:
-            free[self.gauge[0]] = False
+        free = self._free_for_global()
         refine = self.num_registered >= 3
         summary = self._bundle_adjust(self.observations(), free, refine_intrinsics=refine,
                                       loss_scale=loss_scale)
@@ -427,6 +425,13 @@ class IncrementalMapper:
             self.stats.global_ba.append(summary)
         self.filter_observations(np.flatnonzero(self.triangulated))
         return summary
+
+    def _free_for_global(self) -> np.ndarray:
+        """The images a global adjustment moves: every registered one but the gauge's first."""
+        free = self.registered.copy()
+        if self.gauge is not None:
+            free[self.gauge[0]] = False
+        return free
 
     def select_principal_points(self, max_std: float) -> dict[str, Any]:
         """Choose the prior (not known) cameras whose principal point the next adjustments
@@ -439,9 +444,7 @@ class IncrementalMapper:
         centre (sample_data's) moves within its noise: both stay put."""
         candidates = {c for c in self.cameras
                       if not self.graph.known_intrinsics[c]} - self.principal_point_cameras
-        free = self.registered.copy()
-        if self.gauge is not None:
-            free[self.gauge[0]] = False
+        free = self._free_for_global()
         obs = self.observations()
         result: dict[str, Any] = {"max_std_px": max_std, "cameras": {}}
         if not candidates or len(obs) == 0:
