@@ -18,3 +18,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[dev]"
+# An editable install leaves our own modules uncompiled, and where PYTHONDONTWRITEBYTECODE is
+# set every `sfm` command would compile them again (~0.1 s of each start-up).
+.venv/bin/python -m compileall -q sfm_cli

@@ -25,8 +25,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-# The work is parallel over processes (images, pairs) and the linear algebra is small: a
-# multi-threaded BLAS only adds stalls when the cores are busy. Set before numpy loads.
+# The work is parallel over images and pairs (threads or processes) and the linear algebra is
+# small: a multi-threaded BLAS only adds stalls when the cores are busy. Set before numpy loads.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 

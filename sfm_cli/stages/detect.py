@@ -39,9 +39,11 @@ definitions:
 ``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
 descriptors are computed for those only); COLMAP keeps the largest scales instead.
 
-Worker processes are started with the "spawn" method (no fork of a process that may hold
+Images are detected in parallel (:func:`worker_pool`): by threads when every image is small
+(SIFT releases the GIL, and a process would cost more to start than the image to detect), else
+by worker processes started with the "spawn" method (no fork of a process that may hold
 OpenCV/BLAS threads): a script that calls ``run`` with jobs > 1 needs the usual
-``if __name__ == "__main__":`` guard. Each worker keeps its freed memory mapped (see
+``if __name__ == "__main__":`` guard. Each worker process keeps its freed memory mapped (see
 :func:`keep_heap`), which makes the second and later images of a worker ~2x faster.
 """
 
@@ -56,7 +58,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -129,7 +131,34 @@ def resolve_jobs(jobs: int, tasks: int) -> int:
     return max(1, min(jobs, tasks))
 
 
-# --- detection of one image (runs in a worker process) ------------------------------------
+# Up to this many pixels per image (after the max_image_size limit) detection runs in threads:
+# a worker process costs ~0.3 s to spawn and import, more than 16 images of 640 x 480 take
+# (templeSparseRing, 2 cores: `sfm detect` 1.54-1.78 s in processes, 1.37-1.46 s in threads).
+# Above, processes: SIFT's pyramid of a large image is allocated and freed per image, which
+# threads of one process cannot keep mapped (fountain-P11, 3072 x 2048: 9.3 s and 1.5 GB per
+# process against 12.9 s and 3.2 GB in threads).
+THREADS_MAX_PIXELS = 1_000_000
+
+
+def worker_pool(jobs: int, threads: bool, initializer: Callable[..., None] | None = None,
+                initargs: tuple[Any, ...] = ()) -> Executor:
+    """``jobs`` worker threads, or spawned worker processes, each set up by ``initializer``."""
+    if threads:
+        return ThreadPoolExecutor(max_workers=jobs, initializer=initializer, initargs=initargs)
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=initializer, initargs=initargs)
+
+
+def detected_pixels(header: tuple[str, str, int, int] | None, max_image_size: int) -> float:
+    """Pixels SIFT sees of an image with this header (inf when the header is unknown)."""
+    if header is None:
+        return math.inf
+    width, height = header[2], header[3]
+    scale = min(1.0, max_image_size / max(width, height, 1))
+    return width * height * scale * scale
+
+
+# --- detection of one image (in a worker thread or process) ----------------------------
 def detection_options(opts: DetectOptions) -> dict[str, Any]:
     """The options the keypoints depend on (stored in features.h5; ``jobs`` is not one)."""
     return {"max_image_size": int(opts.max_image_size),
@@ -411,14 +440,17 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 t_checkpoint += time.perf_counter() - t1
 
             t0, written_before = time.perf_counter(), t_write
+            in_threads = jobs > 1 and max(
+                detected_pixels(image_header(images_dir / n), det.max_image_size)
+                for n in to_detect) <= THREADS_MAX_PIXELS
             if jobs == 1:
                 for name in to_detect:
                     take(name, _detect_task((str(images_dir / name), name, params, 0)))
             else:
-                threads = max(1, (os.cpu_count() or 1) // jobs)
+                # 0: a thread of this process, which keeps OpenCV's settings
+                threads = 0 if in_threads else max(1, (os.cpu_count() or 1) // jobs)
                 tasks = [(str(images_dir / n), n, params, threads) for n in to_detect]
-                ctx = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                with worker_pool(jobs, in_threads) as pool:
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
                     try:
                         for fut in as_completed(futures):
@@ -469,6 +501,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "features_path": str(ws.features_path),
         "features_hash": features_hash,
         "jobs": jobs,
+        "workers": "threads" if in_threads else "processes" if jobs > 1 else "in-process",
         "options": {"camera": dataclasses.asdict(cam_opts), "detect": dataclasses.asdict(det)},
         "detector": {"name": DETECTOR, "n_octave_layers": N_OCTAVE_LAYERS,
                      "contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS,

@@ -57,14 +57,14 @@ def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
 
 
 def _process_age() -> float | None:
-    """Seconds since this process started (Linux), so that start-up and imports count."""
+    """Seconds since this process started (Linux), so that start-up and imports count. The
+    start is in clock ticks since boot; /proc/stat's boot time is whole seconds, too coarse."""
     try:
         start_ticks = int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[19])
-        boot = next(float(line.split()[1]) for line in open("/proc/stat")
-                    if line.startswith("btime"))
-    except (OSError, ValueError, IndexError, StopIteration):
+        since_boot = time.clock_gettime(time.CLOCK_BOOTTIME)
+    except (OSError, ValueError, IndexError, AttributeError):
         return None
-    return time.time() - (boot + start_ticks / os.sysconf("SC_CLK_TCK"))
+    return since_boot - start_ticks / os.sysconf("SC_CLK_TCK")
 
 
 def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: float
