@@ -368,10 +368,14 @@ def test_match_rerun_reuses_pairs(scene, tmp_path):
     assert other["counts"]["pairs_computed"] == other["counts"]["pairs"]
 
 
-def test_parallel_runs_are_identical(scene, tmp_path):
+@pytest.mark.parametrize("workers", ["threads", "processes"])
+def test_parallel_runs_are_identical(scene, tmp_path, monkeypatch, workers):
+    # The scene's images are small: detected in threads, unless the limit says otherwise.
+    if workers == "processes":
+        monkeypatch.setattr(detect, "THREADS_MAX_PIXELS", 0)
     ws = Workspace(tmp_path / "ws")
     opts = opts_with(detect__jobs=2, match__jobs=2)
-    detect.run(ws, scene["images"], opts)
+    assert detect.run(ws, scene["images"], opts)["workers"] == workers
     a, b = read_features(scene["ws"].features_path), read_features(ws.features_path)
     for name, im in a.images.items():
         assert np.array_equal(im.keypoints, b.images[name].keypoints)

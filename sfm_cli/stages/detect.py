@@ -150,9 +150,10 @@ def worker_pool(jobs: int, threads: bool, initializer: Callable[..., None] | Non
 
 
 def detected_pixels(header: tuple[str, str, int, int] | None, max_image_size: int) -> float:
-    """Pixels SIFT sees of an image with this header (inf when the header is unknown)."""
+    """Pixels SIFT sees of an image with this header; 0 when Pillow cannot read the header
+    (mostly a file that will be skipped as unreadable)."""
     if header is None:
-        return math.inf
+        return 0.0
     width, height = header[2], header[3]
     scale = min(1.0, max_image_size / max(width, height, 1))
     return width * height * scale * scale
