@@ -107,6 +107,16 @@ class _Checker:
     def problem(self, path: Path, check: str, message: str, stage: str) -> None:
         self.findings.append(Finding("problem", self.rel(path), check, message, stage))
 
+    def absent(self, path: Path, stage: str, announce: bool = True) -> None:
+        """``stage``'s output that does not exist: a problem when a later stage's output (made
+        from it) exists, else, with ``announce``, a note that ``stage`` is the next to run."""
+        needed_by = self.required_by_later(stage)
+        if needed_by is not None:
+            self.problem(path, "present", f"missing, but {self.rel(needed_by)} (made from it) "
+                                          "exists", stage)
+        elif announce:
+            self.note(path, "present", f"not made yet: the next stage is `sfm {stage}`")
+
     def unreadable(self, path: Path, err: SfmError, stage: str, opened: bool) -> None:
         """An h5 file that does not open, or (``opened``) opens but has unreadable parts (the
         stage re-does what it cannot re-read)."""
@@ -290,12 +300,7 @@ def check_features(c: _Checker) -> _Features | None:
     """features.h5: present if needed, every image readable, hash and report agree."""
     path = c.ws.features_path
     if not path.exists():
-        needed_by = c.required_by_later("detect")
-        if needed_by is not None:
-            c.problem(path, "present", f"missing, but {c.rel(needed_by)} (made from it) "
-                                       "exists", "detect")
-        else:
-            c.note(path, "present", "not made yet: the next stage is `sfm detect`")
+        c.absent(path, "detect")
         return None
     try:
         ff = FeatureFile(path)
@@ -382,12 +387,7 @@ def check_matches(c: _Checker, feats: _Features | None) -> _Matches | None:
     """matches.h5: readable, made from this features.h5, indices within its keypoints."""
     path = c.ws.matches_path
     if not path.exists():
-        needed_by = c.required_by_later("match")
-        if needed_by is not None:
-            c.problem(path, "present", f"missing, but {c.rel(needed_by)} (made from it) "
-                                       "exists", "match")
-        elif feats is not None:
-            c.note(path, "present", "not made yet: the next stage is `sfm match`")
+        c.absent(path, "match", announce=feats is not None)
         return None
     unknown: list[str] = []
     checked: list[tuple[str, np.ndarray, int, int]] = []  # (pair, matches, limit0, limit1)
@@ -569,12 +569,7 @@ def check_model_stage(c: _Checker, stage: str, feats: _Features | None,
     ws = c.ws
     output = c.main_output(stage)
     if not output.exists():
-        needed_by = c.required_by_later(stage)
-        if needed_by is not None:
-            c.problem(output, "present", f"missing, but {c.rel(needed_by)} (made from it) "
-                                         "exists", stage)
-        elif c.outputs(STAGES[STAGES.index(stage) - 1]):
-            c.note(output, "present", f"not made yet: the next stage is `sfm {stage}`")
+        c.absent(output, stage, announce=bool(c.outputs(STAGES[STAGES.index(stage) - 1])))
         if stage == "bundle-adjust" and ws.ply_path.exists():
             c.problem(ws.ply_path, "present", f"points.ply without {c.rel(output)}", stage)
         return

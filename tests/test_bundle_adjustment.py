@@ -346,6 +346,9 @@ def test_bad_input_is_refused(scene: Scene) -> None:
     problem.refine_params = [np.array([4])]
     with pytest.raises(ValueError, match="out of range"):
         bundle_adjust(problem, BAOptions())
+    problem.refine_params = [np.array([0, 0])]
+    with pytest.raises(ValueError, match="repeat"):
+        bundle_adjust(problem, BAOptions())
 
 
 # --- intrinsics_std -------------------------------------------------------------------------------

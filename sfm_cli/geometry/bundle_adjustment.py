@@ -238,6 +238,8 @@ def _check(problem: BAProblem, options: BAOptions) -> None:
             raise ValueError(f"{model} takes {n} parameters, got {len(params)}")
         if len(refine) and not (0 <= np.min(refine) and np.max(refine) < n):
             raise ValueError(f"refine_params {list(refine)} out of range for {model}")
+        if len(np.unique(refine)) != len(refine):
+            raise ValueError(f"refine_params {list(refine)} of {model} repeat a parameter")
     if np.shape(problem.R) != (n_images, 3, 3) or np.shape(problem.t) != (n_images, 3) \
             or len(problem.image_camera) != n_images or len(problem.fixed_images) != n_images:
         raise ValueError("R, t, image_camera and fixed_images differ in length")

@@ -140,9 +140,9 @@ class IncrementalMapper:
 
     # --- initial pair ---------------------------------------------------------------------
     def find_initial_pairs(self) -> list[tuple[int, int]]:
-        """Candidate initial pairs, best first: many inliers, not explained by a homography,
-        enough triangulation angle, calibrated cameras preferred. Pairs a homography explains
-        come last, and only with a measured angle of at least ``init_min_tri_angle``."""
+        """Candidate initial pairs, best first: many inliers, enough triangulation angle,
+        calibrated cameras preferred. Pairs a homography explains come last, and only with a
+        measured angle of at least ``init_min_tri_angle``."""
         o = self.options
         candidates = []
         for p in self.graph.pairs:

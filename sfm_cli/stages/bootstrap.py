@@ -38,8 +38,8 @@ def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
     if pair is None:
         raise SfmError(
             f"{ws.matches_path}: no image pair is a good initial pair (needs "
-            f">= {opts['mapper'].init_min_inliers} inliers not explained by a homography and a "
-            f"triangulation angle >= {opts['mapper'].init_min_tri_angle} deg); "
+            f">= {opts['mapper'].init_min_inliers} inliers and a median triangulation angle >= "
+            f"{opts['mapper'].init_min_tri_angle} deg, which a pure rotation does not have); "
             f"{len(graph.pairs)} verified pairs. The images may have no baseline or too little "
             "overlap; try lowering mapper.init_min_inliers or init_min_tri_angle")
     rec = mapper.to_reconstruction()
