@@ -13,7 +13,7 @@ detect:
   max_num_features: 8192  # keep at most this many keypoints per image (largest)
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold
-  jobs: 0  # worker processes for detection (0: the number of cores)
+  jobs: 0  # parallel workers for detection (0: the number of cores)
 
 match:
   pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines
@@ -23,7 +23,7 @@ match:
   max_error: 4.0  # RANSAC inlier threshold in pixels
   confidence: 0.9999  # RANSAC confidence
   min_inliers: 15  # pairs with fewer verified inliers are dropped
-  jobs: 0  # worker processes for verification (0: the number of cores)
+  jobs: 0  # worker threads for matching and verification (0: the number of cores)
 
 mapper:
   seed: 0  # random seed of every RANSAC, so that a run is reproducible

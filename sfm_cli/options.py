@@ -77,7 +77,7 @@ class DetectOptions:
     max_num_features: int = opt(8192, "keep at most this many keypoints per image (largest)")
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
     edge_threshold: float = opt(10.0, "SIFT edge threshold")
-    jobs: int = opt(0, "worker processes for detection (0: the number of cores)")
+    jobs: int = opt(0, "parallel workers for detection (0: the number of cores)")
 
     def check(self) -> None:
         if self.max_image_size < 16:
@@ -97,7 +97,7 @@ class MatchOptions:
     max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
     confidence: float = opt(0.9999, "RANSAC confidence")
     min_inliers: int = opt(15, "pairs with fewer verified inliers are dropped")
-    jobs: int = opt(0, "worker processes for verification (0: the number of cores)")
+    jobs: int = opt(0, "worker threads for matching and verification (0: the number of cores)")
 
     def check(self) -> None:
         if not 0 < self.ratio <= 1:

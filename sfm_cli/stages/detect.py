@@ -140,13 +140,11 @@ def resolve_jobs(jobs: int, tasks: int) -> int:
 THREADS_MAX_PIXELS = 1_000_000
 
 
-def worker_pool(jobs: int, threads: bool, initializer: Callable[..., None] | None = None,
-                initargs: tuple[Any, ...] = ()) -> Executor:
-    """``jobs`` worker threads, or spawned worker processes, each set up by ``initializer``."""
+def worker_pool(jobs: int, threads: bool) -> Executor:
+    """``jobs`` worker threads, or ``jobs`` spawned worker processes."""
     if threads:
-        return ThreadPoolExecutor(max_workers=jobs, initializer=initializer, initargs=initargs)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=initializer, initargs=initargs)
+        return ThreadPoolExecutor(max_workers=jobs)
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
 def detected_pixels(header: tuple[str, str, int, int] | None, max_image_size: int) -> float:

@@ -32,14 +32,13 @@ USAC_MAGSAC, see ``USAC_E``):
   pose is the homography decomposition's instead when more inliers fit it (a plane allows two
   essential matrices; see :func:`sfm_cli.geometry.two_view.prefer_homography_pose`).
 
-Every RANSAC is seeded from the pair's names (``cv2.setRNGSeed`` before
-each estimation; OpenCV's USAC also starts from a fixed generator state), so a pair's result
-does not depend on the other pairs, the pair list or the number of jobs (OpenCV's generator is
-per thread). Work is spread over ``match.jobs`` threads, one pair per task, results in pair
-order. A pair already in
-matches.h5 is re-used when its key (content hashes of both images, detection options, both
-camera priors and the matching options) is unchanged. Pairs that the pair selection
-no longer lists are dropped from the file.
+Every RANSAC is seeded from the pair's names (``cv2.setRNGSeed`` before each estimation;
+OpenCV's USAC also starts from a fixed generator state, and its generator is per thread), so a
+pair's result does not depend on the other pairs, the pair list or the number of jobs. Work is
+spread over ``match.jobs`` threads, one pair per task, results in pair order. A pair already
+in matches.h5 is re-used when its key (content hashes of both images, detection options, both
+camera priors and the matching options) is unchanged. Pairs that the pair selection no longer
+lists are dropped from the file.
 
 Threads, not processes: the matrix products and OpenCV's estimators release the GIL, and a
 thread costs nothing to start where a spawned process costs ~0.3 s of imports
