@@ -15,6 +15,8 @@ from sfm_cli.evaluation import (
     read_gt,
     robust_align,
 )
+from sfm_cli.geometry import similarity
+from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.workspace import SfmError
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -74,6 +76,28 @@ def test_align_similarity_recovers_transform() -> None:
     s3, R3, t3, inl = robust_align(x, y)
     assert inl.sum() == 19 and not inl[3]
     assert s3 == pytest.approx(s) and np.allclose(R3, R)
+
+
+def test_robust_align_samples_until_confident(monkeypatch) -> None:
+    # 300 points (more triplets than are ever tried), 30% gross outliers, 1% noise: random
+    # triplets until one of inliers only is found with 0.9999 confidence (~30 at 70%
+    # inliers), far fewer than the 2000 allowed.
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(300, 3))
+    s, R, t = SIM
+    y = s * x @ R.T + t + rng.normal(scale=0.01, size=x.shape)
+    outliers = rng.choice(300, 90, replace=False)
+    y[outliers] += rng.normal(scale=5.0, size=(90, 3))
+    tried = []
+    batched = similarity._similarities
+    monkeypatch.setattr(similarity, "_similarities",
+                        lambda a, b: tried.append(len(a)) or batched(a, b))
+    s2, R2, t2, inl = robust_align(x, y)
+    assert sum(tried) < 200
+    assert s2 == pytest.approx(s, rel=1e-3) and rotation_angle_deg(R2, R) < 0.1
+    expected = np.ones(300, bool)
+    expected[outliers] = False
+    assert np.array_equal(inl, expected)
 
 
 def test_perfect_estimate(gt: dict) -> None:

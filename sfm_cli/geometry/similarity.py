@@ -79,7 +79,7 @@ def robust_align(
     def residuals(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.linalg.norm(dst - (s * src @ R.T + t), axis=1)
 
-    # Every sample scored, in blocks (a block's residuals are block x n x 3): the most
+    # Samples scored in blocks (residuals n x block x 3), until enough were tried: the most
     # inliers, then the least truncated residual sum; the first sample on a tie.
     best, best_score = np.ones(n, bool), (-1, 0.0)
     block = max(1, min(64, 2**20 // (3 * n)))
