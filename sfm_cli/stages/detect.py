@@ -76,7 +76,14 @@ from ..io.features import (
     read_checkpoint,
     write_checkpoint,
 )
-from ..io.images import decode_for_detection, file_hash, image_header, list_images, read_exif
+from ..io.images import (
+    Header,
+    decode_for_detection,
+    file_hash,
+    image_header,
+    list_images,
+    read_exif,
+)
 from ..options import CameraOptions, DetectOptions
 from ..workspace import SfmError, Timer, Workspace
 
@@ -147,7 +154,7 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
     return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
-def detected_pixels(header: tuple[str, str, int, int] | None, max_image_size: int) -> float:
+def detected_pixels(header: Header | None, max_image_size: int) -> float:
     """Pixels SIFT sees of an image with this header; 0 when Pillow cannot read the header
     (mostly a file that will be skipped as unreadable)."""
     if header is None:
@@ -252,17 +259,16 @@ def keep_heap() -> None:
 _HEAP_KEPT = False
 
 
-def _detect_task(task: tuple[str, str, dict[str, Any], int]) -> dict[str, Any]:
-    path, name, params, threads = task
+def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> dict[str, Any]:
+    path, name, params, threads, header = task
     if threads > 0:  # a worker process
         cv2.setNumThreads(threads)
         keep_heap()
     t0 = time.perf_counter()
     try:
         data = np.fromfile(path, dtype=np.uint8)
-        # the header from the file, not from data: no copy of a large file's bytes
-        dec = decode_for_detection(data, path, int(params["max_image_size"]),
-                                   image_header(Path(path)))
+        # the header read from the file, not from data: no copy of a large file's bytes
+        dec = decode_for_detection(data, path, int(params["max_image_size"]), header)
     except (SfmError, OSError) as err:
         return {"name": name, "error": str(err)}
     del data  # the compressed bytes are not needed during SIFT
@@ -439,16 +445,17 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 t_checkpoint += time.perf_counter() - t1
 
             t0, written_before = time.perf_counter(), t_write
-            in_threads = jobs > 1 and max(
-                detected_pixels(image_header(images_dir / n), det.max_image_size)
-                for n in to_detect) <= THREADS_MAX_PIXELS
+            headers = {n: image_header(images_dir / n) for n in to_detect}
+            in_threads = jobs > 1 and max(detected_pixels(h, det.max_image_size)
+                                          for h in headers.values()) <= THREADS_MAX_PIXELS
             if jobs == 1:
                 for name in to_detect:
-                    take(name, _detect_task((str(images_dir / name), name, params, 0)))
+                    take(name, _detect_task((str(images_dir / name), name, params, 0,
+                                             headers[name])))
             else:
                 # 0: a thread of this process, which keeps OpenCV's settings
                 threads = 0 if in_threads else max(1, (os.cpu_count() or 1) // jobs)
-                tasks = [(str(images_dir / n), n, params, threads) for n in to_detect]
+                tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in to_detect]
                 with worker_pool(jobs, in_threads) as pool:
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
                     try:

@@ -362,7 +362,7 @@ def verify_pair(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
     return pm
 
 
-# --- one pair (in a worker thread or in-process) ------------------------------------------
+# --- one pair (in a worker thread) ---------------------------------------------------------
 def pair_seed(name0: str, name1: str, seed: int) -> int:
     return zlib.crc32(f"{seed}\0{name0}\0{name1}".encode()) & 0x3FFFFFFF
 
@@ -405,17 +405,6 @@ class _PairWorker:
 
     def close(self) -> None:
         self.features.close()
-
-
-_WORKER = threading.local()  # each worker thread's own _PairWorker (and HDF5 handle)
-
-
-def _init_worker(features_path: str) -> None:
-    _WORKER.pairs = _PairWorker(features_path)
-
-
-def _pair_task(task: dict[str, Any]) -> tuple[PairMatches, float, float]:
-    return _WORKER.pairs.run(task)
 
 
 # --- the stage ----------------------------------------------------------------------------
@@ -510,20 +499,21 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
     def computed() -> Iterator[tuple[PairMatches, float, float]]:
         if not tasks:
             return
-        if jobs == 1:
-            worker = _PairWorker(str(ws.features_path))
-            try:
-                for task in tasks:
-                    yield worker.run(task)
-            finally:
-                worker.close()
-            return
-        pool = ThreadPoolExecutor(max_workers=jobs, initializer=_init_worker,
-                                  initargs=(str(ws.features_path),))
+        local, workers = threading.local(), []  # each thread's own _PairWorker (HDF5 handle)
+
+        def run_task(task: dict[str, Any]) -> tuple[PairMatches, float, float]:
+            if not hasattr(local, "worker"):
+                local.worker = _PairWorker(str(ws.features_path))
+                workers.append(local.worker)
+            return local.worker.run(task)
+
+        pool = ThreadPoolExecutor(max_workers=jobs)
         try:
-            yield from pool.map(_pair_task, tasks, chunksize=1)
+            yield from pool.map(run_task, tasks)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            for worker in workers:
+                worker.close()
 
     def results() -> Iterator[PairMatches]:
         it = computed()
