@@ -19,7 +19,7 @@ from sfm_cli.geometry.two_view import (
     pose_from_essential,
     refine_relative_pose,
 )
-from sfm_cli.scene.tracks import build_tracks
+from sfm_cli.scene.tracks import build_tracks, connected_components
 
 FOCAL = 800.0
 
@@ -190,6 +190,40 @@ def test_tracks_are_sorted_by_track(seed):
     assert np.all(np.diff(tracks.elem_track) >= 0)
     assert tracks.track_start[-1] == len(tracks.elem_track)
     assert np.all(tracks.lengths() >= 2)
+
+
+def _components_by_search(num_nodes, a, b):
+    """The smallest node of each node's component, by breadth-first search."""
+    neighbours = [[] for _ in range(num_nodes)]
+    for u, v in zip(a.tolist(), b.tolist()):
+        neighbours[u].append(v)
+        neighbours[v].append(u)
+    labels = [-1] * num_nodes
+    for start in range(num_nodes):
+        if labels[start] < 0:
+            labels[start], queue = start, [start]
+            while queue:
+                for v in neighbours[queue.pop()]:
+                    if labels[v] < 0:
+                        labels[v] = start
+                        queue.append(v)
+    return np.array(labels, np.int64)
+
+
+@pytest.mark.parametrize("num_nodes, num_edges", [(1, 0), (30, 10), (2000, 1500), (500, 3000)])
+def test_connected_components_match_a_search(num_nodes, num_edges):
+    rng = np.random.default_rng(num_edges)
+    a, b = rng.integers(0, num_nodes, (2, num_edges))
+    assert np.array_equal(connected_components(num_nodes, a, b),
+                          _components_by_search(num_nodes, a, b))
+
+
+def test_connected_components_of_a_long_chain_in_any_order():
+    # A path through 5000 nodes in random order: the hooks make chains that path halving
+    # must collapse to one root.
+    order = np.random.default_rng(3).permutation(5000)
+    labels = connected_components(5001, order[:-1], order[1:])
+    assert np.all(labels[:5000] == 0) and labels[5000] == 5000
 
 
 def test_no_matches_make_no_tracks():

@@ -47,14 +47,15 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.linalg
-import scipy.sparse as sp
-import scipy.sparse.linalg
 
 from . import camera_models
 from .rotation import angle_axis_to_rotmat
+
+if TYPE_CHECKING:
+    import scipy.sparse
 
 LOSSES = ("trivial", "huber", "soft_l1", "cauchy")
 
@@ -73,6 +74,7 @@ _MIN_RELATIVE_DECREASE = 1e-3
 # B (camera unknowns x 3 points) is held dense, B B^T one BLAS product and the reduced camera
 # system factored by dense Cholesky, up to this many unknowns and entries (8 bytes each).
 # Above, all three are sparse (the factorisation by SuperLU).
+# scipy.sparse is imported only then: its import costs every command 0.15 s.
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
 _DENSE_COUPLING_MAX_ENTRIES = 25_000_000
 
@@ -187,7 +189,7 @@ class _Layout:
     buffer: np.ndarray | None  # the dense B^T, reused: its zeros never change
     # The sparse B^T: ``sparse_sum`` sums the entries into the CSR rows of
     # ``sparse_structure`` (indices, indptr), dummies left out.
-    sparse_sum: sp.csr_matrix | None
+    sparse_sum: scipy.sparse.csr_matrix | None
     sparse_structure: tuple[np.ndarray, np.ndarray] | None
 
     # Large work arrays, reused from one iteration to the next: fresh ones of this size cost
@@ -278,6 +280,8 @@ def _camera_columns(problem: BAProblem):
 def _sparse_coupling_structure(entry_index: np.ndarray, num_cols: int, n_free: int):
     """The matrix summing B^T's entries into its CSR rows, and the CSR indices and indptr;
     entries of the dummy column or dummy point are left out."""
+    import scipy.sparse as sp
+
     col, point = np.divmod(entry_index, n_free + 1)
     used = np.flatnonzero((col != num_cols) & (point != n_free))
     unique_entry, row = np.unique(entry_index[used], return_inverse=True)
@@ -441,7 +445,7 @@ class _Linearization:
     r: np.ndarray  # (2, M) weighted residuals
     J_cams: np.ndarray  # (2, W, M) w.r.t. the image's pose (6) and refined intrinsics
     J_points: np.ndarray  # (2, 3, M) w.r.t. the point (zero for fixed points)
-    U: np.ndarray | sp.csr_matrix  # (C, C) J_c^T J_c
+    U: np.ndarray | scipy.sparse.csr_matrix  # (C, C) J_c^T J_c
     g_cams: np.ndarray  # (C,) J_c^T r
     V: np.ndarray  # (6, Pf + 1) J_p^T J_p per point, entries 00, 01, 02, 11, 12, 22
     g_points: np.ndarray  # (3, Pf + 1)
@@ -522,6 +526,8 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
         U = np.bincount(rows * n_cols + cols, U_blocks.ravel(), minlength=n_cols * n_cols)
         U = U.reshape(n_cols, n_cols)[:-1, :-1]
     else:
+        import scipy.sparse as sp
+
         U = sp.csr_matrix((U_blocks.ravel(), (rows, cols)), shape=(n_cols, n_cols))[:-1, :-1]
 
     if lay.fixed_point_obs is not None:
@@ -602,6 +608,8 @@ def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
             records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
             records[lay.entry_index] = entries.view(records.dtype).ravel()
         return lay.buffer.reshape(n_buffer, -1)
+    import scipy.sparse as sp
+
     indices, indptr = lay.sparse_structure
     return sp.csr_matrix(((lay.sparse_sum @ entries).ravel(), indices, indptr),
                          shape=(n_buffer, 3 * len(h.T)))
@@ -622,11 +630,13 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     # B^T [B | dummy | h] in one product: B^T h rides along in the last column.
     G = B_T @ B_T.T
     B_T_B, B_T_h = G[:n_cols, :n_cols], G[:n_cols, -1]
-    if sp.issparse(G):
+    if not lay.dense:
         B_T_h = B_T_h.toarray().ravel()
     rhs = B_T_h - lin.g_cams
     U = lin.U
-    if sp.issparse(U):
+    if not lay.dense:
+        import scipy.sparse as sp
+
         S = (U + sp.diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
     else:
         S = U - B_T_B
@@ -634,7 +644,7 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     return S, rhs, L, h, B_T
 
 
-def _solve_spd(S: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+def _solve_spd(S: np.ndarray | scipy.sparse.csc_matrix, rhs: np.ndarray) -> np.ndarray:
     """S^-1 rhs (rhs (n,) or (n, k)); LinAlgError if S is not SPD or the result not finite."""
     delta = _spd_solver(S)(rhs)
     if not np.all(np.isfinite(delta)):
@@ -659,13 +669,15 @@ def _jacobi_scale(diagonal: np.ndarray) -> np.ndarray:
     return 1.0 / np.sqrt(np.maximum(diagonal, 1e-300))
 
 
-def _spd_solver(S: np.ndarray | sp.csc_matrix) -> Callable[[np.ndarray], np.ndarray]:
+def _spd_solver(S: np.ndarray | scipy.sparse.csc_matrix) -> Callable[[np.ndarray], np.ndarray]:
     """S factored once: a function rhs (n,) or (n, k) -> S^-1 rhs. The system is Jacobi-
     scaled; dense S by Cholesky, sparse by SuperLU with a fill-reducing ordering for SPD
     matrices (pivots on the diagonal). LinAlgError if S is not SPD (or exactly singular)."""
-    sparse = sp.issparse(S)
+    sparse = not isinstance(S, np.ndarray)
     scale = _jacobi_scale(S.diagonal() if sparse else np.diagonal(S))
     if sparse:
+        import scipy.sparse.linalg
+
         S = S.copy()
         S.data *= scale[S.indices] * np.repeat(scale, np.diff(S.indptr))
         try:
@@ -678,11 +690,12 @@ def _spd_solver(S: np.ndarray | sp.csc_matrix) -> Callable[[np.ndarray], np.ndar
         S_scaled = S * scale[:, None] * scale[None, :]
         # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
         S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
-        factor = scipy.linalg.cho_factor(S_scaled, lower=False, overwrite_a=True,
-                                         check_finite=False)
+        # numpy has no triangular solve: the factor proves S SPD (LinAlgError if not), and
+        # the solve is by LU, whose cost is small beside B B^T's (n^3 against n^2 3 P).
+        np.linalg.cholesky(S_scaled)
 
         def solve(rhs: np.ndarray) -> np.ndarray:
-            return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+            return np.linalg.solve(S_scaled, rhs)
 
     def scaled_solve(rhs: np.ndarray) -> np.ndarray:
         column = scale.reshape(-1, *([1] * (np.ndim(rhs) - 1)))  # rhs's rows

@@ -14,8 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 
 @dataclass
@@ -39,6 +37,27 @@ class Tracks:
         return np.arange(self.track_start[track], self.track_start[track + 1])
 
 
+def connected_components(num_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per node, the smallest node of its connected component in the undirected graph with
+    edges (a[k], b[k]). Union-find, vectorised: every edge between two components hooks the
+    larger root under the smaller, then paths are halved until each node points at its root.
+    (Kept in numpy: importing scipy.sparse.csgraph costs every command 0.15 s.)"""
+    labels = np.arange(num_nodes)
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    while True:
+        root_a, root_b = labels[a], labels[b]
+        across = root_a != root_b
+        if not across.any():
+            return labels
+        a, b, root_a, root_b = a[across], b[across], root_a[across], root_b[across]
+        np.minimum.at(labels, np.maximum(root_a, root_b), np.minimum(root_a, root_b))
+        while True:
+            parent = labels[labels]
+            if np.array_equal(parent, labels):
+                break
+            labels = parent
+
+
 def build_tracks(num_keypoints: np.ndarray, pair_images: np.ndarray,
                  pair_matches: list[np.ndarray]) -> Tracks:
     """Tracks from the inlier matches ``pair_matches[k]`` (L, 2) of image pair
@@ -51,8 +70,7 @@ def build_tracks(num_keypoints: np.ndarray, pair_images: np.ndarray,
         b = np.concatenate([offsets[j] + m[:, 1] for (_, j), m in zip(pair_images, pair_matches)])
     else:
         a = b = np.zeros(0, np.int64)
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(num_nodes, num_nodes))
-    _, component = connected_components(graph, directed=False)
+    component = connected_components(num_nodes, a, b)
     degree = np.bincount(np.r_[a, b], minlength=num_nodes)
 
     # Keep matched nodes; per (component, image) keep the node of highest degree.

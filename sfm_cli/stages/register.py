@@ -17,6 +17,7 @@ import numpy as np
 from ..io.colmap_model import write_model
 from ..options import as_dict
 from ..scene.correspondence_graph import CorrespondenceGraph
+from ..scene.tracks import connected_components
 from ..sfm.incremental_mapper import IncrementalMapper
 from ..workspace import Timer, Workspace
 from .bootstrap import initialize
@@ -152,13 +153,9 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
 def unregistered_reasons(graph: CorrespondenceGraph, registered: np.ndarray,
                          pnp_failures: dict[str, int], min_model_size: int) -> dict[str, str]:
     """Why each image is in no model, for the report: a name -> a short explanation."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = graph.num_images
     ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
-    adjacency = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
-    _, group = connected_components(adjacency, directed=False)
+    group = connected_components(n, ij[:, 0], ij[:, 1])
     degree = np.bincount(ij.ravel(), minlength=n)
     reasons = {}
     for i in np.flatnonzero(~registered):
