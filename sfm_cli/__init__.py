@@ -16,4 +16,4 @@ __version__ = "0.1.0"
 
 # The version of the workspace file layout (features.h5, matches.h5, reports). A workspace
 # written with another layout version is refused with a clear error instead of misread.
-WORKSPACE_FORMAT_VERSION = 1
+WORKSPACE_FORMAT_VERSION = 2

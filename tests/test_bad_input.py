@@ -376,15 +376,38 @@ def test_damaged_pair_in_matches_is_computed_again(matched_ws, tmp_path):
 
     ws = _copy_ws(matched_ws, tmp_path / "ws")
     with h5py.File(ws / "matches.h5", "a") as f:
-        victim = sorted(f["pairs"])[0]
-        del f["pairs"][victim]["putative"]
+        victim = f["pairs/name0"].asstr()[0], f["pairs/name1"].asstr()[0]
+        f["pairs/model"][0] = "bogus"
+    proc = sfm("match", "-w", ws, "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert "recomputing pair" in proc.stderr and "bogus" in proc.stderr
+    counts = json.loads((ws / "reports" / "match.json").read_text())["counts"]
+    assert counts["pairs_computed"] == 1 and counts["pairs_reused"] == counts["pairs"] - 1
+    with h5py.File(ws / "matches.h5") as f:
+        row = list(zip(f["pairs/name0"].asstr()[()], f["pairs/name1"].asstr()[()])).index(victim)
+        assert f["pairs/model"].asstr()[row] in ("E", "F", "H", "none")
+
+
+def test_damaged_match_rows_fail_their_checksum_and_are_computed_again(matched_ws, tmp_path):
+    import h5py
+
+    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    with h5py.File(ws / "matches.h5") as f:
+        chunk = f["pairs/putative"].id.get_chunk_info(0)
+    with open(ws / "matches.h5", "r+b") as f:  # flip bytes inside the rows' first chunk
+        f.seek(chunk.byte_offset + 16)
+        data = bytearray(f.read(8))
+        f.seek(chunk.byte_offset + 16)
+        f.write(bytes(b ^ 0xFF for b in data))
+    proc = sfm("bootstrap", "-w", ws, "-q")  # a later stage does not trust them
+    assert proc.returncode != 0 and str(ws / "matches.h5") in proc.stderr
+    assert "corrupted" in proc.stderr and "sfm match" in proc.stderr
     proc = sfm("match", "-w", ws, "-q")
     assert proc.returncode == 0, proc.stderr
     assert "recomputing pair" in proc.stderr
     counts = json.loads((ws / "reports" / "match.json").read_text())["counts"]
-    assert counts["pairs_computed"] == 1 and counts["pairs_reused"] == counts["pairs"] - 1
-    with h5py.File(ws / "matches.h5") as f:
-        assert "putative" in f["pairs"][victim]
+    assert counts["pairs_computed"] == counts["pairs"]  # the 3 pairs share the one chunk
+    assert sfm("bootstrap", "-w", ws, "-q").returncode == 0
 
 
 def test_damaged_report_makes_run_redo_the_stage_and_info_say_so(matched_ws, tmp_path):

@@ -20,7 +20,7 @@ from sfm_cli.io.features import (
     read_intrinsics_file,
 )
 from sfm_cli.io.images import jpeg_reduction, list_images, read_image
-from sfm_cli.io.matches import check_matches_file, pair_group_name, read_matches
+from sfm_cli.io.matches import check_matches_file, read_matches
 from sfm_cli.options import CameraOptions, default_options
 from sfm_cli.stages import detect, match
 from sfm_cli.stages.match import (
@@ -346,7 +346,8 @@ def test_match_verifies_the_homography_pair(scene):
     with h5py.File(ws.matches_path, "r") as f:
         assert f.attrs["kind"] == "matches"
         assert f.attrs["features_hash"] == fs.features_hash
-        assert pair_group_name("sub/with space é.jpg", "texture.png") in f["pairs"]
+        names = set(zip(f["pairs/name0"].asstr()[()], f["pairs/name1"].asstr()[()]))
+        assert ("sub/with space é.jpg", "texture.png") in names and len(names) == len(pairs)
 
 
 def test_match_rerun_reuses_pairs(scene, tmp_path):

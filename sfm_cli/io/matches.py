@@ -1,6 +1,7 @@
 """``matches.h5``: putative and verified matches of image pairs (stage `match`).
 
-Layout (HDF5)::
+Layout (HDF5), one row per pair in every table of ``pairs/`` (a table, not a group per pair:
+HDF5 spends ~0.8 ms on a group and its attributes, more than a small pair takes to match)::
 
     /                     attrs: format_version (sfm_cli.WORKSPACE_FORMAT_VERSION),
                                  kind = "matches", sfm_cli_version,
@@ -9,25 +10,28 @@ Layout (HDF5)::
                                  matches were computed from: a hash of its image names, content
                                  hashes and detection options; compare it with
                                  FeatureSet.features_hash to tell whether matches are stale)
-    /pairs/<quote(name0)> <quote(name1)>
-                          one group per pair, name0 < name1; each name is
-                          urllib.parse.quote(name, safe="") (so the one space separates them)
+    /pairs/
+        name0, name1 (P,) str   the pair's images, name0 < name1
         putative (K, 2) int32   keypoint indices (into name0's, name1's keypoints) of the
-                                descriptor matches (ratio test, mutual nearest neighbours)
-        inliers  (L, 2) int32   the matches verified by ``model`` (rows of putative)
-        attrs: name0, name1,
-               model   "E" | "F" | "H" | "none" (fewer than min_inliers: inliers is empty)
-               matrix  (3, 3) the matrix of that model, NaN for "none"
-               config  "calibrated" (E of two known cameras) | "uncalibrated" (F) |
-                       "planar_or_panoramic" (H explains > max_h_ratio of the E/F inliers;
-                       the inliers are then H's) | "degenerate" (too few inliers)
-               num_putative, num_inliers, num_h_inliers, num_e_inliers, num_f_inliers
-               E, F, H (3, 3) every matrix that was estimated, NaN otherwise
-               R (3, 3), t (3,) unit: relative pose x_cam1 = R x_cam0 + t from E (of the known
-                       cameras, or of the focal priors when they are not known); NaN if none
-               median_tri_angle_deg  median triangulation angle of the E inliers in front of
-                       both cameras with that pose, NaN if none
-               key     a hash of everything the pair was computed from (re-use)
+                                descriptor matches (ratio test, mutual nearest neighbours),
+                                pair after pair: pair p's are rows putative_start[p:p + 2]
+        putative_start (P + 1,) int64
+        inliers (L, 2) int32    the matches verified by ``model`` (rows of the pair's putative),
+        inliers_start (P + 1,)  stored the same way
+        model (P,) str          "E" | "F" | "H" | "none" (fewer than min_inliers: no inliers)
+        matrix (P, 3, 3)        the matrix of that model, NaN for "none"
+        config (P,) str         "calibrated" (E of two known cameras) | "uncalibrated" (F) |
+                                "planar_or_panoramic" (H explains > max_h_ratio of the E/F
+                                inliers; the inliers are then H's) | "degenerate" (too few)
+        num_h_inliers, num_e_inliers, num_f_inliers (P,) int64
+        E, F, H (P, 3, 3)       every matrix that was estimated, NaN otherwise
+        R (P, 3, 3), t (P, 3)   unit: relative pose x_cam1 = R x_cam0 + t from E (of the known
+                                cameras, or of the focal priors when they are not known); NaN
+        median_tri_angle_deg (P,)  of the E inliers in front of both cameras with that pose
+        key (P,) str            a hash of everything the pair was computed from (re-use)
+
+The match rows are chunked with Fletcher-32 checksums: damaged bytes fail the read of their
+chunk instead of being trusted.
 
 Conventions: F and H map COLMAP pixel coordinates of image 0 to image 1
 (``x1^T F x0 = 0``, ``x1 ~ H x0``); E is in normalised camera coordinates
@@ -44,7 +48,6 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 import h5py
 import numpy as np
@@ -56,10 +59,6 @@ from .features import StageFile, _text
 KIND = "matches"
 MODELS = ("E", "F", "H", "none")
 CONFIGS = ("calibrated", "uncalibrated", "planar_or_panoramic", "degenerate")
-
-
-def pair_group_name(name0: str, name1: str) -> str:
-    return f"{quote(name0, safe='')} {quote(name1, safe='')}"
 
 
 def _nan33() -> np.ndarray:
@@ -114,11 +113,26 @@ class PairMatches:
         return bool(np.all(np.isfinite(self.R)) and np.all(np.isfinite(self.t)))
 
 
+# The per-pair tables of pairs/ (the match rows aside): name -> (dtype, shape of one row).
+_STR = h5py.string_dtype()
+_TABLE = {"name0": (_STR, ()), "name1": (_STR, ()), "key": (_STR, ()), "model": (_STR, ()),
+          "config": (_STR, ()), "num_h_inliers": (np.int64, ()),
+          "num_e_inliers": (np.int64, ()), "num_f_inliers": (np.int64, ()),
+          "matrix": (np.float64, (3, 3)), "E": (np.float64, (3, 3)),
+          "F": (np.float64, (3, 3)), "H": (np.float64, (3, 3)), "R": (np.float64, (3, 3)),
+          "t": (np.float64, (3,)), "median_tri_angle_deg": (np.float64, ())}
+_ROWS = ("putative", "inliers")
+_ROWS_CHUNK = 1 << 14  # match rows per HDF5 chunk (128 KB)
+
+
 def write_matches(path: Path, pairs: Iterable[PairMatches], options: dict[str, Any],
                   features_hash: str, attrs: dict[str, Any] | None = None) -> int:
     """Write matches.h5 at ``path`` (use ``ws.atomic_path``), pair by pair as ``pairs`` yields
-    them (a generator keeps the memory bounded). Returns the number of pairs written."""
-    n = 0
+    them: the match rows go to the file a chunk at a time (memory stays bounded), the small
+    per-pair tables at the end. Returns the number of pairs written."""
+    table: dict[str, list[Any]] = {name: [] for name in _TABLE}
+    starts = {name: [0] for name in _ROWS}
+    pending: dict[str, list[np.ndarray]] = {name: [] for name in _ROWS}
     with h5py.File(path, "w") as f:
         f.attrs["format_version"] = WORKSPACE_FORMAT_VERSION
         f.attrs["kind"] = KIND
@@ -127,35 +141,44 @@ def write_matches(path: Path, pairs: Iterable[PairMatches], options: dict[str, A
         f.attrs["features_hash"] = features_hash
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
-        g_pairs = f.create_group("pairs")
+        g = f.create_group("pairs")
+        rows = {name: g.create_dataset(name, (0, 2), np.int32, maxshape=(None, 2),
+                                       chunks=(_ROWS_CHUNK, 2), fletcher32=True)
+                for name in _ROWS}
+
+        def flush() -> None:
+            for name, ds in rows.items():
+                written, total = len(ds), starts[name][-1]
+                if total > written:
+                    ds.resize(total, axis=0)
+                    ds[written:total] = np.concatenate(pending[name])
+                pending[name].clear()
+
         for pm in pairs:
             if not pm.name0 < pm.name1:
                 raise ValueError(f"pair ({pm.name0}, {pm.name1}): name0 must be < name1")
             if pm.model not in MODELS or pm.config not in CONFIGS:
                 raise ValueError(f"pair ({pm.name0}, {pm.name1}): model {pm.model!r}, "
                                  f"config {pm.config!r}")
-            g = g_pairs.create_group(pair_group_name(pm.name0, pm.name1))
-            g.create_dataset("putative", data=pm.putative)
-            g.create_dataset("inliers", data=pm.inliers)
-            a = g.attrs
-            a["name0"], a["name1"] = pm.name0, pm.name1
-            a["model"], a["config"] = pm.model, pm.config
-            a["matrix"] = pm.matrix
-            a["num_putative"] = pm.num_putative
-            a["num_inliers"] = pm.num_inliers
-            a["num_h_inliers"] = int(pm.num_h_inliers)
-            a["num_e_inliers"] = int(pm.num_e_inliers)
-            a["num_f_inliers"] = int(pm.num_f_inliers)
-            a["R"], a["t"] = pm.R, pm.t
-            a["median_tri_angle_deg"] = float(pm.median_tri_angle_deg)
-            a["E"], a["F"], a["H"] = pm.E, pm.F, pm.H
-            a["key"] = pm.key
-            n += 1
-    return n
+            for name, column in table.items():
+                column.append(getattr(pm, name))
+            for name in _ROWS:
+                pending[name].append(getattr(pm, name))
+                starts[name].append(starts[name][-1] + len(pending[name][-1]))
+            if sum(len(a) for a in pending["putative"]) >= _ROWS_CHUNK:
+                flush()
+        flush()
+        for name, (dtype, shape) in _TABLE.items():
+            g.create_dataset(name, data=np.array(table[name], dtype=dtype).reshape(-1, *shape))
+        for name in _ROWS:
+            g.create_dataset(f"{name}_start", data=np.array(starts[name], np.int64))
+    return len(table["key"])
 
 
 class MatchFile(StageFile):
-    """Read access to matches.h5: ``with MatchFile(p) as mf: mf.pair(name0, name1)``."""
+    """Read access to matches.h5: ``with MatchFile(p) as mf: mf.pair(name0, name1)``. The
+    per-pair tables are read when it opens, the match rows too unless a chunk is damaged:
+    then each pair reads its own rows, and only the pairs in damaged chunks fail."""
 
     kind = KIND
     producer = "match"
@@ -163,20 +186,37 @@ class MatchFile(StageFile):
     def __init__(self, path: Path):
         super().__init__(path)
         try:
-            self._pairs = self._group("pairs")
+            g = self._group("pairs")
             self.options = json.loads(_text(self._f.attrs.get("match_options", "{}")))
             self.features_hash = _text(self._f.attrs.get("features_hash", ""))
             self.attrs = {k: self._f.attrs[k] for k in self._f.attrs}
-            self._index: dict[tuple[str, str], str] = {}
-            for key, grp in self._pairs.items():
-                self._index[_text(grp.attrs["name0"]), _text(grp.attrs["name1"])] = key
-        except (KeyError, ValueError, OSError, TypeError) as err:
+            self._table = {name: g[name].asstr()[()] if dtype is _STR else g[name][()]
+                           for name, (dtype, _) in _TABLE.items()}
+            self._starts = {name: g[f"{name}_start"][()] for name in _ROWS}
+            self._rows = {name: g[name] for name in _ROWS}
+            num_pairs = len(self._table["key"])
+            for name, (_, shape) in _TABLE.items():
+                if self._table[name].shape != (num_pairs, *shape):
+                    raise ValueError(f"pairs/{name} has shape {self._table[name].shape}, "
+                                     f"not ({num_pairs}, {shape})")
+            for name in _ROWS:
+                if self._starts[name].shape != (num_pairs + 1,):
+                    raise ValueError(f"pairs/{name}_start has {len(self._starts[name])} "
+                                     f"entries for {num_pairs} pairs")
+            self._loaded: dict[str, np.ndarray] = {}
+            for name, ds in self._rows.items():
+                try:
+                    self._loaded[name] = ds[()]
+                except OSError:  # a damaged chunk: pairs read their own rows
+                    pass
+            self._index = {(str(a), str(b)): p for p, (a, b) in
+                           enumerate(zip(self._table["name0"], self._table["name1"]))}
+        except (KeyError, ValueError, OSError, TypeError, AttributeError) as err:
             self.close()
             raise self._corrupted(err) from err
         except BaseException:
             self.close()
             raise
-
 
     def keys(self) -> list[tuple[str, str]]:
         return sorted(self._index)
@@ -188,32 +228,37 @@ class MatchFile(StageFile):
         return len(self._index)
 
     def pair_key(self, name0: str, name1: str) -> str:
-        """The ``key`` attr of a pair ("" if the pair is not in the file)."""
-        group = self._index.get((name0, name1))
-        if group is None:
-            return ""
-        return _text(self._pairs[group].attrs.get("key", ""))
+        """The ``key`` of a pair ("" if the pair is not in the file)."""
+        p = self._index.get((name0, name1))
+        return "" if p is None else str(self._table["key"][p])
+
+    def _pair_rows(self, name: str, p: int) -> np.ndarray:
+        start, end = int(self._starts[name][p]), int(self._starts[name][p + 1])
+        if not 0 <= start <= end <= len(self._rows[name]):
+            raise ValueError(f"its {name} rows {start}:{end} are outside pairs/{name}")
+        rows = self._loaded.get(name)
+        return rows[start:end] if rows is not None else self._rows[name][start:end]
 
     def pair(self, name0: str, name1: str) -> PairMatches:
-        group = self._index.get((name0, name1))
-        if group is None:
+        p = self._index.get((name0, name1))
+        if p is None:
             raise SfmError(f"{self.path} has no pair ({name0}, {name1}): run `sfm match`")
+        t = self._table
         try:
-            g = self._pairs[group]
-            a = g.attrs
             pm = PairMatches(
-                name0=name0, name1=name1, putative=g["putative"][()], inliers=g["inliers"][()],
-                model=_text(a["model"]), matrix=a["matrix"], config=_text(a["config"]),
-                num_h_inliers=int(a["num_h_inliers"]),
-                num_e_inliers=int(a.get("num_e_inliers", 0)),
-                num_f_inliers=int(a.get("num_f_inliers", 0)),
-                R=a["R"], t=a["t"], median_tri_angle_deg=float(a["median_tri_angle_deg"]),
-                E=a.get("E", _nan33()), F=a.get("F", _nan33()), H=a.get("H", _nan33()),
-                key=_text(a.get("key", "")))
-        except (KeyError, ValueError, OSError, TypeError) as err:
-            raise self._corrupted(err) from err
+                name0=name0, name1=name1, putative=self._pair_rows("putative", p),
+                inliers=self._pair_rows("inliers", p), model=str(t["model"][p]),
+                matrix=t["matrix"][p], config=str(t["config"][p]),
+                num_h_inliers=int(t["num_h_inliers"][p]),
+                num_e_inliers=int(t["num_e_inliers"][p]),
+                num_f_inliers=int(t["num_f_inliers"][p]), R=t["R"][p], t=t["t"][p],
+                median_tri_angle_deg=float(t["median_tri_angle_deg"][p]), E=t["E"][p],
+                F=t["F"][p], H=t["H"][p], key=str(t["key"][p]))
+        except (ValueError, OSError) as err:
+            raise self._corrupted(ValueError(f"pair ({name0}, {name1}): {err}")) from err
         if pm.model not in MODELS or pm.config not in CONFIGS:
-            raise self._corrupted(ValueError(f"pair ({name0}, {name1}) has model {pm.model!r}"))
+            raise self._corrupted(ValueError(f"pair ({name0}, {name1}) has model {pm.model!r}"
+                                             f", config {pm.config!r}"))
         return pm
 
 
@@ -224,13 +269,8 @@ def read_matches(path: Path) -> dict[tuple[str, str], PairMatches]:
 
 
 def check_matches_file(path: Path) -> None:
-    """Raise SfmError (naming the file and `sfm match`) unless ``path`` is a valid matches.h5."""
-    required = ("model", "config", "matrix", "num_h_inliers", "R", "t", "median_tri_angle_deg")
+    """Raise SfmError (naming the file and `sfm match`) unless ``path`` is a valid matches.h5:
+    its tables agree and every pair reads."""
     with MatchFile(path) as mf:
         for k in mf.keys():
-            g = mf._pairs[mf._index[k]]
-            missing = [n for n in ("putative", "inliers") if not isinstance(g.get(n), h5py.Dataset)]
-            missing += [n for n in required if n not in g.attrs]
-            if missing:
-                raise SfmError(f"{mf.path} is corrupted (pair {k[0]} {k[1]} has no "
-                               f"{', '.join(missing)}): run `sfm match`")
+            mf.pair(*k)
