@@ -154,6 +154,20 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
     return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
+@contextlib.contextmanager
+def opencv_threads(count: int):
+    """OpenCV's own thread count set to ``count`` for the block, then restored. SIFT splits
+    its pyramid over OpenCV's threads; with one image per worker thread already, that only
+    oversubscribes the cores (templeSparseRing, 2 cores: `sfm detect` 5.6 CPU-s with 1,
+    6.0 with OpenCV's default of 2)."""
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(count)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(previous)
+
+
 def detected_pixels(header: Header | None, max_image_size: int) -> float:
     """Pixels SIFT sees of an image with this header; 0 when Pillow cannot read the header
     (mostly a file that will be skipped as unreadable)."""
@@ -453,10 +467,11 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                     take(name, _detect_task((str(images_dir / name), name, params, 0,
                                              headers[name])))
             else:
-                # 0: a thread of this process, which keeps OpenCV's settings
+                # 0: a thread of this process (OpenCV single-threaded meanwhile)
                 threads = 0 if in_threads else max(1, (os.cpu_count() or 1) // jobs)
                 tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in to_detect]
-                with worker_pool(jobs, in_threads) as pool:
+                with worker_pool(jobs, in_threads) as pool, \
+                        opencv_threads(1) if in_threads else contextlib.nullcontext():
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
                     try:
                         for fut in as_completed(futures):
