@@ -74,9 +74,17 @@ _MIN_RELATIVE_DECREASE = 1e-3
 # B (camera unknowns x 3 points) is held dense, B B^T one BLAS product and the reduced camera
 # system factored by dense Cholesky, up to this many unknowns and entries (8 bytes each).
 # Above, all three are sparse (the factorisation by SuperLU).
-# scipy.sparse is imported only then: its import costs every command 0.15 s.
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
 _DENSE_COUPLING_MAX_ENTRIES = 25_000_000
+
+
+def _sparse():
+    """scipy.sparse (with its linalg), imported for the first sparse problem only: the import
+    costs 0.15 s, which every command paid when it was at the top."""
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    return scipy.sparse
 
 # A point block's Cholesky pivots are kept above this fraction of its diagonal: a point
 # seen along a single ray has a singular block, which the damping alone may not lift.
@@ -280,8 +288,7 @@ def _camera_columns(problem: BAProblem):
 def _sparse_coupling_structure(entry_index: np.ndarray, num_cols: int, n_free: int):
     """The matrix summing B^T's entries into its CSR rows, and the CSR indices and indptr;
     entries of the dummy column or dummy point are left out."""
-    import scipy.sparse as sp
-
+    sp = _sparse()
     col, point = np.divmod(entry_index, n_free + 1)
     used = np.flatnonzero((col != num_cols) & (point != n_free))
     unique_entry, row = np.unique(entry_index[used], return_inverse=True)
@@ -526,9 +533,7 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
         U = np.bincount(rows * n_cols + cols, U_blocks.ravel(), minlength=n_cols * n_cols)
         U = U.reshape(n_cols, n_cols)[:-1, :-1]
     else:
-        import scipy.sparse as sp
-
-        U = sp.csr_matrix((U_blocks.ravel(), (rows, cols)), shape=(n_cols, n_cols))[:-1, :-1]
+        U = _sparse().csr_matrix((U_blocks.ravel(), (rows, cols)), shape=(n_cols, n_cols))[:-1, :-1]
 
     if lay.fixed_point_obs is not None:
         J_points[:, :, lay.fixed_point_obs] = 0.0
@@ -608,10 +613,8 @@ def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
             records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
             records[lay.entry_index] = entries.view(records.dtype).ravel()
         return lay.buffer.reshape(n_buffer, -1)
-    import scipy.sparse as sp
-
     indices, indptr = lay.sparse_structure
-    return sp.csr_matrix(((lay.sparse_sum @ entries).ravel(), indices, indptr),
+    return _sparse().csr_matrix(((lay.sparse_sum @ entries).ravel(), indices, indptr),
                          shape=(n_buffer, 3 * len(h.T)))
 
 
@@ -635,9 +638,7 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     rhs = B_T_h - lin.g_cams
     U = lin.U
     if not lay.dense:
-        import scipy.sparse as sp
-
-        S = (U + sp.diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
+        S = (U + _sparse().diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
     else:
         S = U - B_T_B
         S[np.diag_indices(n_cols)] += _damped(np.diagonal(U), lam)
@@ -676,12 +677,10 @@ def _spd_solver(S: np.ndarray | scipy.sparse.csc_matrix) -> Callable[[np.ndarray
     sparse = not isinstance(S, np.ndarray)
     scale = _jacobi_scale(S.diagonal() if sparse else np.diagonal(S))
     if sparse:
-        import scipy.sparse.linalg
-
         S = S.copy()
         S.data *= scale[S.indices] * np.repeat(scale, np.diff(S.indptr))
         try:
-            lu = scipy.sparse.linalg.splu(S, permc_spec="MMD_AT_PLUS_A",
+            lu = _sparse().linalg.splu(S, permc_spec="MMD_AT_PLUS_A",
                                           diag_pivot_thresh=0.0)
         except RuntimeError as err:  # exactly singular
             raise np.linalg.LinAlgError(str(err)) from err
