@@ -19,7 +19,7 @@ from sfm_cli.io.features import (
     read_features,
     read_intrinsics_file,
 )
-from sfm_cli.io.images import jpeg_reduction, list_images, read_image
+from sfm_cli.io.images import ExifInfo, jpeg_reduction, list_images, read_exif, read_image
 from sfm_cli.io.matches import check_matches_file, read_matches
 from sfm_cli.options import CameraOptions, default_options
 from sfm_cli.stages import detect, match
@@ -514,6 +514,26 @@ def test_verify_pair_pure_rotation_and_too_few():
 
 
 # --- cameras ------------------------------------------------------------------------------
+def test_png_exif_is_read_without_decoding_the_pixels(tmp_path, monkeypatch):
+    from PIL import Image, PngImagePlugin
+
+    img = Image.new("RGB", (64, 48), (120, 80, 40))
+    plain, tagged = tmp_path / "plain.png", tmp_path / "tagged.png"
+    img.save(plain)
+    exif = Image.Exif()
+    exif[0x010F], exif[0x0110] = "Canon", "PowerShot"  # Make, Model
+    exif.get_ifd(0x8769)[0xA405] = 50  # FocalLengthIn35mmFilm
+    img.save(tagged, exif=exif)
+    decoded = []
+    original_load = PngImagePlugin.PngImageFile.load
+    monkeypatch.setattr(PngImagePlugin.PngImageFile, "load",
+                        lambda self: decoded.append(self.filename) or original_load(self))
+    assert read_exif(plain, 64, 48) == ExifInfo(None, "", "")
+    info = read_exif(tagged, 64, 48)
+    assert info.make_model == "Canon PowerShot" and info.focal_px == pytest.approx(50 / 36 * 64)
+    assert decoded == []
+
+
 def test_intrinsics_files(tmp_path):
     k = tmp_path / "K.txt"
     k.write_text("2759.48 0 1520.69\n0; 2764.16; 1006.81\n0,0,1\n")

@@ -267,6 +267,11 @@ def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
     try:
         src = io.BytesIO(source) if isinstance(source, bytes) else source
         with _quiet_bomb_check(), Image.open(src) as im:
+            # A PNG's getexif() decodes all its pixels to look for an eXIf chunk after them
+            # (templeSparseRing: 9 ms of each 640 x 480 image). The chunk belongs before the
+            # pixels, where opening the file has read it already.
+            if im.format == "PNG" and "exif" not in im.info:
+                return ExifInfo(None, "", "")
             exif = im.getexif()
     except Exception:  # not readable by Pillow, or a malformed EXIF block: no prior
         return ExifInfo(None, "", "")
