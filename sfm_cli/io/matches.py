@@ -1,7 +1,8 @@
 """``matches.h5``: putative and verified matches of image pairs (stage `match`).
 
-Layout (HDF5), one row per pair in every table of ``pairs/`` (a table, not a group per pair:
-HDF5 spends ~0.8 ms on a group and its attributes, more than a small pair takes to match)::
+Layout (HDF5), one row per pair in every table of ``pairs/``. (Layout 1 had a group per pair
+with 17 attributes, ~0.8 ms per pair to write and again to read: 17 s each way for 20000
+pairs, against 0.6-1.0 s and 0.5-2.4 s for these tables; ``scripts/bench_match_file.py``.)::
 
     /                     attrs: format_version (sfm_cli.WORKSPACE_FORMAT_VERSION),
                                  kind = "matches", sfm_cli_version,
@@ -14,7 +15,8 @@ HDF5 spends ~0.8 ms on a group and its attributes, more than a small pair takes 
         name0, name1 (P,) str   the pair's images, name0 < name1
         putative (K, 2) int32   keypoint indices (into name0's, name1's keypoints) of the
                                 descriptor matches (ratio test, mutual nearest neighbours),
-                                pair after pair: pair p's are rows putative_start[p:p + 2]
+                                pair after pair: pair p's are the rows from
+                                putative_start[p] to putative_start[p + 1]
         putative_start (P + 1,) int64
         inliers (L, 2) int32    the matches verified by ``model`` (rows of the pair's putative),
         inliers_start (P + 1,)  stored the same way

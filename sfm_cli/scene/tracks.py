@@ -40,7 +40,8 @@ class Tracks:
 def connected_components(num_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Per node, the smallest node of its connected component in the undirected graph with
     edges (a[k], b[k]). Union-find, vectorised: every edge between two components hooks the
-    larger root under the smaller, then paths are halved until each node points at its root.
+    larger root under the smaller, then each node jumps to its parent's parent until it points
+    at its root.
     (Kept in numpy: importing scipy.sparse.csgraph costs every command 0.15 s.)"""
     labels = np.arange(num_nodes)
     a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)

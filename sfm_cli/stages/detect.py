@@ -470,8 +470,9 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 # 0: a thread of this process (OpenCV single-threaded meanwhile)
                 threads = 0 if in_threads else max(1, (os.cpu_count() or 1) // jobs)
                 tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in to_detect]
-                with worker_pool(jobs, in_threads) as pool, \
-                        opencv_threads(1) if in_threads else contextlib.nullcontext():
+                # (OpenCV's thread count is restored after the pool has joined its threads)
+                with opencv_threads(1) if in_threads else contextlib.nullcontext(), \
+                        worker_pool(jobs, in_threads) as pool:
                     futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
                     try:
                         for fut in as_completed(futures):
