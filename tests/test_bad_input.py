@@ -388,13 +388,15 @@ def test_damaged_pair_in_matches_is_computed_again(matched_ws, tmp_path):
         assert f["pairs/model"].asstr()[row] in ("E", "F", "H", "none")
 
 
-def test_damaged_match_rows_fail_their_checksum_and_are_computed_again(matched_ws, tmp_path):
+@pytest.mark.parametrize("dataset", ["putative", "R"])  # match rows; a per-pair table
+def test_damaged_matches_fail_their_checksum_and_are_computed_again(matched_ws, tmp_path,
+                                                                     dataset):
     import h5py
 
     ws = _copy_ws(matched_ws, tmp_path / "ws")
     with h5py.File(ws / "matches.h5") as f:
-        chunk = f["pairs/putative"].id.get_chunk_info(0)
-    with open(ws / "matches.h5", "r+b") as f:  # flip bytes inside the rows' first chunk
+        chunk = f["pairs"][dataset].id.get_chunk_info(0)
+    with open(ws / "matches.h5", "r+b") as f:  # flip bytes inside the dataset's first chunk
         f.seek(chunk.byte_offset + 16)
         data = bytearray(f.read(8))
         f.seek(chunk.byte_offset + 16)
@@ -404,7 +406,8 @@ def test_damaged_match_rows_fail_their_checksum_and_are_computed_again(matched_w
     assert "corrupted" in proc.stderr and "sfm match" in proc.stderr
     proc = sfm("match", "-w", ws, "-q")
     assert proc.returncode == 0, proc.stderr
-    assert "recomputing pair" in proc.stderr
+    if dataset == "putative":  # the pairs of that chunk (here all); a table: the whole file
+        assert "recomputing pair" in proc.stderr
     counts = json.loads((ws / "reports" / "match.json").read_text())["counts"]
     assert counts["pairs_computed"] == counts["pairs"]  # the 3 pairs share the one chunk
     assert sfm("bootstrap", "-w", ws, "-q").returncode == 0

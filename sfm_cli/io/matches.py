@@ -32,8 +32,9 @@ pairs, against 0.6-1.0 s and 0.5-2.4 s for these tables; ``scripts/bench_match_f
         median_tri_angle_deg (P,)  of the E inliers in front of both cameras with that pose
         key (P,) str            a hash of everything the pair was computed from (re-use)
 
-The match rows are chunked with Fletcher-32 checksums: damaged bytes fail the read of their
-chunk instead of being trusted.
+Every dataset but the strings' (HDF5 cannot filter those) is chunked with Fletcher-32
+checksums: damaged bytes fail the read of their chunk instead of being trusted. A damaged
+chunk of match rows fails only the pairs in it; one of the tables, the whole file.
 
 Conventions: F and H map COLMAP pixel coordinates of image 0 to image 1
 (``x1^T F x0 = 0``, ``x1 ~ H x0``); E is in normalised camera coordinates
@@ -171,9 +172,12 @@ def write_matches(path: Path, pairs: Iterable[PairMatches], options: dict[str, A
                 flush()
         flush()
         for name, (dtype, shape) in _TABLE.items():
-            g.create_dataset(name, data=np.array(table[name], dtype=dtype).reshape(-1, *shape))
+            data = np.array(table[name], dtype=dtype).reshape(-1, *shape)
+            checked = {} if dtype is _STR else {"chunks": True, "fletcher32": True}
+            g.create_dataset(name, data=data, **checked)
         for name in _ROWS:
-            g.create_dataset(f"{name}_start", data=np.array(starts[name], np.int64))
+            g.create_dataset(f"{name}_start", data=np.array(starts[name], np.int64),
+                             chunks=True, fletcher32=True)
     return len(table["key"])
 
 
