@@ -2,7 +2,7 @@
 
 Layout (HDF5), one row per pair in every table of ``pairs/``. (Layout 1 had a group per pair
 with 17 attributes, ~0.8 ms per pair to write and again to read: 17 s each way for 20000
-pairs, against 0.6-1.0 s and 0.5-2.4 s for these tables; ``scripts/bench_match_file.py``.)::
+pairs, against 0.6-1.0 s and 0.5-3.1 s for these tables; ``scripts/bench_match_file.py``.)::
 
     /                     attrs: format_version (sfm_cli.WORKSPACE_FORMAT_VERSION),
                                  kind = "matches", sfm_cli_version,
