@@ -200,6 +200,7 @@ class MatchFile(StageFile):
                            for name, (dtype, _) in _TABLE.items()}
             self._starts = {name: g[f"{name}_start"][()] for name in _ROWS}
             self._rows = {name: g[name] for name in _ROWS}
+            self._num_rows = {name: len(ds) for name, ds in self._rows.items()}
             num_pairs = len(self._table["key"])
             for name, (_, shape) in _TABLE.items():
                 if self._table[name].shape != (num_pairs, *shape):
@@ -240,7 +241,7 @@ class MatchFile(StageFile):
 
     def _pair_rows(self, name: str, p: int) -> np.ndarray:
         start, end = int(self._starts[name][p]), int(self._starts[name][p + 1])
-        if not 0 <= start <= end <= len(self._rows[name]):
+        if not 0 <= start <= end <= self._num_rows[name]:
             raise ValueError(f"its {name} rows {start}:{end} are outside pairs/{name}")
         rows = self._loaded.get(name)
         return rows[start:end] if rows is not None else self._rows[name][start:end]
