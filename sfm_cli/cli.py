@@ -31,8 +31,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import __version__  # noqa: E402
-from .options import SECTIONS, check_all, load_config, save_config  # noqa: E402
-from .workspace import SfmError, Workspace  # noqa: E402
+from .errors import SfmError  # noqa: E402
+from .options import SECTIONS, Options, load_config, save_config  # noqa: E402
+from .stages.common import StageContext  # noqa: E402
+from .workspace import Workspace  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Structure from motion, one plain command per stage.",
@@ -70,14 +72,14 @@ def _flag_parameters(sections: list[str]) -> list[inspect.Parameter]:
 
 
 def _options_from(kwargs: dict[str, Any], sections: list[str], config: Path | None
-                  ) -> dict[str, Any]:
+                  ) -> Options:
     opts = load_config(config)
     for section in sections:
         for f in dataclasses.fields(SECTIONS[section]):
             value = kwargs.get(f.name)
             if value is not None:
-                setattr(opts[section], f.name, value)
-    check_all(opts)
+                setattr(opts.section(section), f.name, value)
+    opts.check()
     return opts
 
 
@@ -179,55 +181,54 @@ def _text_param() -> inspect.Parameter:
 
 
 # --- the stages -----------------------------------------------------------------------
-def _detect(ws: Workspace, opts: dict[str, Any], images: Path, quiet: bool, **_: Any):
+def _detect(ws: Workspace, opts: Options, images: Path, quiet: bool, **_: Any):
     from .stages import detect
 
     with make_progress(quiet) as progress:
-        return detect.run(ws, images, opts, progress=progress)
+        return detect.run(ws, opts, StageContext(images=images, progress=progress))
 
 
-def _match(ws: Workspace, opts: dict[str, Any], quiet: bool, **_: Any):
+def _match(ws: Workspace, opts: Options, quiet: bool, **_: Any):
     from .stages import match
 
     with make_progress(quiet) as progress:
-        return match.run(ws, None, opts, progress=progress)
+        return match.run(ws, opts, StageContext(progress=progress))
 
 
-def _bootstrap(ws: Workspace, opts: dict[str, Any], output: Path | None, text: bool, **_: Any):
+def _bootstrap(ws: Workspace, opts: Options, output: Path | None, text: bool, **_: Any):
     from .stages import bootstrap
 
-    return bootstrap.run(ws, opts, output=output, text=text)
+    return bootstrap.run(ws, opts, StageContext(output=output, text=text))
 
 
-def _triangulate(ws: Workspace, opts: dict[str, Any], model: Path | None, output: Path | None,
+def _triangulate(ws: Workspace, opts: Options, model: Path | None, output: Path | None,
                  text: bool, **_: Any):
     from .stages import triangulate
 
-    return triangulate.run(ws, opts, model=model, output=output, text=text)
+    return triangulate.run(ws, opts, StageContext(input=model, output=output, text=text))
 
 
-def _register(ws: Workspace, opts: dict[str, Any], input: Path | None, output: Path | None,
+def _register(ws: Workspace, opts: Options, input: Path | None, output: Path | None,
               text: bool, quiet: bool, **_: Any):
     from .stages import register
 
     with make_progress(quiet) as progress:
-        task = progress.add_task("registering images", total=None)
-        report = register.run(ws, opts, model=input, output=output, text=text,
-                              on_register=lambda _: progress.advance(task))
+        report = register.run(ws, opts, StageContext(input=input, output=output, text=text,
+                                                     progress=progress))
     message = register.unregistered_message(report, ws.report_path("register"))
     if message:
         log.warning("%s", message)
     return report
 
 
-def _bundle_adjust(ws: Workspace, opts: dict[str, Any], input: Path | None,
+def _bundle_adjust(ws: Workspace, opts: Options, input: Path | None,
                    output: Path | None, text: bool, **_: Any):
     from .stages import bundle_adjust
 
-    return bundle_adjust.run(ws, opts, model_root=input, output=output, text=text)
+    return bundle_adjust.run(ws, opts, StageContext(input=input, output=output, text=text))
 
 
-def _run(ws: Workspace, opts: dict[str, Any], images: Path, force: bool, text: bool,
+def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool,
          quiet: bool, **_: Any):
     from .stages import pipeline
 
@@ -323,7 +324,7 @@ _command("info", _info, [_model_param], "Summary table of a model and of the sta
 def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any):
     import json
 
-    from .doctor import print_report, run
+    from .commands.doctor import print_report, run
 
     report = run(ws)
     if as_json:
@@ -344,13 +345,13 @@ _command("doctor", _doctor,
 
 # --- report and viewer --------------------------------------------------------------------
 def _report(ws: Workspace, model: Path | None, output: Path | None, **_: Any):
-    from . import report
+    from .commands import report
 
     return report.run(ws, model=ws.final_model(model), output=output)
 
 
 def _view(ws: Workspace, model: Path | None, **_: Any):
-    from . import viewer
+    from .commands import viewer
 
     viewer.run(ws, ws.final_model(model))
 
@@ -381,8 +382,8 @@ _command("export", _export,
 STAGE_SECTIONS["reference"] = ["camera", "detect"]
 
 
-def _reference(ws: Workspace, opts: dict[str, Any], images: Path, mapper: str, **_: Any):
-    from . import reference
+def _reference(ws: Workspace, opts: Options, images: Path, mapper: str, **_: Any):
+    from .commands import reference
 
     report = reference.run(ws, images, opts, mapper=mapper)
     if report["failed"]:
@@ -396,7 +397,7 @@ def _reference(ws: Workspace, opts: dict[str, Any], images: Path, mapper: str, *
 
 
 def _compare(ws: Workspace, reference: Path | None, quiet: bool, **_: Any):
-    from .compare import print_tables, run
+    from .commands.compare import print_tables, run
 
     result = run(ws, reference)
     if not quiet:
@@ -408,8 +409,8 @@ def _evaluate(ws: Workspace, gt: Path, gt_format: str, model: Path | None,
               output: Path | None, as_json: bool, quiet: bool, **_: Any):
     import json
 
-    from .compare import json_safe
-    from .evaluate import print_table, run
+    from .commands.evaluate import print_table, run
+    from .io.files import json_safe
 
     result = run(ws, gt, gt_format, model, output)
     if as_json:

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from .errors import SfmError
 from .geometry.similarity import align_similarity, robust_align
-from .workspace import SfmError
 
 __all__ = ["align_similarity", "evaluate_poses", "read_gt", "robust_align"]
 

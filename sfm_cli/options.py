@@ -3,21 +3,23 @@
 Each field's ``help`` metadata is its one-line documentation, used by the CLI's ``--help``
 and by ``configs/default.yaml``. ``check()`` rejects nonsense before any work starts.
 
-    opts = load_config(Path("configs/calibrated.yaml"))   # {"detect": DetectOptions, ...}
-    opts["match"].ratio = 0.75                           # flags override the file
+    opts = load_config(Path("configs/calibrated.yaml"))   # Options: .detect, .match, ...
+    opts.match.ratio = 0.75                              # flags override the file
     save_config(opts, ws.config_path)
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from .workspace import SfmError
+from .errors import SfmError
+from .io.files import atomic_path
 
 CAMERA_MODELS = {  # COLMAP's name -> its parameter names, in COLMAP's order
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -159,22 +161,36 @@ class BundleOptions:
                            "are required")
 
 
-SECTIONS: dict[str, type] = {
-    "camera": CameraOptions,
-    "detect": DetectOptions,
-    "match": MatchOptions,
-    "mapper": MapperOptions,
-    "bundle_adjust": BundleOptions,
-}
+@dataclass
+class Options:
+    """Every stage's options, one section per stage (the sections of the YAML files)."""
+
+    camera: CameraOptions = field(default_factory=CameraOptions)
+    detect: DetectOptions = field(default_factory=DetectOptions)
+    match: MatchOptions = field(default_factory=MatchOptions)
+    mapper: MapperOptions = field(default_factory=MapperOptions)
+    bundle_adjust: BundleOptions = field(default_factory=BundleOptions)
+
+    def section(self, name: str) -> Any:
+        return getattr(self, name)
+
+    def as_dict(self, sections: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
+        """The options as plain data (of ``sections`` only, if given), as reports record them."""
+        names = SECTIONS if sections is None else sections
+        return {name: dataclasses.asdict(self.section(name)) for name in names}
+
+    def check(self) -> None:
+        for name in SECTIONS:
+            self.section(name).check()
 
 
-def default_options() -> dict[str, Any]:
-    return {name: cls() for name, cls in SECTIONS.items()}
+# section name -> its dataclass, in the order of configs/default.yaml
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Options)}
 
 
-def load_config(path: Path | None) -> dict[str, Any]:
+def load_config(path: Path | None) -> Options:
     """Options from a YAML file (sections as in configs/default.yaml), defaults elsewhere."""
-    opts = default_options()
+    opts = Options()
     if path is None:
         return opts
     path = Path(path)
@@ -191,24 +207,14 @@ def load_config(path: Path | None) -> dict[str, Any]:
         for key, value in (values or {}).items():
             if key not in names:
                 raise SfmError(f"{path}: unknown option {section}.{key}")
-            setattr(opts[section], key, value)
+            setattr(opts.section(section), key, value)
     return opts
 
 
-def as_dict(opts: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    return {name: dataclasses.asdict(o) for name, o in opts.items()}
+def save_config(opts: Options, path: Path) -> None:
 
-
-def save_config(opts: dict[str, Any], path: Path) -> None:
-    from .workspace import Workspace
-
-    with Workspace(path.parent).atomic_path(path) as tmp:
-        tmp.write_text(yaml.safe_dump(as_dict(opts), sort_keys=False))
-
-
-def check_all(opts: dict[str, Any]) -> None:
-    for o in opts.values():
-        o.check()
+    with atomic_path(path) as tmp:
+        tmp.write_text(yaml.safe_dump(opts.as_dict(), sort_keys=False))
 
 
 def default_config_text() -> str:

@@ -2,7 +2,7 @@
 
     ws = Workspace(Path("ws"))
     ws.features_path             # ws/features.h5
-    with ws.atomic_path(ws.matches_path) as tmp:
+    with atomic_path(ws.matches_path) as tmp:   # io/files.py
         write_matches(tmp, ...)  # renamed onto ws/matches.h5 only when the block succeeds
     ws.write_report("match", {"timings": {...}, "counts": {...}, "options": {...}})
 
@@ -12,29 +12,14 @@ one place (and in the README's table of files).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from . import WORKSPACE_FORMAT_VERSION, __version__
-
-
-class SfmError(Exception):
-    """An error the user can act on; the CLI prints it without a traceback and exits non-zero."""
-
-
-class MissingInputError(SfmError):
-    """A stage's input is absent: the message names the file and the stage that makes it."""
-
-    def __init__(self, path: Path, producer: str):
-        super().__init__(f"{path} does not exist: run `sfm {producer}` first")
-        self.path = path
-        self.producer = producer
+from .errors import MissingInputError, SfmError
+from .io.files import write_json
 
 
 class Workspace:
@@ -161,41 +146,12 @@ class Workspace:
             return
 
     # --- writing ------------------------------------------------------------------------
-    @contextlib.contextmanager
-    def atomic_path(self, final: Path) -> Iterator[Path]:
-        """Yield a temporary sibling path; rename it onto ``final`` only if the block succeeds.
-
-        Works for files and for folders (a model directory): a reader never sees a half
-        written output, and an interrupted stage leaves only a ``.tmp-`` name behind.
-        """
-        final = Path(final)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(f".tmp-{final.name}-{os.getpid()}")
-        _remove(tmp)
-        try:
-            yield tmp
-            if final.is_dir() and not final.is_symlink():
-                # os.replace cannot replace a non-empty folder: move the old one aside first.
-                old = final.with_name(f".old-{final.name}-{os.getpid()}")
-                _remove(old)
-                os.replace(final, old)
-                os.replace(tmp, final)
-                _remove(old)
-            else:
-                os.replace(tmp, final)
-        finally:
-            _remove(tmp)
-
-    def write_json(self, path: Path, data: dict[str, Any]) -> None:
-        with self.atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-
     def write_report(self, stage: str, report: dict[str, Any]) -> Path:
         report = {"stage": stage, "sfm_cli_version": __version__,
                   "format_version": WORKSPACE_FORMAT_VERSION,
                   "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **report}
         path = self.report_path(stage)
-        self.write_json(path, report)
+        write_json(path, report)
         return path
 
     def read_report(self, stage: str) -> dict[str, Any] | None:
@@ -211,37 +167,3 @@ class Workspace:
             raise SfmError(f"{path} is not a report (not a JSON object): run `sfm "
                            f"{stage.replace('_', '-')}` again (or `sfm run`)")
         return report
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
-
-
-class Timer:
-    """Collects wall times of the named parts of a stage: ``with timer("match"): ...``."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    @contextlib.contextmanager
-    def __call__(self, part: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[part] = self.seconds.get(part, 0.0) + time.perf_counter() - start

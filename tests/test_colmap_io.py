@@ -8,10 +8,10 @@ import numpy as np
 import pycolmap
 import pytest
 
+from sfm_cli.errors import SfmError
 from sfm_cli.io.colmap_model import _qvec_to_rotmat, _rotmat_to_qvec, read_model, write_model
 from sfm_cli.io.ply import read_ply, write_ply
 from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
-from sfm_cli.workspace import SfmError
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

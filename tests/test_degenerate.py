@@ -17,17 +17,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sfm_cli.errors import SfmError
 from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
+from sfm_cli.io.files import atomic_path
 from sfm_cli.io.matches import PairMatches, write_matches
-from sfm_cli.options import default_options
+from sfm_cli.options import Options
 from sfm_cli.scene.correspondence_graph import load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
 from sfm_cli.stages.match import VerifyOptions, verify_pair
-from sfm_cli.workspace import SfmError, Workspace
+from sfm_cli.workspace import Workspace
 
 W, H = 640, 480
 FOCAL = 500.0
@@ -140,25 +142,25 @@ def write_workspace(root: Path, views: list[View], cam: CameraPrior,
         kp = np.column_stack([v.keypoints, np.ones(n), np.zeros(n)]).astype(np.float32)
         images.append(ImageFeatures(v.name, W, H, f"hash{k}", 1, float("nan"), kp,
                                     np.zeros((n, 128), np.uint8), np.full((n, 3), 128, np.uint8)))
-    with ws.atomic_path(ws.features_path) as tmp:
+    with atomic_path(ws.features_path) as tmp:
         features_hash = write_features(tmp, images, {1: cam}, {"synthetic": True})
     verdicts = [verify(views[i], views[j], putative, cam, seed=7 + 31 * i + j)
                 for (i, j), putative in sorted(pairs.items())]
-    with ws.atomic_path(ws.matches_path) as tmp:
+    with atomic_path(ws.matches_path) as tmp:
         write_matches(tmp, verdicts, {"synthetic": True}, features_hash)
     return ws
 
 
 def options(**mapper):
-    opts = default_options()
+    opts = Options()
     for key, value in mapper.items():
-        setattr(opts["mapper"], key, value)
+        setattr(opts.mapper, key, value)
     return opts
 
 
 def mapper_of(ws: Workspace, opts=None) -> IncrementalMapper:
     opts = opts or options()
-    return IncrementalMapper(load_correspondence_graph(ws), opts["mapper"], opts["bundle_adjust"])
+    return IncrementalMapper(load_correspondence_graph(ws), opts.mapper, opts.bundle_adjust)
 
 
 def reconstruct(ws: Workspace, opts=None):
@@ -546,7 +548,7 @@ class Registered:
         if key not in self._runs:
             opts = options()
             for name, value in bundle.items():
-                setattr(opts["bundle_adjust"], name, value)
+                setattr(opts.bundle_adjust, name, value)
             report = bundle_adjust.run(self.ws, opts)
             self._runs[key] = report["models"][0], read_model(self.ws.sparse_dir(0))
         return self._runs[key]

@@ -9,8 +9,10 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from conftest import detect_images
 
 from sfm_cli import WORKSPACE_FORMAT_VERSION
+from sfm_cli.errors import SfmError
 from sfm_cli.io.features import (
     CameraPrior,
     ImageSize,
@@ -21,8 +23,9 @@ from sfm_cli.io.features import (
 )
 from sfm_cli.io.images import ExifInfo, jpeg_reduction, list_images, read_exif, read_image
 from sfm_cli.io.matches import check_matches_file, read_matches
-from sfm_cli.options import CameraOptions, default_options
+from sfm_cli.options import CameraOptions, Options
 from sfm_cli.stages import detect, match
+from sfm_cli.stages.common import StageContext
 from sfm_cli.stages.match import (
     VerifyOptions,
     match_descriptors,
@@ -30,7 +33,7 @@ from sfm_cli.stages.match import (
     select_pairs,
     verify_pair,
 )
-from sfm_cli.workspace import SfmError, Workspace
+from sfm_cli.workspace import Workspace
 
 W, H = 320, 240
 # The homography that maps texture.png onto warped.png (OpenCV pixel convention).
@@ -74,10 +77,10 @@ def make_images(folder: Path) -> None:
 
 
 def opts_with(**detect_and_match) -> dict:
-    opts = default_options()
+    opts = Options()
     for key, value in detect_and_match.items():
         section, name = key.split("__")
-        setattr(opts[section], name, value)
+        setattr(opts.section(section), name, value)
     return opts
 
 
@@ -88,8 +91,8 @@ def scene(tmp_path_factory):
     make_images(images)
     ws = Workspace(root / "ws")
     opts = opts_with(detect__jobs=1, match__jobs=1)
-    det = detect.run(ws, images, opts)
-    mat = match.run(ws, None, opts)
+    det = detect_images(ws, images, opts)
+    mat = match.run(ws, opts)
     return {"root": root, "images": images, "ws": ws, "opts": opts, "detect": det, "match": mat}
 
 
@@ -188,7 +191,7 @@ def test_detect_reuses_and_redetects_changed(scene, tmp_path):
     ws = Workspace(tmp_path / "ws")
     shutil.copytree(scene["ws"].root, ws.root)
     before = read_features(ws.features_path)
-    again = detect.run(ws, images, scene["opts"])
+    again = detect_images(ws, images, scene["opts"])
     assert again["counts"]["new"] == 0
     assert again["counts"]["reused"] == scene["detect"]["counts"]["images"]
     after = read_features(ws.features_path)
@@ -203,7 +206,7 @@ def test_detect_reuses_and_redetects_changed(scene, tmp_path):
         def advance(self, n=1):
             calls.append(n)
 
-    changed = detect.run(ws, images, scene["opts"],
+    changed = detect_images(ws, images, scene["opts"],
                          progress=lambda desc, total: calls.append((desc, total)) or Task())
     assert calls == [("detect", 4), 1, 1, 1, 1]  # the changed file and the 3 unreadable ones
     assert changed["counts"]["new"] == 1 and changed["counts"]["reused"] == len(before.images) - 1
@@ -213,7 +216,7 @@ def test_detect_reuses_and_redetects_changed(scene, tmp_path):
     assert redone.features_hash != before.features_hash
     # other detection options: everything is detected again
     opts = opts_with(detect__jobs=1, detect__max_num_features=100)
-    fewer = detect.run(ws, images, opts)
+    fewer = detect_images(ws, images, opts)
     assert fewer["counts"]["reused"] == 0
     assert max(im.num_keypoints for im in read_features(ws.features_path).images.values()) <= 100
 
@@ -224,7 +227,7 @@ def test_detect_needs_two_usable_images(tmp_path):
     write_rgb(images / "one.png", texture())
     (images / "broken.jpg").write_bytes(b"\xff\xd8\xff")
     with pytest.raises(SfmError, match="at least two"):
-        detect.run(Workspace(tmp_path / "ws"), images, opts_with(detect__jobs=1))
+        detect_images(Workspace(tmp_path / "ws"), images, opts_with(detect__jobs=1))
     assert not (tmp_path / "ws" / "features.h5").exists()
 
 
@@ -246,7 +249,7 @@ def test_keypoints_in_colmap_convention_at_full_resolution(tmp_path):
     found = {}
     for max_size in (3200, 160):  # 160: detected at half resolution, mapped back
         ws = Workspace(tmp_path / f"ws{max_size}")
-        detect.run(ws, images, opts_with(detect__jobs=1, detect__max_image_size=max_size))
+        detect_images(ws, images, opts_with(detect__jobs=1, detect__max_image_size=max_size))
         kp = read_features(ws.features_path).images["blobs.png"].keypoints
         assert kp[:, 0].min() >= 0 and kp[:, 0].max() <= W
         assert kp[:, 1].min() >= 0 and kp[:, 1].max() <= H
@@ -294,7 +297,7 @@ def test_reduced_jpeg_decoding_keeps_the_keypoint_convention(tmp_path):
     # 601: reduced by 4 to exactly 601 x 451; 450: by 4, then resized; 301: by 8
     for max_size, r in ((601, 4), (450, 4), (301, 8)):
         ws = Workspace(tmp_path / f"ws{max_size}")
-        report = detect.run(ws, images, opts_with(detect__jobs=1,
+        report = detect_images(ws, images, opts_with(detect__jobs=1,
                                                   detect__max_image_size=max_size))
         assert report["reduced_decoding"] == {"blobs.jpg": r, "gray.jpg": r}
         fs = read_features(ws.features_path)
@@ -356,15 +359,15 @@ def test_match_rerun_reuses_pairs(scene, tmp_path):
     from rich.progress import Progress
 
     with Progress(disable=True) as progress:
-        again = match.run(ws, None, scene["opts"], progress=progress)
+        again = match.run(ws, scene["opts"], StageContext(progress=progress))
         assert progress.tasks[0].completed == again["counts"]["pairs"]
     assert again["counts"]["pairs_computed"] == 0
     assert again["counts"]["pairs_reused"] == scene["match"]["counts"]["pairs"]
-    seq = match.run(ws, None, opts_with(match__jobs=1, match__pairs="sequential",
+    seq = match.run(ws, opts_with(match__jobs=1, match__pairs="sequential",
                                         match__overlap=1))
     assert seq["counts"]["pairs"] == scene["detect"]["counts"]["images"] - 1
     assert seq["counts"]["pairs_computed"] == 0
-    other = match.run(ws, None, opts_with(match__jobs=1, match__pairs="sequential",
+    other = match.run(ws, opts_with(match__jobs=1, match__pairs="sequential",
                                           match__overlap=1, match__ratio=0.7))
     assert other["counts"]["pairs_computed"] == other["counts"]["pairs"]
 
@@ -376,12 +379,12 @@ def test_parallel_runs_are_identical(scene, tmp_path, monkeypatch, workers):
         monkeypatch.setattr(detect, "THREADS_MAX_PIXELS", 0)
     ws = Workspace(tmp_path / "ws")
     opts = opts_with(detect__jobs=2, match__jobs=2)
-    assert detect.run(ws, scene["images"], opts)["workers"] == workers
+    assert detect_images(ws, scene["images"], opts)["workers"] == workers
     a, b = read_features(scene["ws"].features_path), read_features(ws.features_path)
     for name, im in a.images.items():
         assert np.array_equal(im.keypoints, b.images[name].keypoints)
         assert np.array_equal(im.descriptors, b.images[name].descriptors)
-    match.run(ws, None, opts)
+    match.run(ws, opts)
     ma, mb = read_matches(scene["ws"].matches_path), read_matches(ws.matches_path)
     assert ma.keys() == mb.keys()
     for key, pm in ma.items():
@@ -397,7 +400,7 @@ def test_wrong_format_version_is_refused(scene, tmp_path):
         f.attrs["format_version"] = 99
     for call in (lambda: read_features(ws.features_path),
                  lambda: check_features_file(ws.features_path),
-                 lambda: match.run(ws, None, scene["opts"])):
+                 lambda: match.run(ws, scene["opts"])):
         with pytest.raises(SfmError) as err:
             call()
         assert str(ws.features_path) in str(err.value)
@@ -413,7 +416,7 @@ def test_corrupted_features_file_is_refused(scene, tmp_path):
     ws.root.mkdir()
     ws.features_path.write_bytes(np.random.default_rng(1).bytes(4096))
     for call in (lambda: check_features_file(ws.features_path),
-                 lambda: match.run(ws, None, scene["opts"])):
+                 lambda: match.run(ws, scene["opts"])):
         with pytest.raises(SfmError) as err:
             call()
         assert str(ws.features_path) in str(err.value) and "sfm detect" in str(err.value)
@@ -424,12 +427,12 @@ def test_corrupted_features_file_is_refused(scene, tmp_path):
         check_features_file(ws.features_path)
     # detect replaces a corrupted file instead of failing on it
     ws.features_path.write_bytes(b"garbage")
-    report = detect.run(ws, scene["images"], scene["opts"])
+    report = detect_images(ws, scene["images"], scene["opts"])
     assert report["counts"]["reused"] == 0
     check_features_file(ws.features_path)
     missing = Workspace(tmp_path / "nothing")
     with pytest.raises(SfmError, match="sfm detect"):
-        match.run(missing, None, scene["opts"])
+        match.run(missing, scene["opts"])
 
 
 def test_pairs_selection(tmp_path):

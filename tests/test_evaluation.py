@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from sfm_cli.errors import SfmError
 from sfm_cli.evaluation import (
     align_similarity,
     evaluate_poses,
@@ -17,7 +18,6 @@ from sfm_cli.evaluation import (
 )
 from sfm_cli.geometry import similarity
 from sfm_cli.geometry.rotation import rotation_angle_deg
-from sfm_cli.workspace import SfmError
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import detect_images
 
 from sfm_cli.io.features import checkpoint_key, read_features
 from sfm_cli.io.images import file_hash
-from sfm_cli.options import default_options
+from sfm_cli.options import Options
 from sfm_cli.stages import detect
 from sfm_cli.workspace import Workspace
 
@@ -131,9 +132,9 @@ def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
     for src in sorted((SAMPLE / "images").glob("*.jpg"))[:6]:
         shutil.copy(src, images / src.name)
     names = sorted(p.name for p in images.iterdir())
-    opts = default_options()
-    opts["detect"].jobs = 1
-    params = detect.detection_options(opts["detect"])
+    opts = Options()
+    opts.detect.jobs = 1
+    params = detect.detection_options(opts.detect)
     ws = Workspace(tmp_path / "ws")
 
     # Interrupt (as Ctrl-C would) when the sixth image is about to be detected.
@@ -146,7 +147,7 @@ def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
 
     monkeypatch.setattr(detect, "_detect_task", task_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
-        detect.run(ws, images, opts)
+        detect_images(ws, images, opts)
     monkeypatch.undo()
     assert not ws.features_path.exists()
     path = {n: ws.detect_checkpoint_dir / f"{checkpoint_key(n, file_hash(images / n), params)}.npz"
@@ -160,13 +161,13 @@ def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
     path[names[1]].write_bytes(bytes(flipped))
     path[names[2]].write_bytes(b"")  # a rename that the disk lost the data of
     shutil.copy(path[names[4]], path[names[3]])  # another image's checkpoint under this name
-    report = detect.run(ws, images, opts)
+    report = detect_images(ws, images, opts)
     assert report["counts"]["resumed"] == 1  # names[4], the intact one
     assert report["counts"]["new"] == 5 and report["counts"]["images"] == 6
     assert not ws.detect_checkpoint_dir.exists()
 
     fresh = Workspace(tmp_path / "fresh")
-    detect.run(fresh, images, opts)
+    detect_images(fresh, images, opts)
     a, b = read_features(fresh.features_path), read_features(ws.features_path)
     assert a.features_hash == b.features_hash and list(a.images) == list(b.images)
     for name, im in a.images.items():

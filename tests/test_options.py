@@ -7,8 +7,8 @@ import yaml
 from typer.testing import CliRunner
 
 from sfm_cli.cli import app
+from sfm_cli.errors import SfmError
 from sfm_cli.options import CameraOptions, default_config_text, load_config
-from sfm_cli.workspace import SfmError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import SfmError
 from ..scene.reconstruction import Camera, Image, Reconstruction
-from ..workspace import SfmError, Workspace
+from .files import atomic_path
 
 _NAMES = ("cameras", "images", "points3D")
 
@@ -91,7 +92,7 @@ def _record_bytes(starts: np.ndarray, lengths: np.ndarray, head: int, item: int
 def write_model(rec: Reconstruction, folder: Path, text: bool = False) -> None:
     """Write ``rec`` as a COLMAP model folder (binary, or text with ``text=True``), atomically."""
     folder = Path(folder)
-    with Workspace(folder.parent).atomic_path(folder) as tmp:
+    with atomic_path(folder) as tmp:
         tmp.mkdir()
         if text:
             (tmp / "cameras.txt").write_text(_cameras_text(rec))

@@ -52,8 +52,8 @@ import h5py
 import numpy as np
 
 from .. import WORKSPACE_FORMAT_VERSION, __version__
+from ..errors import MissingInputError, SfmError
 from ..options import CAMERA_MODELS, CameraOptions, parse_camera_params
-from ..workspace import MissingInputError, SfmError
 
 KIND = "features"
 PRIOR_SOURCES = ("camera_params", "intrinsics_file", "exif", "default")

@@ -56,7 +56,7 @@ import h5py
 import numpy as np
 
 from .. import WORKSPACE_FORMAT_VERSION, __version__
-from ..workspace import SfmError
+from ..errors import SfmError
 from .features import StageFile, _text
 
 KIND = "matches"

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..workspace import SfmError, Workspace
+from ..errors import SfmError
+from .files import atomic_path
 
 _VERTEX = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
 _PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
@@ -37,7 +38,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
               "property uchar red\nproperty uchar green\nproperty uchar blue\n"
               "end_header\n")
     path = Path(path)
-    with Workspace(path.parent).atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         tmp.write_bytes(header.encode("ascii") + vertices.tobytes())
 
 

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import SfmError
 from ..io.features import read_features
 from ..io.matches import read_matches
-from ..workspace import SfmError, Workspace
+from ..workspace import Workspace
 from .reconstruction import Camera
 from .tracks import Tracks, build_tracks
 

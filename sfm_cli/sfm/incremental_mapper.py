@@ -624,7 +624,7 @@ class IncrementalMapper:
         index = {name: i for i, name in enumerate(self.graph.names)}
         missing = [im.name for im in rec.images.values() if im.name not in index]
         if missing:
-            from ..workspace import SfmError
+            from ..errors import SfmError
             raise SfmError(f"the model has images without features: {', '.join(missing[:5])}")
         id_to_index = {}
         for im in rec.images.values():

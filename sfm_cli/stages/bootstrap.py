@@ -5,14 +5,15 @@ Reads ``features.h5`` and ``matches.h5``; writes ``stages/bootstrap/`` (a COLMAP
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
+from ..errors import SfmError
 from ..io.colmap_model import write_model
-from ..options import as_dict
+from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..sfm.incremental_mapper import IncrementalMapper
-from ..workspace import SfmError, Timer, Workspace
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer
 
 MAX_INITIAL_PAIR_TRIALS = 20  # candidate pairs tried, best first, before giving up
 
@@ -25,26 +26,25 @@ def initialize(mapper: IncrementalMapper) -> tuple[int, int] | None:
     return None
 
 
-def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
-        text: bool = False) -> dict[str, Any]:
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
-    output = output or ws.bootstrap_dir
+    output = ctx.output or ws.bootstrap_dir
     with timer("load"):
         graph = load_correspondence_graph(ws)
-    mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"])
+    mapper = IncrementalMapper(graph, opts.mapper, opts.bundle_adjust)
     candidates = len(mapper.find_initial_pairs())
     with timer("initialize"):
         pair = initialize(mapper)
     if pair is None:
         raise SfmError(
             f"{ws.matches_path}: no image pair is a good initial pair (needs "
-            f">= {opts['mapper'].init_min_inliers} inliers and a median triangulation angle >= "
-            f"{opts['mapper'].init_min_tri_angle} deg, which a pure rotation does not have); "
+            f">= {opts.mapper.init_min_inliers} inliers and a median triangulation angle >= "
+            f"{opts.mapper.init_min_tri_angle} deg, which a pure rotation does not have); "
             f"{len(graph.pairs)} verified pairs. The images may have no baseline or too little "
             "overlap; try lowering mapper.init_min_inliers or init_min_tri_angle")
     rec = mapper.to_reconstruction()
     with timer("write"):
-        write_model(rec, output, text=text)
+        write_model(rec, output, text=ctx.text)
     report = {
         "timings": timer.seconds,
         "counts": {"images": graph.num_images, "verified_pairs": len(graph.pairs),
@@ -53,7 +53,7 @@ def run(ws: Workspace, opts: dict[str, Any], output: Path | None = None,
         "initial_pair": list(mapper.stats.initial_pair or ()),
         "bundle_adjustment": mapper.stats.global_ba,
         "output": str(output),
-        "options": as_dict(opts),
+        "options": opts.as_dict(),
     }
     ws.write_report("bootstrap", report)
     return report

@@ -12,38 +12,37 @@ from __future__ import annotations
 
 import copy
 import shutil
-from pathlib import Path
 from typing import Any
 
+from ..errors import SfmError
 from ..geometry.camera_models import principal_point_indices
 from ..io.colmap_model import read_model, write_model
 from ..io.ply import write_ply
-from ..options import as_dict
+from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..sfm.incremental_mapper import IncrementalMapper
-from ..workspace import SfmError, Timer, Workspace
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer
 
 
-def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
-        output: Path | None = None, ply: Path | None = None,
-        text: bool = False) -> dict[str, Any]:
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
-    model_root = model_root or ws.registered_root
-    output_root = output or ws.sparse_root
-    ply = ply or ws.ply_path
+    model_root = ctx.input or ws.registered_root
+    output_root = ctx.output or ws.sparse_root
+    ply = ws.ply_path
     inputs = Workspace.numbered_models(ws.require(model_root, "register"))
     if not inputs:
         raise SfmError(f"{model_root}: holds no model folders 0/, 1/, ...: run `sfm register`")
     with timer("load"):
         graph = load_correspondence_graph(ws)
     # The final pass filters with the stage's own thresholds.
-    mapper_opts = copy.copy(opts["mapper"])
-    mapper_opts.max_reproj_error = opts["bundle_adjust"].filter_max_reproj_error
-    mapper_opts.min_tri_angle = opts["bundle_adjust"].filter_min_tri_angle
+    mapper_opts = copy.copy(opts.mapper)
+    mapper_opts.max_reproj_error = opts.bundle_adjust.filter_max_reproj_error
+    mapper_opts.min_tri_angle = opts.bundle_adjust.filter_min_tri_angle
     models = []
     recs = []
     for path in inputs:
-        mapper = IncrementalMapper(graph, mapper_opts, opts["bundle_adjust"])
+        mapper = IncrementalMapper(graph, mapper_opts, opts.bundle_adjust)
         with timer("load"):
             mapper.load_reconstruction(read_model(path))
         with timer("bundle_adjust"):
@@ -51,9 +50,9 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
             # still at the prior would lose the peripheral observations it spoils, and the one
             # refined on the rest would be pulled towards the prior.
             principal_points = None
-            if opts["bundle_adjust"].principal_point_max_std > 0:
+            if opts.bundle_adjust.principal_point_max_std > 0:
                 principal_points = mapper.select_principal_points(
-                    opts["bundle_adjust"].principal_point_max_std)
+                    opts.bundle_adjust.principal_point_max_std)
             first = mapper.adjust_global_bundle()
             mapper.retriangulate()
             second = mapper.adjust_global_bundle()
@@ -73,9 +72,9 @@ def run(ws: Workspace, opts: dict[str, Any], model_root: Path | None = None,
         if output_root.exists():
             shutil.rmtree(output_root)
         for k, rec in enumerate(recs):
-            write_model(rec, output_root / str(k), text=text)
+            write_model(rec, output_root / str(k), text=ctx.text)
         write_ply(ply, recs[0].xyz, recs[0].rgb)
     report = {"timings": timer.seconds, "counts": {"models": len(recs)}, "models": models,
-              "output": str(output_root), "ply": str(ply), "options": as_dict(opts)}
+              "output": str(output_root), "ply": str(ply), "options": opts.as_dict()}
     ws.write_report("bundle_adjust", report)
     return report

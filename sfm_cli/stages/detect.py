@@ -50,14 +50,12 @@ OpenCV/BLAS threads): a script that calls ``run`` with jobs > 1 needs the usual
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import math
 import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -65,6 +63,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..errors import SfmError
 from ..io.features import (
     CameraPrior,
     FeatureFile,
@@ -76,6 +75,7 @@ from ..io.features import (
     read_checkpoint,
     write_checkpoint,
 )
+from ..io.files import atomic_path
 from ..io.images import (
     Header,
     decode_for_detection,
@@ -84,8 +84,9 @@ from ..io.images import (
     list_images,
     read_exif,
 )
-from ..options import CameraOptions, DetectOptions
-from ..workspace import SfmError, Timer, Workspace
+from ..options import DetectOptions, Options
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer
 
 log = logging.getLogger("sfm_cli")
 
@@ -120,17 +121,6 @@ def progress_task(progress: Any, description: str, total: int) -> Any:
         return _RichTask(progress, progress.add_task(description, total=total))
     handle = progress(description, total)
     return handle if handle is not None else _NoProgress()
-
-
-def section(opts: dict[str, Any] | None, name: str, cls: type) -> Any:
-    """``opts[name]`` as a checked ``cls`` (a dataclass instance or a dict of its fields)."""
-    value = (opts or {}).get(name)
-    if value is None:
-        value = cls()
-    elif isinstance(value, dict):
-        value = cls(**value)
-    value.check()
-    return value
 
 
 def resolve_jobs(jobs: int, tasks: int) -> int:
@@ -325,13 +315,15 @@ def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None
     return ff, ""
 
 
-def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
-        progress: Callable[[str, int], Any] | Any | None = None) -> dict[str, Any]:
-    """Detect features of the images in ``images_dir`` into ``ws.features_path``."""
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
+    """Detect features of the images in ``ctx.images`` (default: the folder of the previous
+    run) into ``ws.features_path``."""
     timer = Timer()
     t_start = time.perf_counter()
-    det = section(opts, "detect", DetectOptions)
-    cam_opts = section(opts, "camera", CameraOptions)
+    det, cam_opts = opts.detect, opts.camera
+    det.check()
+    cam_opts.check()
+    images_dir, progress = ctx.images, ctx.progress
     if images_dir is None:
         images_dir = _previous_images_dir(ws)
         if images_dir is None:
@@ -379,7 +371,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         reductions: dict[str, int] = {}
 
         # Results are written as they come (bounded memory); camera ids are set at the end.
-        with ws.atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
+        with atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
 
             def add(im: ImageFeatures) -> None:
                 nonlocal t_write
@@ -453,7 +445,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
                 # image too, and a kill from here on loses nothing of it.
                 t1 = time.perf_counter()
                 checkpoints.mkdir(parents=True, exist_ok=True)
-                with ws.atomic_path(checkpoints / f"{keys[name]}.npz") as part, \
+                with atomic_path(checkpoints / f"{keys[name]}.npz") as part, \
                         open(part, "wb") as f:
                     write_checkpoint(f, im, keys[name])
                 t_checkpoint += time.perf_counter() - t1
@@ -524,7 +516,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "features_hash": features_hash,
         "jobs": jobs,
         "workers": "threads" if in_threads else "processes" if jobs > 1 else "in-process",
-        "options": {"camera": dataclasses.asdict(cam_opts), "detect": dataclasses.asdict(det)},
+        "options": opts.as_dict(("camera", "detect")),
         "detector": {"name": DETECTOR, "n_octave_layers": N_OCTAVE_LAYERS,
                      "contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS,
                      "edge_threshold": params["edge_threshold"]},

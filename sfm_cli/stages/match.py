@@ -67,12 +67,15 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..errors import SfmError
 from ..geometry.two_view import essential_from_pose, prefer_homography_pose
 from ..io.features import CameraPrior, FeatureFile
+from ..io.files import atomic_path
 from ..io.matches import MatchFile, PairMatches, write_matches
-from ..options import MatchOptions
-from ..workspace import SfmError, Timer, Workspace
-from .detect import progress_task, resolve_jobs, section
+from ..options import MatchOptions, Options
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer
+from .detect import progress_task, resolve_jobs
 
 log = logging.getLogger("sfm_cli")
 
@@ -434,12 +437,12 @@ def pair_key(name0: str, name1: str, hash0: str, hash1: str, cam0: CameraPrior,
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
-def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
-        progress: Callable[[str, int], Any] | Any | None = None) -> dict[str, Any]:
-    """Match the images of ``ws.features_path`` into ``ws.matches_path`` (images_dir unused)."""
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
+    """Match the images of ``ws.features_path`` into ``ws.matches_path``."""
     timer = Timer()
     t_start = time.perf_counter()
-    mopts = section(opts, "match", MatchOptions)
+    mopts, progress = opts.match, ctx.progress
+    mopts.check()
     seed = PAIR_SEED
     ws.require(ws.features_path, "detect")
     match_opts = matching_options(mopts, seed)
@@ -536,7 +539,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
             yield pm
 
     try:
-        with timer("match_and_verify"), ws.atomic_path(ws.matches_path) as tmp:
+        with timer("match_and_verify"), atomic_path(ws.matches_path) as tmp:
             written = write_matches(tmp, results(), match_opts, features_hash,
                                     attrs={"pairs_mode": mopts.pairs})
             if old is not None:  # before the new file replaces it
@@ -560,7 +563,7 @@ def run(ws: Workspace, images_dir: Path | None, opts: dict[str, Any],
         "matches_path": str(ws.matches_path),
         "features_hash": features_hash,
         "jobs": jobs,
-        "options": {"match": dataclasses.asdict(mopts)},
+        "options": opts.as_dict(("match",)),
         "verification": {"E": "USAC_DEFAULT", "F": "USAC_MAGSAC", "H": "USAC_MAGSAC",
                          "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
                          "max_ransac_iterations": MAX_RANSAC_ITERATIONS,

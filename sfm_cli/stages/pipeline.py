@@ -16,10 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from .. import WORKSPACE_FORMAT_VERSION
+from ..errors import SfmError
+from ..io.files import newest_mtime
 from ..io.images import list_images
-from ..options import as_dict
-from ..workspace import SfmError, Workspace
+from ..options import Options
+from ..workspace import Workspace
 from . import bootstrap, bundle_adjust, detect, match, register, triangulate
+from .common import StageContext
 
 
 @dataclass
@@ -30,16 +33,7 @@ class Step:
     output: Path
 
 
-def _mtime(path: Path) -> float:
-    """Newest modification time of a file, or of a folder and everything in it."""
-    if not path.exists():
-        return float("inf")
-    if path.is_dir():
-        return max([path.stat().st_mtime] + [p.stat().st_mtime for p in path.rglob("*")])
-    return path.stat().st_mtime
-
-
-def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
+def is_up_to_date(ws: Workspace, step: Step, opts: Options) -> bool:
     try:
         report = ws.read_report(step.name)
     except SfmError:  # a damaged report: the stage is redone and writes a new one
@@ -48,12 +42,12 @@ def is_up_to_date(ws: Workspace, step: Step, opts: dict[str, Any]) -> bool:
         return False
     if report.get("format_version") != WORKSPACE_FORMAT_VERSION:
         return False  # written by another layout version: redo it
-    wanted = {s: v for s, v in as_dict(opts).items() if s in step.sections}
+    wanted = {s: v for s, v in opts.as_dict().items() if s in step.sections}
     recorded = {s: v for s, v in report.get("options", {}).items() if s in step.sections}
     if wanted != recorded:
         return False
-    newest_input = max((_mtime(p) for p in step.inputs), default=0.0)
-    return _mtime(step.output) >= newest_input
+    newest_input = max((newest_mtime(p) for p in step.inputs), default=0.0)
+    return newest_mtime(step.output) >= newest_input
 
 
 def _process_age() -> float | None:
@@ -95,7 +89,7 @@ def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: flo
     }
 
 
-def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
+def run(ws: Workspace, images: Path, opts: Options, force: bool = False,
         text: bool = False, progress: Any = None,
         log: logging.Logger | None = None) -> dict[str, Any]:
     log = log or logging.getLogger("sfm_cli")
@@ -104,17 +98,17 @@ def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
     mapper = ["mapper", "bundle_adjust"]
     steps = [
         (Step("detect", ["camera", "detect"], [images, *image_files], ws.features_path),
-         lambda: detect.run(ws, images, opts, progress=progress)),
+         lambda: detect.run(ws, opts, StageContext(images=images, progress=progress))),
         (Step("match", ["match"], [ws.features_path], ws.matches_path),
-         lambda: match.run(ws, None, opts, progress=progress)),
+         lambda: match.run(ws, opts, StageContext(progress=progress))),
         (Step("bootstrap", mapper, [ws.features_path, ws.matches_path], ws.bootstrap_dir),
-         lambda: bootstrap.run(ws, opts, text=text)),
+         lambda: bootstrap.run(ws, opts, StageContext(text=text))),
         (Step("triangulate", mapper, [ws.bootstrap_dir], ws.triangulated_dir),
-         lambda: triangulate.run(ws, opts, text=text)),
+         lambda: triangulate.run(ws, opts, StageContext(text=text))),
         (Step("register", mapper, [ws.triangulated_dir], ws.registered_root),
-         lambda: register.run(ws, opts, text=text)),
+         lambda: register.run(ws, opts, StageContext(text=text))),
         (Step("bundle_adjust", mapper, [ws.registered_root], ws.sparse_root),
-         lambda: bundle_adjust.run(ws, opts, text=text)),
+         lambda: bundle_adjust.run(ws, opts, StageContext(text=text))),
     ]
     ran, skipped = [], []
     timings: dict[str, float] = {}
@@ -143,7 +137,7 @@ def run(ws: Workspace, images: Path, opts: dict[str, Any], force: bool = False,
         counts["mean reprojection error (px)"] = round(models[0]["mean_reprojection_error"], 3)
     report = {"timings": timings, "counts": counts, "ran": ran, "skipped": skipped,
               "unregistered_images": unregistered,
-              "options": as_dict(opts)}
+              "options": opts.as_dict()}
     ws.write_report("run", report)
     ws.write_report("profile", profile(parts, ran, time.perf_counter() - started))
     if len(models) > 1:

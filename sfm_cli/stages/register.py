@@ -15,12 +15,13 @@ from typing import Any
 import numpy as np
 
 from ..io.colmap_model import write_model
-from ..options import as_dict
+from ..options import Options
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.tracks import connected_components
 from ..sfm.incremental_mapper import IncrementalMapper
-from ..workspace import Timer, Workspace
+from ..workspace import Workspace
 from .bootstrap import initialize
+from .common import DEFAULT_CONTEXT, StageContext, Timer
 from .triangulate import load_mapper, triangulate_all
 
 # An image that failed PnP is tried again once it sees this much more of the model.
@@ -67,11 +68,11 @@ def _register_until_stuck(mapper: IncrementalMapper,
             return registered
 
 
-def seed_further_model(graph: CorrespondenceGraph, opts: dict[str, Any],
+def seed_further_model(graph: CorrespondenceGraph, opts: Options,
                        seed_images: np.ndarray) -> IncrementalMapper | None:
     """A new model whose initial pair is among ``seed_images`` (those no model holds yet);
     it may then grow into any image. None if no pair initialises."""
-    mapper = IncrementalMapper(graph, opts["mapper"], opts["bundle_adjust"], seed_images)
+    mapper = IncrementalMapper(graph, opts.mapper, opts.bundle_adjust, seed_images)
     if initialize(mapper) is None:
         return None
     triangulate_all(mapper)
@@ -79,7 +80,7 @@ def seed_further_model(graph: CorrespondenceGraph, opts: dict[str, Any],
     return mapper
 
 
-def reconstruct_all(first: IncrementalMapper, opts: dict[str, Any],
+def reconstruct_all(first: IncrementalMapper, opts: Options,
                     on_register: Callable[[int], None] | None = None
                     ) -> list[IncrementalMapper]:
     """Grow the first model; then seed further models from the images left out, grow them,
@@ -88,7 +89,7 @@ def reconstruct_all(first: IncrementalMapper, opts: dict[str, Any],
     reconstruct(first, on_register)
     models = [first]
     in_model = first.registered.copy()
-    for _ in range(opts["mapper"].max_models * 2):
+    for _ in range(opts.mapper.max_models * 2):
         further = seed_further_model(first.graph, opts, ~in_model)
         if further is None:
             break
@@ -98,19 +99,21 @@ def reconstruct_all(first: IncrementalMapper, opts: dict[str, Any],
         if target is not None:
             reconstruct(target, on_register)
             in_model |= target.registered
-        elif further.num_registered >= opts["mapper"].min_model_size:
+        elif further.num_registered >= opts.mapper.min_model_size:
             models.append(further)
-            if len(models) >= opts["mapper"].max_models:
+            if len(models) >= opts.mapper.max_models:
                 break
     return sorted(models, key=lambda m: -m.num_registered)
 
 
-def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
-        output: Path | None = None, text: bool = False,
-        on_register: Callable[[int], None] | None = None) -> dict[str, Any]:
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
-    model = model or ws.triangulated_dir
-    output_root = output or ws.registered_root
+    model = ctx.input or ws.triangulated_dir
+    output_root = ctx.output or ws.registered_root
+    on_register = None
+    if ctx.progress is not None:
+        task = ctx.progress.add_task("registering images", total=None)
+        on_register = lambda _: ctx.progress.advance(task)  # noqa: E731
     with timer("load"):
         mapper, _ = load_mapper(ws, opts, model, "triangulate")
         graph = mapper.graph
@@ -122,7 +125,7 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
         models = []
         for k, m in enumerate(mappers):
             rec = m.to_reconstruction()
-            write_model(rec, output_root / str(k), text=text)
+            write_model(rec, output_root / str(k), text=ctx.text)
             models.append({"images": len(rec.images), "points": rec.num_points,
                            "observations": rec.num_observations,
                            "initial_pair": list(m.stats.initial_pair or ()),
@@ -140,11 +143,11 @@ def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
         "models": models,
         "unregistered_images": [n for n, r in zip(graph.names, registered) if not r],
         "unregistered_reasons": unregistered_reasons(graph, registered, pnp_failures,
-                                                     opts["mapper"].min_model_size),
+                                                     opts.mapper.min_model_size),
         "pnp_failures": pnp_failures,
         "confirmed_by_two_view": [n for m in mappers for n in m.stats.confirmed_registrations],
         "input": str(model), "output": str(output_root),
-        "options": as_dict(opts),
+        "options": opts.as_dict(),
     }
     ws.write_report("register", report)
     return report

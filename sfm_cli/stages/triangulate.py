@@ -11,20 +11,21 @@ from pathlib import Path
 from typing import Any
 
 from ..io.colmap_model import read_model, write_model
-from ..options import as_dict
+from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..scene.reconstruction import Reconstruction
 from ..sfm.incremental_mapper import IncrementalMapper
-from ..workspace import Timer, Workspace
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer
 
 
-def load_mapper(ws: Workspace, opts: dict[str, Any], model: Path, producer: str
+def load_mapper(ws: Workspace, opts: Options, model: Path, producer: str
                 ) -> tuple[IncrementalMapper, Reconstruction]:
     """A mapper over the workspace's correspondence graph, holding the model at ``model``."""
     ws.require(model, producer)
     rec = read_model(model)
-    mapper = IncrementalMapper(load_correspondence_graph(ws), opts["mapper"],
-                               opts["bundle_adjust"])
+    mapper = IncrementalMapper(load_correspondence_graph(ws), opts.mapper,
+                               opts.bundle_adjust)
     mapper.load_reconstruction(rec)
     return mapper, rec
 
@@ -37,25 +38,24 @@ def triangulate_all(mapper: IncrementalMapper) -> int:
     return added
 
 
-def run(ws: Workspace, opts: dict[str, Any], model: Path | None = None,
-        output: Path | None = None, text: bool = False) -> dict[str, Any]:
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
-    model = model or ws.bootstrap_dir
-    output = output or ws.triangulated_dir
+    model = ctx.input or ws.bootstrap_dir
+    output = ctx.output or ws.triangulated_dir
     with timer("load"):
         mapper, rec_in = load_mapper(ws, opts, model, "bootstrap")
     with timer("triangulate"):
         added = triangulate_all(mapper)
     rec = mapper.to_reconstruction()
     with timer("write"):
-        write_model(rec, output, text=text)
+        write_model(rec, output, text=ctx.text)
     report = {
         "timings": timer.seconds,
         "counts": {"images": len(rec.images), "points_in": rec_in.num_points,
                    "points_added": added, "points": rec.num_points,
                    "observations": rec.num_observations},
         "input": str(model), "output": str(output),
-        "options": as_dict(opts),
+        "options": opts.as_dict(),
     }
     ws.write_report("triangulate", report)
     return report

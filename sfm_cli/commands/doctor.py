@@ -11,7 +11,7 @@ and keypoints within their counts; every model's images are in ``features.h5`` w
 same keypoints, and its track elements index existing keypoints; each model is newer than
 what it was made from (timestamps, as ``sfm run`` decides); the reports' counts agree with
 the files. Leftovers of interrupted writes (``.tmp-*``, ``.old-*``, see
-``Workspace.atomic_path``) are listed as harmless. Nothing is written to the workspace.
+``io.files.atomic_path``) are listed as harmless. Nothing is written to the workspace.
 """
 
 from __future__ import annotations
@@ -29,18 +29,19 @@ import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
-from . import WORKSPACE_FORMAT_VERSION
-from .io.colmap_model import read_model
-from .io.features import FeatureFile, features_fingerprint
-from .io.images import list_images
-from .io.matches import MatchFile, check_matches_file
-from .io.ply import read_ply
-from .scene.reconstruction import Reconstruction
-from .workspace import SfmError, Workspace
+from .. import WORKSPACE_FORMAT_VERSION
+from ..errors import SfmError
+from ..io.colmap_model import read_model
+from ..io.features import FeatureFile, features_fingerprint
+from ..io.files import LEFTOVER_PREFIXES, newest_mtime
+from ..io.images import list_images
+from ..io.matches import MatchFile, check_matches_file
+from ..io.ply import read_ply
+from ..scene.reconstruction import Reconstruction
+from ..workspace import Workspace
 
 # The stages in pipeline order, as commands; their reports are named with "_".
 STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle-adjust")
-LEFTOVER_PREFIXES = (".tmp-", ".old-")  # Workspace.atomic_path: temporary and moved-aside
 XY_TOLERANCE = 1e-3  # pixels: a model's points2D are the keypoints of features.h5
 SHOWN = 3  # examples named in a message
 
@@ -227,21 +228,14 @@ class _Checker:
         present = [p for p in inputs if p.exists()]
         if not present:
             return
-        newest = max(present, key=_mtime)
-        if _mtime(output) < _mtime(newest):
+        newest = max(present, key=newest_mtime)
+        if newest_mtime(output) < newest_mtime(newest):
             self.problem(output, "up to date",
                          f"older than {self.rel(newest)}: made from an earlier version of it",
                          stage)
         else:
             self.ok(output, "up to date",
                     "newer than " + ", ".join(self.rel(p) for p in present))
-
-
-def _mtime(path: Path) -> float:
-    """Newest modification time of a file, or of a folder and everything in it."""
-    if path.is_dir():
-        return max([path.stat().st_mtime] + [p.stat().st_mtime for p in path.rglob("*")])
-    return path.stat().st_mtime
 
 
 def _reason(err: Exception) -> str:
@@ -468,7 +462,7 @@ def check_made_from_features(c: _Checker, info: _Matches, feats: _Features) -> b
     path = c.ws.matches_path
     if not info.features_hash:
         c.check_newer("match", path, [c.ws.features_path])
-        return _mtime(path) >= _mtime(c.ws.features_path)
+        return newest_mtime(path) >= newest_mtime(c.ws.features_path)
     if info.features_hash != feats.hash:
         c.problem(path, "made from features.h5",
                   f"stale: made from another features.h5 (features_hash "
@@ -476,7 +470,7 @@ def check_made_from_features(c: _Checker, info: _Matches, feats: _Features) -> b
                   "match")
         return False
     c.ok(path, "made from features.h5", "features_hash agrees")
-    if _mtime(path) < _mtime(c.ws.features_path):
+    if newest_mtime(path) < newest_mtime(c.ws.features_path):
         c.note(path, "up to date", "older than features.h5 but made from the same features "
                                    "(features_hash agrees); `sfm run` would still redo match "
                                    "by the timestamps")

@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from .scene.reconstruction import Camera, Reconstruction
-from .workspace import Workspace
+from ..io.files import atomic_path
+from ..scene.reconstruction import Camera, Reconstruction
+from ..workspace import Workspace
 
 MAX_FIGURE_POINTS = 50_000
 # Our stages in pipeline order (``run`` is their sum and ``reference`` is pycolmap's).
@@ -37,7 +38,7 @@ PIPELINE_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "b
 # --- geometry shared with the viewer ------------------------------------------------------
 def _image_corner_rays(cam: Camera) -> np.ndarray:
     """Normalized (x/z, y/z) directions of the 4 image corners (4, 2), clockwise from top-left."""
-    from .geometry.camera_models import pixel_to_normalized
+    from ..geometry.camera_models import pixel_to_normalized
 
     w, h = float(cam.width), float(cam.height)
     corners = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
@@ -358,15 +359,15 @@ def run(ws: Workspace, model: Path | None = None, output: Path | None = None) ->
 
     matplotlib.use("Agg")
 
-    from .io.colmap_model import read_model
-    from .scene.statistics import observation_errors
+    from ..io.colmap_model import read_model
+    from ..scene.statistics import observation_errors
 
     model = ws.final_model(model)
     output = Path(output) if output is not None else ws.root / "report.html"
     rec = read_model(model)
     total = None
     if ws.features_path.exists():
-        from .io.features import read_image_names
+        from ..io.features import read_image_names
 
         total = len(read_image_names(ws.features_path))
     errors = observation_errors(rec)
@@ -432,7 +433,7 @@ def run(ws: Workspace, model: Path | None = None, output: Path | None = None) ->
             f"<p class=muted>written {time.strftime('%Y-%m-%d %H:%M:%S')} from "
             f"<code>{html.escape(str(model))}</code></p>" + "".join(sections)
             + "</body></html>\n")
-    with ws.atomic_path(output) as tmp:
+    with atomic_path(output) as tmp:
         tmp.write_text(page, encoding="utf-8")
     return {"counts": {"figures": 3 + len(accuracy), "images": len(rec.images),
                        "points": rec.num_points, "report": str(output)}}

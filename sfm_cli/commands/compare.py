@@ -25,34 +25,21 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from .geometry.similarity import robust_align
-from .io.colmap_model import read_model
+from ..errors import SfmError
+from ..geometry.similarity import robust_align
+from ..io.colmap_model import read_model
+from ..io.files import write_json
+from ..scene.reconstruction import Reconstruction
+from ..scene.statistics import mean_reprojection_error
+from ..workspace import Workspace
 from .reference import STAGE as REFERENCE_STAGE
 from .reference import model_dir
-from .scene.reconstruction import Reconstruction
-from .scene.statistics import mean_reprojection_error
-from .workspace import SfmError, Workspace
 
 OUR_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle_adjust")
 # Rows of the time table: (label, our stages, the reference's stages).
 TIME_ROWS = (("features", ("detect",), ("extraction",)),
              ("matching", ("match",), ("matching",)),
              ("mapping", OUR_STAGES[2:], ("mapping",)))
-
-
-def json_safe(obj: Any) -> Any:
-    """``obj`` with numpy scalars as Python numbers and inf / nan as None (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def rotation_angles_deg(M: np.ndarray) -> np.ndarray:
@@ -144,7 +131,7 @@ def run(ws: Workspace, reference: Path | None = None) -> dict[str, Any]:
     for side in ("ours", "reference"):
         t = result[side]["timings"]
         result[side]["total_seconds"] = sum(t.values()) if t else math.nan
-    ws.write_json(ws.root / "compare.json", json_safe(result))
+    write_json(ws.root / "compare.json", result)
     return result
 
 

@@ -29,10 +29,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from .io.features import ImageSize, assign_cameras, known_intrinsics
-from .io.images import file_hash, list_images, read_exif
-from .options import CameraOptions, DetectOptions
-from .workspace import SfmError, Timer, Workspace
+from ..errors import SfmError
+from ..io.features import ImageSize, assign_cameras, known_intrinsics
+from ..io.files import atomic_path, write_json
+from ..io.images import file_hash, list_images, read_exif
+from ..options import CameraOptions, DetectOptions, Options
+from ..stages.common import Timer
+from ..workspace import Workspace
 
 STAGE = "reference"
 MAPPERS = ("incremental", "global")
@@ -64,13 +67,13 @@ def _camera_mode(images_dir: Path, names: list[str], cam: CameraOptions) -> str:
     return "SINGLE" if len(cameras) == 1 else "PER_IMAGE"
 
 
-def settings_of(images_dir: Path, names: list[str], opts: dict[str, Any], mapper: str
+def settings_of(images_dir: Path, names: list[str], opts: Options, mapper: str
                 ) -> dict[str, Any]:
     """pycolmap's settings derived from our options (what the cache key depends on)."""
     import pycolmap
 
-    cam: CameraOptions = opts["camera"]
-    det: DetectOptions = opts["detect"]
+    cam: CameraOptions = opts.camera
+    det: DetectOptions = opts.detect
     known = known_intrinsics(cam)
     return {
         "mapper": mapper,
@@ -159,11 +162,11 @@ def _effective(cam: CameraOptions, det: DetectOptions) -> tuple:
             cam.single_camera, det.max_image_size, det.max_num_features)
 
 
-def _warn_if_options_differ(ws: Workspace, opts: dict[str, Any]) -> None:
+def _warn_if_options_differ(ws: Workspace, opts: Options) -> None:
     """The comparison is fair only with our settings: say so when `sfm detect` used others."""
     ours = (ws.read_report("detect") or {}).get("options")
     try:
-        if ours and _effective(opts["camera"], opts["detect"]) != _effective(
+        if ours and _effective(opts.camera, opts.detect) != _effective(
                 CameraOptions(**ours["camera"]), DetectOptions(**ours["detect"])):
             log.warning("the camera or detect settings differ from those of `sfm detect` in "
                         "%s (%s): pass the same flags for a like-for-like reference", ws.root,
@@ -172,7 +175,7 @@ def _warn_if_options_differ(ws: Workspace, opts: dict[str, Any]) -> None:
         pass
 
 
-def run(ws: Workspace, images_dir: Path, opts: dict[str, Any], mapper: str = "incremental"
+def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "incremental"
         ) -> dict[str, Any]:
     """Run (or reuse) the reference reconstruction of ``images_dir``; returns the report."""
     import pycolmap
@@ -188,7 +191,7 @@ def run(ws: Workspace, images_dir: Path, opts: dict[str, Any], mapper: str = "in
     old = _cached(ws, key)
     if old is not None:
         old["cached"] = True
-        ws.write_json(ws.report_path(STAGE), old)
+        write_json(ws.report_path(STAGE), old)
         return old
 
     timer = Timer()
@@ -196,7 +199,7 @@ def run(ws: Workspace, images_dir: Path, opts: dict[str, Any], mapper: str = "in
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
     try:
-        with ws.atomic_path(reference_dir(ws)) as tmp:
+        with atomic_path(reference_dir(ws)) as tmp:
             tmp.mkdir()
             try:
                 models = _pycolmap_pipeline(tmp, images_dir, names, settings, timer)

@@ -24,10 +24,11 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from .compare import json_safe
-from .evaluation import AUC_THRESHOLDS, GT_FORMATS, detect_gt_format, evaluate_poses, read_gt
-from .io.colmap_model import read_model
-from .workspace import SfmError, Workspace
+from ..errors import SfmError
+from ..evaluation import AUC_THRESHOLDS, GT_FORMATS, detect_gt_format, evaluate_poses, read_gt
+from ..io.colmap_model import read_model
+from ..io.files import write_json
+from ..workspace import Workspace
 
 FORMATS = ("auto", *GT_FORMATS)
 
@@ -50,7 +51,7 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     rec = read_model(model_path)
     est = {im.name: (im.R, im.t) for im in rec.images.values()}
     if ws.features_path.exists():
-        from .io.features import read_image_names
+        from ..io.features import read_image_names
 
         known, where = set(read_image_names(ws.features_path)), ws.features_path
     else:
@@ -65,7 +66,7 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
               "unregistered": sorted(set(truth) - set(est)), **res,
               "auc": {str(t): v for t, v in res["auc"].items()}}
     result["output"] = str(Path(output) if output is not None else ws.root / "evaluation.json")
-    ws.write_json(Path(result["output"]), json_safe(result))
+    write_json(Path(result["output"]), result)
     return result
 
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .workspace import SfmError, Workspace
+from ..errors import SfmError
+from ..workspace import Workspace
 
 NO_DISPLAY = ("no display (DISPLAY and WAYLAND_DISPLAY are unset): use `sfm report` for an "
               "HTML view, or `sfm export --format ply`")
@@ -47,7 +48,7 @@ def run(ws: Workspace, model: Path) -> None:
         raise SfmError(f"open3d cannot load ({err}): install the system library libusb-1.0 "
                        "(Debian: apt-get install libusb-1.0-0); or use `sfm report`") from None
 
-    from .io.colmap_model import read_model
+    from ..io.colmap_model import read_model
     from .report import camera_frusta
 
     rec = read_model(model)
