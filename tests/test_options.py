@@ -21,8 +21,8 @@ def test_default_yaml_documents_every_option_with_its_default():
 
 def test_presets_load_and_change_what_they_say():
     video = load_config(ROOT / "configs" / "video.yaml")
-    assert video["match"].pairs == "sequential" and video["camera"].single_camera is True
-    assert load_config(ROOT / "configs" / "calibrated.yaml")["camera"].camera_model == "PINHOLE"
+    assert video.match.pairs == "sequential" and video.camera.single_camera is True
+    assert load_config(ROOT / "configs" / "calibrated.yaml").camera.camera_model == "PINHOLE"
 
 
 def test_unknown_section_or_option_is_an_error_naming_the_file(tmp_path):
