@@ -20,6 +20,7 @@ from typing import Any
 from . import WORKSPACE_FORMAT_VERSION, __version__
 from .errors import MissingInputError, SfmError
 from .io.files import write_json
+from .stages.registry import STAGES, command_for_report
 
 
 class Workspace:
@@ -78,6 +79,28 @@ class Workspace:
     def config_path(self) -> Path:
         return self.root / "config.yaml"
 
+    # --- beside the pipeline: the yardstick, comparisons, evaluation, the report -------------
+    @property
+    def reference_dir(self) -> Path:
+        """`sfm reference`: pycolmap's database and models (sparse/0, ...) of the same images."""
+        return self.root / "reference"
+
+    @property
+    def reference_model_dir(self) -> Path:
+        return self.reference_dir / "sparse" / "0"
+
+    @property
+    def compare_path(self) -> Path:
+        return self.root / "compare.json"
+
+    @property
+    def evaluation_path(self) -> Path:
+        return self.root / "evaluation.json"
+
+    @property
+    def report_html_path(self) -> Path:
+        return self.root / "report.html"
+
     @staticmethod
     def numbered_models(root: Path) -> list[Path]:
         """The model folders 0/, 1/, ... under ``root``, in order."""
@@ -108,13 +131,6 @@ class Workspace:
         self.check_version(path)
         return path
 
-    def _stage_outputs(self) -> dict[str, tuple[Path, str]]:
-        """report name -> (the model folder it describes, the command that writes it)."""
-        return {"bootstrap": (self.bootstrap_dir, "bootstrap"),
-                "triangulate": (self.triangulated_dir, "triangulate"),
-                "register": (self.registered_root, "register"),
-                "bundle_adjust": (self.sparse_root, "bundle-adjust")}
-
     def check_version(self, path: Path) -> None:
         """Raise SfmError if ``path`` is (inside) a model folder of this workspace whose stage
         report was written by another layout version, or is unreadable. The model's point
@@ -124,11 +140,14 @@ class Workspace:
             path = Path(path).resolve()
         except OSError:
             return
-        for stage, (folder, command) in self._stage_outputs().items():
-            folder = folder.resolve()
+        for stage in STAGES:
+            if not stage.models:
+                continue
+            folder = stage.output_path(self).resolve()
             if path != folder and folder not in path.parents:
                 continue
-            report_path = self.report_path(stage)
+            command = stage.name
+            report_path = self.report_path(stage.report)
             if not report_path.exists():
                 return
             try:
@@ -162,8 +181,8 @@ class Workspace:
             report = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, ValueError) as err:
             raise SfmError(f"{path} is not a readable report ({err}): run `sfm "
-                           f"{stage.replace('_', '-')}` again (or `sfm run`)") from err
+                           f"{command_for_report(stage)}` again (or `sfm run`)") from err
         if not isinstance(report, dict):
             raise SfmError(f"{path} is not a report (not a JSON object): run `sfm "
-                           f"{stage.replace('_', '-')}` again (or `sfm run`)")
+                           f"{command_for_report(stage)}` again (or `sfm run`)")
         return report

@@ -38,10 +38,11 @@ from ..io.images import list_images
 from ..io.matches import MatchFile, check_matches_file
 from ..io.ply import read_ply
 from ..scene.reconstruction import Reconstruction
+from ..stages.registry import BY_NAME, STAGES, stages_after
 from ..workspace import Workspace
 
-# The stages in pipeline order, as commands; their reports are named with "_".
-STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle-adjust")
+# The stages in pipeline order, by command name (findings name the command that fixes them).
+STAGE_NAMES = tuple(stage.name for stage in STAGES)
 XY_TOLERANCE = 1e-3  # pixels: a model's points2D are the keypoints of features.h5
 SHOWN = 3  # examples named in a message
 
@@ -126,21 +127,15 @@ class _Checker:
     # --- the layout ---------------------------------------------------------------------
     def main_output(self, stage: str) -> Path:
         """The file or folder ``stage`` writes (model stages: the folder of their models)."""
-        ws = self.ws
-        return {"detect": ws.features_path, "match": ws.matches_path,
-                "bootstrap": ws.bootstrap_dir, "triangulate": ws.triangulated_dir,
-                "register": ws.registered_root, "bundle-adjust": ws.sparse_root}[stage]
+        return BY_NAME[stage].output_path(self.ws)
 
     def outputs(self, stage: str) -> list[Path]:
         """The outputs of ``stage`` that exist."""
-        paths = [self.main_output(stage)]
-        if stage == "bundle-adjust":
-            paths.append(self.ws.ply_path)
-        return [p for p in paths if p.exists()]
+        return [p for p in BY_NAME[stage].outputs(self.ws) if p.exists()]
 
     def required_by_later(self, stage: str) -> Path | None:
         """The first existing output of a later stage that was made from ``stage``'s."""
-        later = STAGES[STAGES.index(stage) + 1:]
+        later = [other.name for other in stages_after(BY_NAME[stage])]
         if stage == "bootstrap" and not self.triangulated_from_bootstrap():
             later = ()  # triangulate --model: nothing was made from the bootstrap
         for other in later:
@@ -170,14 +165,14 @@ class _Checker:
         report = self.load_report(stage)
         recorded = (report or {}).get(key)
         if recorded and not self.same_place(recorded, path):
-            self.note(self.ws.report_path(stage.replace("-", "_")), "report",
+            self.note(self.ws.report_path(BY_NAME[stage].report), "report",
                       f"describes {recorded} (another --output): not compared")
             return None
         return report
 
     def load_report(self, stage: str, quiet: bool = False) -> dict[str, Any] | None:
         """The stage's report if it is readable and of this layout version (recorded if not)."""
-        name = stage.replace("-", "_")
+        name = BY_NAME[stage].report
         path = self.ws.report_path(name)
         if not path.exists():
             if not quiet:
@@ -211,7 +206,7 @@ class _Checker:
     def compare_counts(self, stage: str, report: dict[str, Any],
                        rows: list[tuple[str, Any, Any]]) -> None:
         """One problem listing each (what, recorded, actual) that disagrees, else one ok."""
-        path = self.ws.report_path(stage.replace("-", "_"))
+        path = self.ws.report_path(BY_NAME[stage].report)
         rows = [row for row in rows if row[1] is not None and row[2] is not None]
         wrong = [f"{what}: report {rec}, files {act}" for what, rec, act in rows if rec != act]
         if wrong:
@@ -563,11 +558,11 @@ def check_model_stage(c: _Checker, stage: str, feats: _Features | None,
     ws = c.ws
     output = c.main_output(stage)
     if not output.exists():
-        c.absent(output, stage, announce=bool(c.outputs(STAGES[STAGES.index(stage) - 1])))
+        c.absent(output, stage, announce=bool(c.outputs(STAGE_NAMES[STAGE_NAMES.index(stage) - 1])))
         if stage == "bundle-adjust" and ws.ply_path.exists():
             c.problem(ws.ply_path, "present", f"points.ply without {c.rel(output)}", stage)
         return
-    single = stage in ("bootstrap", "triangulate")
+    single = BY_NAME[stage].models == "one"
     dirs = [output] if single else Workspace.numbered_models(output)
     if not dirs:
         c.problem(output, "models", "holds no model folders 0/, 1/, ...", stage)
@@ -576,8 +571,7 @@ def check_model_stage(c: _Checker, stage: str, feats: _Features | None,
     # Each model against the output it was made from, as `sfm run` decides (so a stale input
     # flags only the stage right after it); features.h5 comes in through matches.h5, whose
     # features_hash vouches for it.
-    previous = {"bootstrap": ws.matches_path, "triangulate": ws.bootstrap_dir,
-                "register": ws.triangulated_dir, "bundle-adjust": ws.registered_root}[stage]
+    previous = BY_NAME[stage].input_paths(ws)[-1]
     if stage == "triangulate" and not c.triangulated_from_bootstrap():
         previous = ws.matches_path  # made with --model from another model
     c.check_newer(stage, output, [previous])
@@ -646,10 +640,10 @@ def run(ws: Workspace) -> dict[str, Any]:
     check_leftovers(c)
     feats = check_features(c)
     matches = check_matches(c, feats)
-    for stage in STAGES[2:]:
+    for stage in (s.name for s in STAGES if s.models):
         check_model_stage(c, stage, feats, matches)
     problems = [f for f in c.findings if f.status == "problem"]
-    stage = min((f.stage for f in problems if f.stage), key=STAGES.index, default=None)
+    stage = min((f.stage for f in problems if f.stage), key=STAGE_NAMES.index, default=None)
     return {"workspace": str(ws.root), "format_version": WORKSPACE_FORMAT_VERSION,
             "consistent": not problems, "problems": len(problems), "rerun": stage,
             "command": rerun_command(ws, stage),
@@ -667,7 +661,7 @@ def rerun_command(ws: Workspace, stage: str | None) -> str | None:
     images = shlex.quote(str(report.get("images_dir") or "IMAGES"))
     root = shlex.quote(str(ws.root))
     first = f"sfm {stage}" + (f" {images}" if stage == "detect" else "") + f" -w {root}"
-    if stage == STAGES[-1]:
+    if stage == STAGE_NAMES[-1]:
         return first
     return f"{first}, then `sfm run {images} -w {root}` redoes the later stages"
 

@@ -11,7 +11,6 @@ import logging
 import os
 import resource
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,33 +20,29 @@ from ..io.files import newest_mtime
 from ..io.images import list_images
 from ..options import Options
 from ..workspace import Workspace
-from . import bootstrap, bundle_adjust, detect, match, register, triangulate
 from .common import StageContext
+from .registry import STAGES, Stage
+
+log = logging.getLogger("sfm_cli")
 
 
-@dataclass
-class Step:
-    name: str           # the report's name
-    sections: list[str]  # the option sections it depends on
-    inputs: list[Path]
-    output: Path
-
-
-def is_up_to_date(ws: Workspace, step: Step, opts: Options) -> bool:
+def is_up_to_date(ws: Workspace, stage: Stage, inputs: list[Path], opts: Options) -> bool:
+    """Whether ``stage``'s output exists, is newer than ``inputs`` and was made by this layout
+    version with the same options of its sections as ``opts``."""
     try:
-        report = ws.read_report(step.name)
+        report = ws.read_report(stage.report)
     except SfmError:  # a damaged report: the stage is redone and writes a new one
         return False
-    if report is None or not step.output.exists():
+    output = stage.output_path(ws)
+    if report is None or not output.exists():
         return False
     if report.get("format_version") != WORKSPACE_FORMAT_VERSION:
         return False  # written by another layout version: redo it
-    wanted = {s: v for s, v in opts.as_dict().items() if s in step.sections}
-    recorded = {s: v for s, v in report.get("options", {}).items() if s in step.sections}
-    if wanted != recorded:
+    recorded = {s: v for s, v in report.get("options", {}).items() if s in stage.sections}
+    if opts.as_dict(stage.sections) != recorded:
         return False
-    newest_input = max((newest_mtime(p) for p in step.inputs), default=0.0)
-    return newest_mtime(step.output) >= newest_input
+    newest_input = max((newest_mtime(p) for p in inputs), default=0.0)
+    return newest_mtime(output) >= newest_input
 
 
 def _process_age() -> float | None:
@@ -89,41 +84,30 @@ def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: flo
     }
 
 
-def run(ws: Workspace, images: Path, opts: Options, force: bool = False,
-        text: bool = False, progress: Any = None,
-        log: logging.Logger | None = None) -> dict[str, Any]:
-    log = log or logging.getLogger("sfm_cli")
+def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
+        ) -> dict[str, Any]:
+    """Every stage of the table in order on the images of ``ctx.images``; ``force`` redoes
+    those that are up to date."""
     started = time.perf_counter()
+    images = Path(ctx.images)
     image_files = [images / name for name in list_images(images)]
-    mapper = ["mapper", "bundle_adjust"]
-    steps = [
-        (Step("detect", ["camera", "detect"], [images, *image_files], ws.features_path),
-         lambda: detect.run(ws, opts, StageContext(images=images, progress=progress))),
-        (Step("match", ["match"], [ws.features_path], ws.matches_path),
-         lambda: match.run(ws, opts, StageContext(progress=progress))),
-        (Step("bootstrap", mapper, [ws.features_path, ws.matches_path], ws.bootstrap_dir),
-         lambda: bootstrap.run(ws, opts, StageContext(text=text))),
-        (Step("triangulate", mapper, [ws.bootstrap_dir], ws.triangulated_dir),
-         lambda: triangulate.run(ws, opts, StageContext(text=text))),
-        (Step("register", mapper, [ws.triangulated_dir], ws.registered_root),
-         lambda: register.run(ws, opts, StageContext(text=text))),
-        (Step("bundle_adjust", mapper, [ws.registered_root], ws.sparse_root),
-         lambda: bundle_adjust.run(ws, opts, StageContext(text=text))),
-    ]
     ran, skipped = [], []
     timings: dict[str, float] = {}
     parts: dict[str, dict[str, float]] = {}
-    for step, run_step in steps:
-        if not force and is_up_to_date(ws, step, opts):
-            log.info("%s is up to date: skipped", step.name)
-            skipped.append(step.name)
+    for stage in STAGES:
+        inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
+        if not force and is_up_to_date(ws, stage, inputs, opts):
+            log.info("%s is up to date: skipped", stage.name)
+            skipped.append(stage.report)
         else:
-            log.info("running %s", step.name)
-            run_step()
-            ran.append(step.name)
-        report = ws.read_report(step.name) or {}
-        timings[step.name] = sum(report.get("timings", {}).values())
-        parts[step.name] = report.get("timings", {}) if step.name in ran else {}
+            log.info("running %s", stage.name)
+            stage.run(ws, opts, StageContext(images=images, text=ctx.text,
+                                             progress=ctx.progress if stage.shows_progress
+                                             else None))
+            ran.append(stage.report)
+        report = ws.read_report(stage.report) or {}
+        timings[stage.report] = sum(report.get("timings", {}).values())
+        parts[stage.report] = report.get("timings", {}) if stage.report in ran else {}
     final = ws.read_report("bundle_adjust") or {}
     registered = ws.read_report("register") or {}
     models = final.get("models", [])
@@ -145,7 +129,8 @@ def run(ws: Workspace, images: Path, opts: Options, force: bool = False,
                  "coordinate frame): %s", len(models),
                  ", ".join(f"{ws.sparse_dir(k)} ({m['images']} images)"
                            for k, m in enumerate(models)))
-    message = register.unregistered_message(registered, ws.report_path("register"))
-    if message:
-        log.warning("%s", message)
+    for stage in STAGES:
+        message = stage.notice(ws, ws.read_report(stage.report) or {})
+        if message:
+            log.warning("%s", message)
     return report

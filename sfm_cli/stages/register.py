@@ -188,3 +188,8 @@ def unregistered_message(report: dict[str, Any], report_path: Path) -> str | Non
                                      else "")
     return (f"{len(names)} of {report['counts']['images']} images were not registered (they "
             f"are in no model): {shown}; the list and the reasons are in {report_path}")
+
+
+def notice(ws: Workspace, report: dict[str, Any]) -> str | None:
+    """The warning after a run: which images are in no model, and where the reasons are."""
+    return unregistered_message(report, ws.report_path("register"))
