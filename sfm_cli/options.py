@@ -19,15 +19,8 @@ from typing import Any
 import yaml
 
 from .errors import SfmError
+from .geometry import camera_models
 from .io.files import atomic_path
-
-CAMERA_MODELS = {  # COLMAP's name -> its parameter names, in COLMAP's order
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "PINHOLE": ("fx", "fy", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-}
 
 
 def opt(default: Any, help: str) -> Any:
@@ -46,17 +39,17 @@ class CameraOptions:
     default_focal_factor: float = opt(1.2, "focal prior as a factor of the larger image side")
 
     def check(self) -> None:
-        if self.camera_model not in CAMERA_MODELS:
+        if self.camera_model not in camera_models.PROJECTED_MODELS:
             raise SfmError(f"unknown camera model {self.camera_model!r}; "
-                           f"known: {', '.join(CAMERA_MODELS)}")
+                           f"known: {', '.join(camera_models.PROJECTED_MODELS)}")
         if self.camera_params:
             values = parse_camera_params(self.camera_params)
-            expected = CAMERA_MODELS[self.camera_model]
+            expected = camera_models.param_names(self.camera_model)
             if len(values) != len(expected):
                 raise SfmError(
                     f"--camera-params has {len(values)} values but {self.camera_model} takes "
                     f"{len(expected)}: {', '.join(expected)}")
-            if values[0] <= 0 or (self.camera_model in ("PINHOLE", "OPENCV") and values[1] <= 0):
+            if camera_models.has_nonpositive_focal(self.camera_model, values):
                 raise SfmError(f"--camera-params: the focal length must be positive, "
                                f"got {self.camera_params}")
         if self.intrinsics and not Path(self.intrinsics).is_file():

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pycolmap
 import pytest
 
+from sfm_cli.errors import SfmError
 from sfm_cli.geometry import camera_models as cm
 from sfm_cli.geometry.rotation import (
     angle_axis_to_rotmat,
@@ -12,7 +16,10 @@ from sfm_cli.geometry.rotation import (
     rotmat_to_angle_axis,
     skew,
 )
-from sfm_cli.options import CAMERA_MODELS
+from sfm_cli.io.colmap_model import read_model, write_model
+from sfm_cli.io.features import CameraPrior, known_intrinsics, read_intrinsics_file
+from sfm_cli.options import CameraOptions
+from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
 
 # Realistic intrinsics of a 1600 x 1200 image: distortion of a few to tens of pixels at the
 # corners, as a consumer lens.
@@ -35,11 +42,11 @@ def points_in_view(n: int = 500, seed: int = 0) -> np.ndarray:
 
 @pytest.mark.parametrize("model", list(PARAMS))
 def test_models_match_colmap_names_and_parameter_counts(model: str) -> None:
-    assert cm.num_params(model) == len(CAMERA_MODELS[model]) == len(PARAMS[model])
+    assert cm.num_params(model) == len(cm.param_names(model)) == len(PARAMS[model])
     indices = (list(cm.focal_indices(model)) + list(cm.principal_point_indices(model))
                + list(cm.distortion_indices(model)))
     assert sorted(indices) == list(range(cm.num_params(model)))
-    names = CAMERA_MODELS[model]
+    names = cm.param_names(model)
     assert all(names[i].startswith("f") for i in cm.focal_indices(model))
     assert [names[i] for i in cm.principal_point_indices(model)] == ["cx", "cy"]
 
@@ -142,6 +149,104 @@ def test_unknown_model_and_wrong_parameter_count_are_refused() -> None:
         cm.project("FISHEYE", [1.0, 2.0, 3.0], points_in_view(3))
     with pytest.raises(ValueError, match="takes 4 parameters"):
         cm.project("PINHOLE", [1.0, 2.0, 3.0], points_in_view(3))
+
+
+# --- the table ---------------------------------------------------------------------------------
+
+def pycolmap_camera(model: str, focal: float = 1300.0) -> pycolmap.Camera:
+    return pycolmap.Camera.create_from_model_name(1, model, focal, 1600, 1200)
+
+
+def test_table_is_colmaps_list_of_models() -> None:
+    """Ids, names, parameter names and which are focal / principal point / extra: pycolmap's."""
+    theirs = {int(v): name for name, v in pycolmap.CameraModelId.__members__.items() if int(v) >= 0}
+    assert {m.model_id: m.name for m in cm.CAMERA_MODELS.values()} == theirs
+    assert list(cm.CAMERA_MODELS_BY_ID) == sorted(theirs)  # the table is in id order
+    for model in cm.CAMERA_MODELS.values():
+        camera = pycolmap_camera(model.name)
+        assert cm.CAMERA_MODELS_BY_ID[model.model_id] is model
+        assert model.param_names == tuple(n.strip() for n in camera.params_info.split(","))
+        assert model.num_params == len(camera.params)
+        assert model.focal == tuple(camera.focal_length_idxs())
+        assert model.principal_point == tuple(camera.principal_point_idxs())
+        assert model.distortion == tuple(camera.extra_params_idxs())
+        assert len(model.coefficient) == (len(model.distortion) if model.projected else 0)
+    assert set(PARAMS) == set(cm.PROJECTED_MODELS)
+
+
+@pytest.mark.parametrize("model", cm.PROJECTED_MODELS)
+def test_projected_models_project_as_pycolmap(model: str) -> None:
+    camera = pycolmap_camera(model)
+    np.testing.assert_array_equal(cm.default_params(model, 1300.0, 1600, 1200), camera.params)
+    camera.params = PARAMS[model]
+    X = points_in_view(200)
+    np.testing.assert_allclose(cm.project(model, PARAMS[model], X), camera.img_from_cam(X),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cm.to_K(model, PARAMS[model]), camera.calibration_matrix(),
+                               rtol=0, atol=0)
+
+
+def test_to_K_of_any_colmap_model_with_a_focal() -> None:
+    for model in cm.CAMERA_MODELS.values():
+        camera = pycolmap_camera(model.name)
+        if not model.focal:  # EQUIRECTANGULAR
+            with pytest.raises(ValueError, match="no focal length"):
+                cm.to_K(model.name, camera.params)
+            continue
+        np.testing.assert_array_equal(cm.to_K(model.name, camera.params),
+                                      camera.calibration_matrix())
+    with pytest.raises(ValueError, match="unknown camera model"):
+        cm.to_K("NO_SUCH_MODEL", [1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("model", cm.PROJECTED_MODELS)
+def test_a_projected_model_goes_through_options_priors_and_colmap_files(
+        model: str, tmp_path: Path) -> None:
+    """--camera-model / --camera-params, the camera prior, the COLMAP writer and reader (ours
+    and pycolmap's) all read the one table."""
+    params = PARAMS[model]
+    opts = CameraOptions(camera_model=model, camera_params=",".join(map(str, params)))
+    opts.check()
+    intrinsics = known_intrinsics(opts)
+    assert intrinsics.model == model and np.array_equal(intrinsics.params, params)
+    prior = CameraPrior(1, model, 1600, 1200, intrinsics.params, intrinsics.source, True)
+    np.testing.assert_array_equal(prior.calibration_matrix(), cm.to_K(model, params))
+    distortion = dict(zip(cm.param_names(model), params))
+    expected = [distortion.get(k, 0.0) for k in ("k1", "k2", "p1", "p2")]
+    if model == "SIMPLE_RADIAL":
+        expected[0] = distortion["k"]
+    np.testing.assert_array_equal(prior.distortion(), expected)
+    (tmp_path / "cameras.txt").write_text(f"1 {model} 1600 1200 {' '.join(map(str, params))}\n")
+    assert read_intrinsics_file(tmp_path / "cameras.txt").model == model
+    for text in (False, True):
+        folder = tmp_path / f"model-{text}"
+        rec = _one_camera(model, params)
+        write_model(rec, folder, text=text)
+        assert pycolmap.Reconstruction(folder).camera(1).model.name == model
+        back = read_model(folder).cameras[1]
+        assert back.model == model and np.array_equal(back.params, params)
+
+
+def test_a_model_we_cannot_project_is_read_and_written_then_refused(tmp_path: Path) -> None:
+    model = cm.CAMERA_MODELS["OPENCV_FISHEYE"]
+    assert not model.projected
+    params = pycolmap_camera(model.name).params
+    for text in (False, True):
+        write_model(_one_camera(model.name, params), tmp_path / f"m{text}", text=text)
+        assert read_model(tmp_path / f"m{text}").cameras[1].model == model.name
+    with pytest.raises(ValueError, match="unknown camera model"):
+        cm.pixel_to_normalized(model.name, params, np.zeros((1, 2)))
+    with pytest.raises(SfmError, match="unknown camera model 'OPENCV_FISHEYE'"):
+        CameraOptions(camera_model=model.name).check()
+    (tmp_path / "cameras.txt").write_text(f"1 {model.name} 1600 1200 "
+                                          f"{' '.join(map(str, params))}\n")
+    with pytest.raises(SfmError, match="OPENCV_FISHEYE is not supported"):
+        read_intrinsics_file(tmp_path / "cameras.txt")
+
+
+def _one_camera(model: str, params: list[float]) -> Reconstruction:
+    return Reconstruction(cameras={1: Camera(1, model, 1600, 1200, params)},
+                          images={1: Image(1, "a.jpg", 1, np.eye(3), [0, 0, 1], np.zeros((0, 2)))})
 
 
 # --- rotations -------------------------------------------------------------------------------

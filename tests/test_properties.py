@@ -11,6 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sfm_cli.geometry.camera_models import (
+    PROJECTED_MODELS,
     distortion_indices,
     focal_indices,
     num_params,
@@ -127,7 +128,7 @@ def test_skew_is_the_cross_product(v, x):
 
 
 # --- camera_models.py ---------------------------------------------------------------------
-MODELS = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
+MODELS = list(PROJECTED_MODELS)
 # Small distortion, as calibrated lenses have: monotonic over the normalized range used below.
 DISTORTION_RANGE = {"k1": 0.15, "k2": 0.05, "p": 0.01}
 

@@ -1,16 +1,19 @@
-"""COLMAP's camera models: projection, undistortion and analytic Jacobians, vectorised.
+"""COLMAP's camera models: the one table of them; projection, undistortion and Jacobians.
 
-The formulas are COLMAP's (src/colmap/sensor/models.h). A camera-frame point (x, y, z) has
-normalized coordinates u = x / z, v = y / z; the distortion moves them to
+``CAMERA_MODELS`` holds every COLMAP model (id, name, parameter names in COLMAP's order,
+which are focal, principal point and distortion); our projection supports those marked
+``projected`` (``PROJECTED_MODELS``), the others are only read and written. The formulas are
+COLMAP's (src/colmap/sensor/models.h). A camera-frame point (x, y, z) has normalized
+coordinates u = x / z, v = y / z; the distortion moves them to
 
     ud = u + u (k1 r2 + k2 r2^2) + 2 p1 u v + p2 (r2 + 2 u^2)
     vd = v + v (k1 r2 + k2 r2^2) + 2 p2 u v + p1 (r2 + 2 v^2),     r2 = u^2 + v^2,
 
 and the pixel is (fx ud + cx, fy vd + cy) in COLMAP's pixel convention. SIMPLE_RADIAL has
-k1 = k only, RADIAL k1 and k2, OPENCV all four; the pinhole models none. Parameters are in
-COLMAP's order (see ``sfm_cli.options.CAMERA_MODELS``) and may be given once, shape (P,), or
-per point, shape (N, P).
+k1 = k only, RADIAL k1 and k2, OPENCV all four; the pinhole models none. Parameters may be
+given once, shape (P,), or per point, shape (N, P).
 
+    CAMERA_MODELS["OPENCV"].param_names, CAMERA_MODELS_BY_ID[4].name   # the table
     params = default_params("SIMPLE_RADIAL", focal=1200.0, width=1600, height=1200)
     xy = project("SIMPLE_RADIAL", params, points_cam)                 # (N, 2) pixels
     uv = pixel_to_normalized("SIMPLE_RADIAL", params, xy)             # (N, 2): x/z, y/z
@@ -29,24 +32,69 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class _Layout:
-    """Where a model keeps its parameters, as indices into its parameter vector."""
+class CameraModel:
+    """One COLMAP camera model: its id and name, and where its parameter vector keeps what."""
 
-    num_params: int
+    model_id: int
+    name: str
+    param_names: tuple[str, ...]  # in COLMAP's order
     focal: tuple[int, ...]  # one shared f, or fx, fy
-    principal_point: tuple[int, int]
-    distortion: tuple[int, ...]
-    # For each distortion index, which generic coefficient (0: k1, 1: k2, 2: p1, 3: p2) it is.
-    coefficient: tuple[int, ...]
+    principal_point: tuple[int, ...]  # cx, cy
+    distortion: tuple[int, ...] = ()
+    # For each distortion index, which generic coefficient (K1, K2, P1, P2) it is: the
+    # projection below evaluates that one formula for every model it supports.
+    coefficient: tuple[int, ...] = ()
+    projected: bool = False  # whether project / pixel_to_normalized support it
+
+    @property
+    def num_params(self) -> int:
+        return len(self.param_names)
+
+    @property
+    def has_separate_focals(self) -> bool:
+        """fx and fy (else one f)."""
+        return len(self.focal) == 2
 
 
-_LAYOUTS = {
-    "SIMPLE_PINHOLE": _Layout(3, (0,), (1, 2), (), ()),
-    "PINHOLE": _Layout(4, (0, 1), (2, 3), (), ()),
-    "SIMPLE_RADIAL": _Layout(4, (0,), (1, 2), (3,), (0,)),
-    "RADIAL": _Layout(5, (0,), (1, 2), (3, 4), (0, 1)),
-    "OPENCV": _Layout(8, (0, 1), (2, 3), (4, 5, 6, 7), (0, 1, 2, 3)),
-}
+K1, K2, P1, P2 = range(4)  # the generic distortion coefficients, in OpenCV's order
+
+# Every model COLMAP knows (src/colmap/sensor/models.h), by id. Those we cannot project are
+# listed too, so that COLMAP models holding them are read and written, and refused only
+# where a projection is needed. A new model is one entry here plus its projection formulas.
+_TABLE = (
+    CameraModel(0, "SIMPLE_PINHOLE", ("f", "cx", "cy"), (0,), (1, 2), projected=True),
+    CameraModel(1, "PINHOLE", ("fx", "fy", "cx", "cy"), (0, 1), (2, 3), projected=True),
+    CameraModel(2, "SIMPLE_RADIAL", ("f", "cx", "cy", "k"), (0,), (1, 2), (3,), (K1,),
+                projected=True),
+    CameraModel(3, "RADIAL", ("f", "cx", "cy", "k1", "k2"), (0,), (1, 2), (3, 4), (K1, K2),
+                projected=True),
+    CameraModel(4, "OPENCV", ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"), (0, 1), (2, 3),
+                (4, 5, 6, 7), (K1, K2, P1, P2), projected=True),
+    CameraModel(5, "OPENCV_FISHEYE", ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"),
+                (0, 1), (2, 3), (4, 5, 6, 7)),
+    CameraModel(6, "FULL_OPENCV", ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4",
+                                   "k5", "k6"), (0, 1), (2, 3), tuple(range(4, 12))),
+    CameraModel(7, "FOV", ("fx", "fy", "cx", "cy", "omega"), (0, 1), (2, 3), (4,)),
+    CameraModel(8, "SIMPLE_RADIAL_FISHEYE", ("f", "cx", "cy", "k"), (0,), (1, 2), (3,)),
+    CameraModel(9, "RADIAL_FISHEYE", ("f", "cx", "cy", "k1", "k2"), (0,), (1, 2), (3, 4)),
+    CameraModel(10, "THIN_PRISM_FISHEYE", ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
+                                           "k3", "k4", "sx1", "sy1"),
+                (0, 1), (2, 3), tuple(range(4, 12))),
+    CameraModel(11, "RAD_TAN_THIN_PRISM_FISHEYE",
+                ("fx", "fy", "cx", "cy", "k0", "k1", "k2", "k3", "k4", "k5", "p0", "p1", "s0",
+                 "s1", "s2", "s3"), (0, 1), (2, 3), tuple(range(4, 16))),
+    CameraModel(12, "SIMPLE_DIVISION", ("f", "cx", "cy", "k"), (0,), (1, 2), (3,)),
+    CameraModel(13, "DIVISION", ("fx", "fy", "cx", "cy", "k"), (0, 1), (2, 3), (4,)),
+    CameraModel(14, "SIMPLE_FISHEYE", ("f", "cx", "cy"), (0,), (1, 2)),
+    CameraModel(15, "FISHEYE", ("fx", "fy", "cx", "cy"), (0, 1), (2, 3)),
+    CameraModel(16, "EUCM", ("fx", "fy", "cx", "cy", "alpha", "beta"), (0, 1), (2, 3), (4, 5)),
+    # A spherical model: its two parameters are the image size, there is no focal length.
+    CameraModel(17, "EQUIRECTANGULAR", ("w", "h"), (), ()),
+)
+
+CAMERA_MODELS = {model.name: model for model in _TABLE}  # every COLMAP model, by name
+CAMERA_MODELS_BY_ID = {model.model_id: model for model in _TABLE}
+PROJECTED_MODELS = tuple(model.name for model in _TABLE if model.projected)
 
 # Undistortion stops when no normalized coordinate moves by more than this (about 1e-10 px
 # at a focal length of 1000), or after _UNDISTORT_MAX_ITERATIONS Newton steps.
@@ -54,38 +102,54 @@ _UNDISTORT_STEP_TOLERANCE = 1e-13
 _UNDISTORT_MAX_ITERATIONS = 100
 
 
-def _layout(model: str) -> _Layout:
+def _colmap_model(name: str) -> CameraModel:
     try:
-        return _LAYOUTS[model]
+        return CAMERA_MODELS[name]
     except KeyError:
-        raise ValueError(f"unknown camera model {model!r}; known: {', '.join(_LAYOUTS)}") \
+        raise ValueError(f"unknown camera model {name!r}; known: {', '.join(CAMERA_MODELS)}") \
             from None
 
 
-def _params(model: str, params: np.ndarray) -> tuple[_Layout, np.ndarray]:
-    layout = _layout(model)
+def _projected(name: str) -> CameraModel:
+    model = CAMERA_MODELS.get(name)
+    if model is None or not model.projected:
+        raise ValueError(f"unknown camera model {name!r}; known: {', '.join(PROJECTED_MODELS)}")
+    return model
+
+
+def _checked(model: CameraModel, params: np.ndarray) -> np.ndarray:
     params = np.asarray(params, dtype=np.float64)
-    if params.shape[-1] != layout.num_params:
-        raise ValueError(f"{model} takes {layout.num_params} parameters, got {params.shape[-1]}")
-    return layout, params
+    if params.shape[-1] != model.num_params:
+        raise ValueError(f"{model.name} takes {model.num_params} parameters, "
+                         f"got {params.shape[-1]}")
+    return params
 
 
-# --- parameter bookkeeping -------------------------------------------------------------------
+def _params(name: str, params: np.ndarray) -> tuple[CameraModel, np.ndarray]:
+    model = _projected(name)
+    return model, _checked(model, params)
+
+
+# --- parameter bookkeeping of the models we project ------------------------------------------
 
 def num_params(model: str) -> int:
-    return _layout(model).num_params
+    return _projected(model).num_params
+
+
+def param_names(model: str) -> tuple[str, ...]:
+    return _projected(model).param_names
 
 
 def focal_indices(model: str) -> tuple[int, ...]:
-    return _layout(model).focal
+    return _projected(model).focal
 
 
 def principal_point_indices(model: str) -> tuple[int, ...]:
-    return _layout(model).principal_point
+    return _projected(model).principal_point
 
 
 def distortion_indices(model: str) -> tuple[int, ...]:
-    return _layout(model).distortion
+    return _projected(model).distortion
 
 
 def focal_length(model: str, params: np.ndarray) -> float | np.ndarray:
@@ -95,9 +159,15 @@ def focal_length(model: str, params: np.ndarray) -> float | np.ndarray:
     return float(f) if f.ndim == 0 else f
 
 
+def has_nonpositive_focal(model: str, params: np.ndarray) -> bool:
+    """Whether a focal length of ``params`` is zero or negative (NaN is not caught here)."""
+    layout, params = _params(model, params)
+    return bool(np.any(params[list(layout.focal)] <= 0))
+
+
 def default_params(model: str, focal: float, width: float, height: float) -> np.ndarray:
     """The focal length given, the principal point at the image centre, no distortion."""
-    layout = _layout(model)
+    layout = _projected(model)
     params = np.zeros(layout.num_params)
     params[list(layout.focal)] = focal
     params[list(layout.principal_point)] = (0.5 * width, 0.5 * height)
@@ -107,17 +177,30 @@ def default_params(model: str, focal: float, width: float, height: float) -> np.
 def from_K(model: str, K: np.ndarray) -> np.ndarray:
     """Parameters from a 3x3 calibration matrix, no distortion (one-focal models: the mean)."""
     K = np.asarray(K, dtype=np.float64)
-    layout = _layout(model)
+    layout = _projected(model)
     params = np.zeros(layout.num_params)
     fx, fy = K[0, 0], K[1, 1]
-    params[list(layout.focal)] = (fx, fy) if len(layout.focal) == 2 else 0.5 * (fx + fy)
+    params[list(layout.focal)] = (fx, fy) if layout.has_separate_focals else 0.5 * (fx + fy)
     params[list(layout.principal_point)] = (K[0, 2], K[1, 2])
     return params
 
 
-def to_K(model: str, params: np.ndarray) -> np.ndarray:
-    """The 3x3 calibration matrix (distortion left out)."""
+def opencv_distortion(model: str, params: np.ndarray) -> np.ndarray:
+    """OpenCV's (k1, k2, p1, p2) of one parameter vector: zeros where the model has none."""
     layout, params = _params(model, params)
+    coefficients = np.zeros(4)
+    coefficients[list(layout.coefficient)] = params[list(layout.distortion)]
+    return coefficients
+
+
+# --- any COLMAP model ------------------------------------------------------------------------
+
+def to_K(model: str, params: np.ndarray) -> np.ndarray:
+    """The 3x3 calibration matrix (distortion left out), for any COLMAP model with a focal."""
+    layout = _colmap_model(model)
+    params = _checked(layout, params)
+    if not layout.focal:
+        raise ValueError(f"{model} has no focal length, hence no calibration matrix")
     fx, fy = params[layout.focal[0]], params[layout.focal[-1]]
     cx, cy = params[list(layout.principal_point)]
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -125,7 +208,7 @@ def to_K(model: str, params: np.ndarray) -> np.ndarray:
 
 # --- distortion on normalized coordinates ----------------------------------------------------
 
-def _coefficients(layout: _Layout, params: np.ndarray) -> list:
+def _coefficients(layout: CameraModel, params: np.ndarray) -> list:
     """(k1, k2, p1, p2), each a scalar or an (N,) array; 0.0 where the model has none."""
     coeffs: list = [0.0, 0.0, 0.0, 0.0]
     for index, slot in zip(layout.distortion, layout.coefficient):
@@ -133,7 +216,7 @@ def _coefficients(layout: _Layout, params: np.ndarray) -> list:
     return coeffs
 
 
-def _distort(layout: _Layout, coeffs: list, u: np.ndarray, v: np.ndarray):
+def _distort(layout: CameraModel, coeffs: list, u: np.ndarray, v: np.ndarray):
     if not layout.distortion:
         return u, v
     k1, k2, p1, p2 = coeffs
@@ -171,7 +254,7 @@ def _coefficient_jacobian(slot: int, u: np.ndarray, v: np.ndarray):
     return r2 + 2.0 * u * u, 2.0 * u * v
 
 
-def _undistort(layout: _Layout, coeffs: list, ud: np.ndarray, vd: np.ndarray):
+def _undistort(layout: CameraModel, coeffs: list, ud: np.ndarray, vd: np.ndarray):
     """Newton's method on distort(u, v) = (ud, vd), started at the distorted point."""
     u, v = ud.copy(), vd.copy()
     if not layout.distortion:
@@ -196,7 +279,7 @@ def _undistort(layout: _Layout, coeffs: list, ud: np.ndarray, vd: np.ndarray):
 
 # --- projection, component-wise -------------------------------------------------------------
 
-def _pinhole(layout: _Layout, params: np.ndarray):
+def _pinhole(layout: CameraModel, params: np.ndarray):
     """(fx, fy, cx, cy), each a scalar or an (N,) array."""
     return (params[..., layout.focal[0]], params[..., layout.focal[-1]],
             params[..., layout.principal_point[0]], params[..., layout.principal_point[1]])
@@ -234,11 +317,11 @@ def project_components(model: str, params: np.ndarray, x: np.ndarray, y: np.ndar
         J_point = ((sx, zero, -sx * u), (zero, sy, -sy * v))
 
     J_params: list = [(0.0, 0.0)] * layout.num_params
-    if len(layout.focal) == 1:
-        J_params[layout.focal[0]] = (ud, vd)
-    else:
+    if layout.has_separate_focals:
         J_params[layout.focal[0]] = (ud, 0.0)
         J_params[layout.focal[1]] = (0.0, vd)
+    else:
+        J_params[layout.focal[0]] = (ud, vd)
     J_params[layout.principal_point[0]] = (1.0, 0.0)
     J_params[layout.principal_point[1]] = (0.0, 1.0)
     for index, slot in zip(layout.distortion, layout.coefficient):

@@ -24,20 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SfmError
+from ..geometry.camera_models import CAMERA_MODELS, CAMERA_MODELS_BY_ID
 from ..scene.reconstruction import Camera, Image, Reconstruction
 from .files import atomic_path
 
 _NAMES = ("cameras", "images", "points3D")
-
-# COLMAP's model id -> (name, number of params).
-_MODELS = {
-    0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5),
-    4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5),
-    8: ("SIMPLE_RADIAL_FISHEYE", 4), 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
-    11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16), 12: ("SIMPLE_DIVISION", 4), 13: ("DIVISION", 5),
-    14: ("SIMPLE_FISHEYE", 3), 15: ("FISHEYE", 4),
-}
-_MODEL_IDS = {name: (model_id, n) for model_id, (name, n) in _MODELS.items()}
 
 _IMAGE_HEAD = struct.Struct("<I4d3dI")
 _POINT2D = np.dtype([("xy", "<f8", 2), ("point3D_id", "<i8")])  # -1 <=> 2**64 - 1 as u64
@@ -105,13 +96,13 @@ def write_model(rec: Reconstruction, folder: Path, text: bool = False) -> None:
 
 
 def _model_id(cam: Camera) -> int:
-    if cam.model not in _MODEL_IDS:
+    if cam.model not in CAMERA_MODELS:
         raise SfmError(f"camera {cam.camera_id}: unknown camera model {cam.model!r}")
-    model_id, num_params = _MODEL_IDS[cam.model]
-    if len(cam.params) != num_params:
-        raise SfmError(f"camera {cam.camera_id}: {cam.model} has {num_params} params, "
+    model = CAMERA_MODELS[cam.model]
+    if len(cam.params) != model.num_params:
+        raise SfmError(f"camera {cam.camera_id}: {cam.model} has {model.num_params} params, "
                        f"got {len(cam.params)}")
-    return model_id
+    return model.model_id
 
 
 def _cameras_binary(rec: Reconstruction) -> bytes:
@@ -279,11 +270,11 @@ def _read_binary(folder: Path) -> Reconstruction:
     cameras = {}
     for _ in range(f.unpack("<Q")[0]):
         cid, model_id, width, height = f.unpack("<IiQQ")
-        if model_id not in _MODELS:
+        if model_id not in CAMERA_MODELS_BY_ID:
             raise f.corrupt(f"camera {cid}: unknown camera model id {model_id}")
-        model, num_params = _MODELS[model_id]
-        params = f.array(np.dtype("<f8"), num_params).astype(np.float64)
-        cameras[cid] = Camera(cid, model, width, height, params)
+        model = CAMERA_MODELS_BY_ID[model_id]
+        params = f.array(np.dtype("<f8"), model.num_params).astype(np.float64)
+        cameras[cid] = Camera(cid, model.name, width, height, params)
     f.done()
 
     f = _Bytes(folder / "images.bin")
@@ -361,7 +352,7 @@ def _read_text(folder: Path) -> Reconstruction:
             continue
         try:
             cid, model, width, height, *params = line.split()
-            if len(params) != _MODEL_IDS.get(model, (0, -1))[1]:
+            if model not in CAMERA_MODELS or len(params) != CAMERA_MODELS[model].num_params:
                 raise ValueError(f"unknown model {model} or wrong number of params")
             cameras[int(cid)] = Camera(int(cid), model, int(width), int(height),
                                        np.array(params, np.float64))

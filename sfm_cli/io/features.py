@@ -53,7 +53,8 @@ import numpy as np
 
 from .. import WORKSPACE_FORMAT_VERSION, __version__
 from ..errors import MissingInputError, SfmError
-from ..options import CAMERA_MODELS, CameraOptions, parse_camera_params
+from ..geometry import camera_models
+from ..options import CameraOptions, parse_camera_params
 
 KIND = "features"
 PRIOR_SOURCES = ("camera_params", "intrinsics_file", "exif", "default")
@@ -79,35 +80,22 @@ class CameraPrior:
 
     @property
     def focal(self) -> tuple[float, float]:
-        """(fx, fy) from the params."""
-        p = self.params
-        if self.model in ("PINHOLE", "OPENCV"):
-            return float(p[0]), float(p[1])
-        return float(p[0]), float(p[0])
+        """(fx, fy) from the params (f twice for the one-focal models)."""
+        K = self.calibration_matrix()
+        return float(K[0, 0]), float(K[1, 1])
 
     @property
     def principal_point(self) -> tuple[float, float]:
-        p = self.params
-        if self.model in ("PINHOLE", "OPENCV"):
-            return float(p[2]), float(p[3])
-        return float(p[1]), float(p[2])
+        K = self.calibration_matrix()
+        return float(K[0, 2]), float(K[1, 2])
 
     def calibration_matrix(self) -> np.ndarray:
         """The 3x3 K of the pinhole part (COLMAP pixel convention)."""
-        (fx, fy), (cx, cy) = self.focal, self.principal_point
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return camera_models.to_K(self.model, self.params)
 
     def distortion(self) -> np.ndarray:
         """OpenCV's (k1, k2, p1, p2) of the model: zeros for the pinhole models."""
-        p = self.params
-        d = np.zeros(4)
-        if self.model == "SIMPLE_RADIAL":
-            d[0] = p[3]
-        elif self.model == "RADIAL":
-            d[:2] = p[3:5]
-        elif self.model == "OPENCV":
-            d[:] = p[4:8]
-        return d
+        return camera_models.opencv_distortion(self.model, self.params)
 
 
 @dataclass
@@ -484,8 +472,8 @@ def read_intrinsics_file(path: Path, camera_model: str = "SIMPLE_RADIAL") -> Int
     """A 3x3 K (rows on lines; values separated by spaces, ';' or ',') or a COLMAP cameras.txt.
 
     cameras.txt: its first camera, with its model and params. K: params for ``camera_model``
-    (PINHOLE and OPENCV take fx, fy, cx, cy; SIMPLE_PINHOLE and RADIAL take f = (fx + fy) / 2;
-    the default SIMPLE_RADIAL becomes PINHOLE: a known K leaves no distortion to estimate).
+    (``camera_models.from_K``: fx, fy or f = (fx + fy) / 2, zero distortion; the default
+    SIMPLE_RADIAL becomes PINHOLE: a known K leaves no distortion to estimate).
     """
     path = Path(path)
     try:
@@ -495,7 +483,7 @@ def read_intrinsics_file(path: Path, camera_model: str = "SIMPLE_RADIAL") -> Int
     rows = [line.split("#", 1)[0].replace(";", " ").replace(",", " ").split()
             for line in text.splitlines()]
     rows = [r for r in rows if r]
-    if rows and len(rows[0]) >= 4 and rows[0][1].upper() in _ALL_COLMAP_MODELS:
+    if rows and len(rows[0]) >= 4 and rows[0][1].upper() in camera_models.CAMERA_MODELS:
         return _cameras_txt(path, rows[0])
     try:
         values = [[float(v) for v in r] for r in rows]
@@ -511,40 +499,29 @@ def read_intrinsics_file(path: Path, camera_model: str = "SIMPLE_RADIAL") -> Int
     if not np.all(np.isfinite(K)) or abs(K[2, 0]) > 1e-9 or abs(K[2, 1]) > 1e-9 or K[2, 2] <= 0:
         raise SfmError(f"intrinsics file {path}: the last row of K must be 0 0 1, got {K[2]}")
     K = K / K[2, 2]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fx, fy = K[0, 0], K[1, 1]
     if fx <= 0 or fy <= 0:
         raise SfmError(f"intrinsics file {path}: the focal lengths must be positive, "
                        f"got fx={fx:g}, fy={fy:g}")
     model = camera_model
     if model == "SIMPLE_RADIAL":  # the default: a known K means no distortion to estimate
         model = "PINHOLE"
-    f = (fx + fy) / 2
-    params = {"PINHOLE": [fx, fy, cx, cy], "OPENCV": [fx, fy, cx, cy, 0, 0, 0, 0],
-              "SIMPLE_PINHOLE": [f, cx, cy], "RADIAL": [f, cx, cy, 0, 0]}[model]
-    return Intrinsics(model, np.array(params, dtype=np.float64), "intrinsics_file")
-
-
-_ALL_COLMAP_MODELS = {
-    "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
-    "FULL_OPENCV", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE",
-    "RAD_TAN_THIN_PRISM_FISHEYE", "SIMPLE_DIVISION", "DIVISION", "SIMPLE_FISHEYE", "FISHEYE",
-}
+    return Intrinsics(model, camera_models.from_K(model, K), "intrinsics_file")
 
 
 def _cameras_txt(path: Path, row: list[str]) -> Intrinsics:
     model = row[1].upper()
-    if model not in CAMERA_MODELS:
+    if model not in camera_models.PROJECTED_MODELS:
         raise SfmError(f"intrinsics file {path}: camera model {model} is not supported; "
-                       f"supported: {', '.join(CAMERA_MODELS)}")
+                       f"supported: {', '.join(camera_models.PROJECTED_MODELS)}")
     try:
         params = np.array([float(v) for v in row[4:]], dtype=np.float64)
     except ValueError as err:
         raise SfmError(f"intrinsics file {path}: bad camera line ({err})") from err
-    if len(params) != len(CAMERA_MODELS[model]):
-        raise SfmError(f"intrinsics file {path}: {model} takes {len(CAMERA_MODELS[model])} "
+    if len(params) != camera_models.num_params(model):
+        raise SfmError(f"intrinsics file {path}: {model} takes {camera_models.num_params(model)} "
                        f"params, the first camera has {len(params)}")
-    if not np.all(np.isfinite(params)) or params[0] <= 0 or (
-            model in ("PINHOLE", "OPENCV") and params[1] <= 0):
+    if not np.all(np.isfinite(params)) or camera_models.has_nonpositive_focal(model, params):
         raise SfmError(f"intrinsics file {path}: the focal length must be positive")
     return Intrinsics(model, params, "intrinsics_file")
 
@@ -553,23 +530,17 @@ def known_intrinsics(opts: CameraOptions) -> Intrinsics | None:
     """The intrinsics the user gave (camera_params first, then the intrinsics file), if any."""
     if opts.camera_params:
         params = np.array(parse_camera_params(opts.camera_params), dtype=np.float64)
-        expected = CAMERA_MODELS[opts.camera_model]
+        expected = camera_models.param_names(opts.camera_model)
         if len(params) != len(expected):
             raise SfmError(f"camera_params has {len(params)} values but {opts.camera_model} "
                            f"takes {len(expected)}: {', '.join(expected)}")
-        if params[0] <= 0 or (opts.camera_model in ("PINHOLE", "OPENCV") and params[1] <= 0):
+        if camera_models.has_nonpositive_focal(opts.camera_model, params):
             raise SfmError(f"camera_params: the focal length must be positive, "
                            f"got {opts.camera_params}")
         return Intrinsics(opts.camera_model, params, "camera_params")
     if opts.intrinsics:
         return read_intrinsics_file(Path(opts.intrinsics), opts.camera_model)
     return None
-
-
-def _prior_params(model: str, f: float, cx: float, cy: float) -> np.ndarray:
-    n_dist = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}
-    head = [f, f, cx, cy] if model in ("PINHOLE", "OPENCV") else [f, cx, cy]
-    return np.array(head + [0.0] * n_dist[model], dtype=np.float64)
 
 
 def assign_cameras(images: list[ImageSize], opts: CameraOptions
@@ -615,7 +586,7 @@ def assign_cameras(images: list[ImageSize], opts: CameraOptions
                 f, source = float(exif), "exif"
             else:
                 f, source = opts.default_focal_factor * max(w, h), "default"
-            params = _prior_params(model, f, w / 2.0, h / 2.0)
+            params = camera_models.default_params(model, f, w, h)
         cameras[cam_id] = CameraPrior(cam_id, model, w, h, params, source, known is not None)
         for im in group:
             camera_of[im.name] = cam_id
