@@ -3,9 +3,12 @@
 Conventions, stated once for the whole package:
 
 - Poses are world-to-camera: ``x_cam = R @ X + t``; the camera centre is ``C = -R.T @ t``.
-- Camera models are COLMAP's, with COLMAP's names and parameter order
-  (``SIMPLE_PINHOLE: f, cx, cy``; ``PINHOLE: fx, fy, cx, cy``; ``SIMPLE_RADIAL: f, cx, cy, k``;
-  ``RADIAL: f, cx, cy, k1, k2``; ``OPENCV: fx, fy, cx, cy, k1, k2, p1, p2``).
+- Camera models are COLMAP's, with COLMAP's ids, names and parameter order, in one table
+  (``sfm_cli.geometry.camera_models.CAMERA_MODELS``). The pipeline projects
+  ``SIMPLE_PINHOLE: f, cx, cy``; ``PINHOLE: fx, fy, cx, cy``; ``SIMPLE_RADIAL: f, cx, cy, k``;
+  ``RADIAL: f, cx, cy, k1, k2``; ``OPENCV: fx, fy, cx, cy, k1, k2, p1, p2``. COLMAP models
+  with COLMAP's other cameras (fisheye, ...) are read and written, and refused where a
+  projection is needed.
 - Pixel coordinates are COLMAP's: the centre of the top-left pixel is (0.5, 0.5), x to the
   right, y down. OpenCV's keypoints (centre of top-left pixel at (0, 0)) are shifted by +0.5
   once, when they are stored.
