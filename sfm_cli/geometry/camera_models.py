@@ -189,7 +189,8 @@ def opencv_distortion(model: str, params: np.ndarray) -> np.ndarray:
     """OpenCV's (k1, k2, p1, p2) of one parameter vector: zeros where the model has none."""
     layout, params = _params(model, params)
     coefficients = np.zeros(4)
-    coefficients[list(layout.coefficient)] = params[list(layout.distortion)]
+    for index, slot in zip(layout.distortion, layout.coefficient):
+        coefficients[slot] = params[index]
     return coefficients
 
 
@@ -202,7 +203,7 @@ def to_K(model: str, params: np.ndarray) -> np.ndarray:
     if not layout.focal:
         raise ValueError(f"{model} has no focal length, hence no calibration matrix")
     fx, fy = params[layout.focal[0]], params[layout.focal[-1]]
-    cx, cy = params[list(layout.principal_point)]
+    cx, cy = params[layout.principal_point[0]], params[layout.principal_point[1]]
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 

@@ -78,16 +78,18 @@ class CameraPrior:
     def __post_init__(self) -> None:
         self.params = np.asarray(self.params, dtype=np.float64).reshape(-1)
 
+    # focal and principal_point index the table directly: matching asks for them on every
+    # pair, where building K each time would cost more than the lookup.
     @property
     def focal(self) -> tuple[float, float]:
         """(fx, fy) from the params (f twice for the one-focal models)."""
-        K = self.calibration_matrix()
-        return float(K[0, 0]), float(K[1, 1])
+        focal = camera_models.CAMERA_MODELS[self.model].focal
+        return float(self.params[focal[0]]), float(self.params[focal[-1]])
 
     @property
     def principal_point(self) -> tuple[float, float]:
-        K = self.calibration_matrix()
-        return float(K[0, 2]), float(K[1, 2])
+        cx, cy = camera_models.CAMERA_MODELS[self.model].principal_point
+        return float(self.params[cx]), float(self.params[cy])
 
     def calibration_matrix(self) -> np.ndarray:
         """The 3x3 K of the pinhole part (COLMAP pixel convention)."""
