@@ -58,7 +58,8 @@ class CameraModel:
 
 K1, K2, P1, P2 = range(4)  # the generic distortion coefficients, in OpenCV's order
 
-# Every model COLMAP knows (src/colmap/sensor/models.h), by id. Those we cannot project are
+# Every model COLMAP knows (src/colmap/sensor/models.h; pycolmap 4.2.1 lists the same, and
+# tests/test_camera_models.py checks the installed one), by id. Those we cannot project are
 # listed too, so that COLMAP models holding them are read and written, and refused only
 # where a projection is needed. A new model is one entry here plus its projection formulas.
 _TABLE = (
@@ -160,7 +161,7 @@ def focal_length(model: str, params: np.ndarray) -> float | np.ndarray:
 
 
 def has_nonpositive_focal(model: str, params: np.ndarray) -> bool:
-    """Whether a focal length of ``params`` is zero or negative (NaN is not caught here)."""
+    """Whether a focal length of ``params`` is zero or negative (NaN is left to the callers)."""
     layout, params = _params(model, params)
     return bool(np.any(params[list(layout.focal)] <= 0))
 
