@@ -8,7 +8,7 @@ times, ``sfm run`` and ``sfm reference`` (pycolmap's extraction, exhaustive matc
 incremental mapping with the same camera settings), each in a fresh workspace and as its own
 process tree, so wall time and peak memory (the largest process's RSS) are measured the same
 way for both. It then evaluates both final models against the ground truth with the same code
-(``sfm_cli.evaluation``) and writes ``bench/results.json`` and ``bench/results.md``: per set
+(``sfm_cli.evaluation.metrics``) and writes ``bench/results.json`` and ``bench/results.md``: per set
 and system the median over repeats of the wall time per stage and in total, the ratio
 ours / pycolmap, peak memory, registered images, rotation and centre errors, AUC@1/3/5/10,
 points and mean reprojection error (our statistic on both models).
@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sfm_cli.evaluation import evaluate_poses, read_gt
+from sfm_cli.evaluation.metrics import evaluate_poses
+from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.scene.statistics import mean_reprojection_error
 

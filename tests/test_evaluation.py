@@ -1,4 +1,5 @@
-"""Tests of sfm_cli.evaluation: metrics on synthetic poses, and the ground-truth readers."""
+"""Tests of sfm_cli.evaluation: metrics on synthetic poses (with the similarity alignment they
+use), and the ground-truth readers."""
 
 from __future__ import annotations
 
@@ -9,15 +10,11 @@ import pytest
 from PIL import Image
 
 from sfm_cli.errors import SfmError
-from sfm_cli.evaluation import (
-    align_similarity,
-    evaluate_poses,
-    pose_auc,
-    read_gt,
-    robust_align,
-)
+from sfm_cli.evaluation.metrics import evaluate_poses, pose_auc
+from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.geometry import similarity
 from sfm_cli.geometry.rotation import rotation_angle_deg
+from sfm_cli.geometry.similarity import align_similarity, robust_align
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])

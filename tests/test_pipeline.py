@@ -12,7 +12,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from sfm_cli.evaluation import evaluate_poses, read_gt
+from sfm_cli.evaluation.metrics import evaluate_poses
+from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.io.colmap_model import read_model
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@
     result["rotation_error_deg"]["median"], result["auc"]["3"]
 
 Registered / total ground-truth images; after a robust similarity alignment of the camera
-centres (``sfm_cli.evaluation.evaluate_poses``), rotation and camera-centre errors (median,
+centres (``sfm_cli.evaluation.metrics.evaluate_poses``), rotation and camera-centre errors (median,
 mean, max and per image, centres in ground-truth units) and the relative-pose AUC at 1, 3, 5
 and 10 degrees (unregistered images count as failures). ``--model`` evaluates any model, e.g.
 the reference ``WS/reference/sparse/0``, with the same code. Writes ``WS/evaluation.json``
@@ -25,7 +25,8 @@ from rich.console import Console
 from rich.table import Table
 
 from ..errors import SfmError
-from ..evaluation import AUC_THRESHOLDS, GT_FORMATS, detect_gt_format, evaluate_poses, read_gt
+from ..evaluation.metrics import AUC_THRESHOLDS, evaluate_poses
+from ..evaluation.readers import GT_FORMATS, detect_gt_format, read_gt
 from ..io.colmap_model import read_model
 from ..io.files import write_json
 from ..workspace import Workspace

@@ -1,35 +1,26 @@
-"""Accuracy of camera poses against ground truth: readers, similarity alignment, metrics.
+"""Ground-truth cameras: Strecha, Middlebury, COLMAP and Bundler readers, and format detection.
 
     gt = read_gt(Path("../shared/datasets/strecha-fountain-P11/gt"))   # {name: (K, R, t)}
-    est = {img.name: (img.R, img.t) for img in rec.images.values()}
-    res = evaluate_poses(est, gt)
-    res["num_registered"], res["rotation_error_deg"]["median"], res["auc"][3]
+    fmt = detect_gt_format(Path("sample_data/gt"))                      # "colmap"
 
-Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package. Ground-truth
-formats: ``colmap`` (model folder), ``strecha`` (``gt/*.camera``), ``middlebury``
-(``*_par.txt``), ``bundler`` (``bundle.out``). Pure numpy (pillow only to read the image sizes
-a Bundler file does not hold).
+Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package. Formats:
+``colmap`` (model folder), ``strecha`` (``gt/*.camera``), ``middlebury`` (``*_par.txt``),
+``bundler`` (``bundle.out``). Pure numpy (pillow only to read the image sizes a Bundler file
+does not hold).
 """
 
 from __future__ import annotations
 
-import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from .errors import SfmError
-from .geometry.similarity import align_similarity, robust_align
+from ..errors import SfmError
 
-__all__ = ["align_similarity", "evaluate_poses", "read_gt", "robust_align"]
-
-Pose = tuple[np.ndarray, np.ndarray]  # (R 3x3 world-to-camera, t 3)
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
 GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler")
-AUC_THRESHOLDS = (1, 3, 5, 10)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm")
 
 # COLMAP models whose first parameters are (f, cx, cy); all others start (fx, fy, cx, cy).
@@ -37,7 +28,6 @@ _SINGLE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FIS
                  "RADIAL_FISHEYE", "FOV"}
 
 
-# --- ground-truth readers -----------------------------------------------------------------
 def read_gt(path: Path | str, fmt: str = "auto") -> dict[str, GtPose]:
     """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses)."""
     path = Path(path)
@@ -78,14 +68,6 @@ def detect_gt_format(path: Path) -> str:
 def _rows(text: str) -> list[list[float]]:
     return [[float(v) for v in line.replace(";", " ").split()]
             for line in text.splitlines() if line.strip()]
-
-
-def read_k(path: Path | str) -> np.ndarray:
-    """A ``K.txt``: the 3x3 calibration matrix, one row per line (spaces or ``;``)."""
-    k = np.array(_rows(Path(path).read_text()), dtype=np.float64)
-    if k.shape != (3, 3):
-        raise SfmError(f"{path}: expected 3 rows of 3 numbers, got shape {k.shape}")
-    return k
 
 
 def read_strecha_gt(path: Path) -> dict[str, GtPose]:
@@ -182,7 +164,7 @@ def read_colmap_gt(path: Path) -> dict[str, GtPose]:
     """A COLMAP model folder: text (read here) or binary (via ``sfm_cli.io.colmap_model``)."""
     if not (path / "images.txt").is_file():
         try:
-            from .io.colmap_model import read_model
+            from ..io.colmap_model import read_model
         except ImportError as exc:
             raise SfmError(f"{path}: no images.txt, and no reader for binary models") from exc
         rec = read_model(path)
@@ -205,103 +187,3 @@ def read_colmap_gt(path: Path) -> dict[str, GtPose]:
         i += 1
         out[tok[9]] = (cams[int(tok[8])], quat_to_rotmat(tok[1:5]), np.array(tok[5:8], float))
     return out
-
-
-# --- alignment ------------------------------------------------------------------------------
-# --- metrics --------------------------------------------------------------------------------
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """The angle of a rotation matrix, in degrees (atan2 form: accurate near 0 even for a
-    slightly non-orthonormal matrix, e.g. one printed with 6 digits)."""
-    sin = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-    return float(np.degrees(np.arctan2(sin, (np.trace(R) - 1) / 2)))
-
-
-def vector_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """The angle between two vectors, in degrees (0 if either is zero)."""
-    na, nb = np.linalg.norm(a), np.linalg.norm(b)
-    if na == 0 or nb == 0:
-        return 0.0
-    return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
-
-
-def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOLDS
-             ) -> dict[float, float]:
-    """Area under the recall-vs-error curve up to each threshold, in percent (0..100).
-
-    The curve is the piecewise-linear one of SuperGlue / the Image Matching Challenge
-    (recall i/n at the i-th smallest error); infinite errors are failures.
-    """
-    e = np.sort(np.asarray(errors, np.float64))
-    if len(e) == 0:
-        return {t: 0.0 for t in thresholds}
-    recall = np.arange(1, len(e) + 1) / len(e)
-    e, recall = np.r_[0.0, e], np.r_[0.0, recall]
-    out = {}
-    for t in thresholds:
-        k = int(np.searchsorted(e, t))
-        x, y = np.r_[e[:k], t], np.r_[recall[:k], recall[k - 1]]
-        out[t] = float(100 * np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2) / t)
-    return out
-
-
-def _stats(v: np.ndarray) -> dict[str, float]:
-    if len(v) == 0:
-        return {"median": float("inf"), "mean": float("inf"), "max": float("inf")}
-    return {"median": float(np.median(v)), "mean": float(np.mean(v)), "max": float(np.max(v))}
-
-
-def _pose(v: Sequence[np.ndarray]) -> Pose:
-    """(R, t) of an ``(R, t)`` or a ``(K, R, t)`` tuple."""
-    return np.asarray(v[-2], np.float64), np.asarray(v[-1], np.float64)
-
-
-def relative_pose_errors(est: Mapping[str, Pose], gt: Mapping[str, Pose]) -> list[float]:
-    """Per pair of gt images: max(relative rotation error, relative translation angle), in
-    degrees; inf where an image of the pair is not in ``est``."""
-    names = sorted(gt)
-    errors = []
-    for a, b in itertools.combinations(names, 2):
-        if a not in est or b not in est:
-            errors.append(float("inf"))
-            continue
-        (Ra, ta), (Rb, tb) = _pose(est[a]), _pose(est[b])
-        (Ga, ga), (Gb, gb) = _pose(gt[a]), _pose(gt[b])
-        R_rel, G_rel = Rb @ Ra.T, Gb @ Ga.T
-        t_rel, g_rel = tb - R_rel @ ta, gb - G_rel @ ga
-        errors.append(max(rotation_angle_deg(R_rel.T @ G_rel), vector_angle_deg(t_rel, g_rel)))
-    return errors
-
-
-def evaluate_poses(
-    est: Mapping[str, Sequence[np.ndarray]],
-    gt: Mapping[str, Sequence[np.ndarray]],
-    threshold: float | None = None,
-) -> dict[str, Any]:
-    """Compare estimated poses with ground truth (values ``(R, t)`` or ``(K, R, t)``).
-
-    Estimated camera centres are aligned to the gt centres by ``robust_align`` (gauge:
-    similarity); rotation errors are of ``R_est @ R_align.T`` vs ``R_gt``, centre errors are in
-    gt units. Returns num_gt, num_registered, num_inliers, scale, per_image
-    ``{name: {"rotation_error_deg", "center_error"}}``, rotation_error_deg and center_error
-    (median/mean/max; inf if fewer than 3 images are registered) and auc ``{1,3,5,10: %}``.
-    """
-    common = sorted(set(est) & set(gt))
-    res: dict[str, Any] = {"num_gt": len(gt), "num_registered": len(common), "num_inliers": 0,
-                           "scale": float("nan"), "per_image": {}}
-    rot_err, ctr_err = np.zeros(0), np.zeros(0)
-    if len(common) >= 3:
-        E = [_pose(est[n]) for n in common]
-        G = [_pose(gt[n]) for n in common]
-        c_est = np.array([-R.T @ t for R, t in E])
-        c_gt = np.array([-R.T @ t for R, t in G])
-        s, Ra, ta, inl = robust_align(c_est, c_gt, threshold)
-        ctr_err = np.linalg.norm(s * c_est @ Ra.T + ta - c_gt, axis=1)
-        rot_err = np.array([rotation_angle_deg(Re @ Ra.T @ Rg.T)
-                            for (Re, _), (Rg, _) in zip(E, G, strict=True)])
-        res.update(num_inliers=int(inl.sum()), scale=s)
-        res["per_image"] = {n: {"rotation_error_deg": float(r), "center_error": float(c)}
-                            for n, r, c in zip(common, rot_err, ctr_err, strict=True)}
-    res["rotation_error_deg"] = _stats(rot_err)
-    res["center_error"] = _stats(ctr_err)
-    res["auc"] = pose_auc(relative_pose_errors(est, gt))
-    return res
