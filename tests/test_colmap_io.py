@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 
 from sfm_cli.errors import SfmError
-from sfm_cli.io.colmap_model import _qvec_to_rotmat, _rotmat_to_qvec, read_model, write_model
+from sfm_cli.io.colmap_model import read_model, write_model
 from sfm_cli.io.ply import read_ply, write_ply
 from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
 
@@ -85,23 +85,6 @@ def test_synthetic_reconstruction_is_what_the_tests_claim() -> None:
     assert set(rec.track_lengths()) <= {2, 3, 4}
     for iid, img in rec.images.items():
         assert 0 < (rec.point3d_ids_of(iid) >= 0).sum() < len(img.keypoints)
-
-
-def test_quaternion_helpers() -> None:
-    rng = np.random.default_rng(1)
-    q = rng.normal(size=(200, 4))
-    q[:3] = [[0, 1, 0, 0], [0, 0, 0, 1], [1e-9, 0.6, 0.8, 0]]  # 180 degrees and next to it
-    R = _qvec_to_rotmat(q)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-14)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-14)
-    back = _rotmat_to_qvec(R)
-    unit = q / np.linalg.norm(q, axis=1, keepdims=True)
-    np.testing.assert_allclose(back, unit * np.sign(unit[:, :1] + (unit[:, :1] == 0)), atol=1e-12)
-    assert (back[:, 0] >= 0).all()
-    # A rotation about z by 90 degrees, checked against the closed form.
-    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    np.testing.assert_allclose(_rotmat_to_qvec(Rz), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)], atol=1e-15)
 
 
 def test_binary_round_trip_is_exact(tmp_path: Path) -> None:

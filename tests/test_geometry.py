@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from sfm_cli.geometry.absolute_pose import estimate_pose_ransac, refine_pose
-from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
+from sfm_cli.geometry.rotation import (
+    angle_axis_to_rotmat,
+    quaternion_to_rotmat,
+    rotation_angle_deg,
+    rotmat_to_quaternion,
+)
 from sfm_cli.geometry.triangulation import (
     max_triangulation_angle,
     pairs_within_groups,
@@ -229,3 +234,21 @@ def test_connected_components_of_a_long_chain_in_any_order():
 def test_no_matches_make_no_tracks():
     tracks = build_tracks(np.array([0, 5, 3]), np.zeros((0, 2), np.int64), [])
     assert tracks.num_tracks == 0 and len(tracks.elem_track) == 0
+
+
+def test_quaternion_helpers() -> None:
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(200, 4))
+    q[:3] = [[0, 1, 0, 0], [0, 0, 0, 1], [1e-9, 0.6, 0.8, 0]]  # 180 degrees and next to it
+    R = quaternion_to_rotmat(q)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-14)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-14)
+    back = rotmat_to_quaternion(R)
+    unit = q / np.linalg.norm(q, axis=1, keepdims=True)
+    np.testing.assert_allclose(back, unit * np.sign(unit[:, :1] + (unit[:, :1] == 0)), atol=1e-12)
+    assert (back[:, 0] >= 0).all()
+    # A rotation about z by 90 degrees, checked against the closed form.
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(rotmat_to_quaternion(Rz), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)],
+                               atol=1e-15)

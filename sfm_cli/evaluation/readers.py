@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SfmError
+from ..geometry.rotation import quaternion_to_rotmat
 
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
@@ -143,16 +144,6 @@ def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     return out
 
 
-def quat_to_rotmat(q: Sequence[float]) -> np.ndarray:
-    """COLMAP's quaternion (w, x, y, z) to a rotation matrix."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def camera_matrix(model: str, params: Sequence[float]) -> np.ndarray:
     """K of a COLMAP camera (its distortion parameters are dropped)."""
     p = [float(v) for v in params]
@@ -185,5 +176,6 @@ def read_colmap_gt(path: Path) -> dict[str, GtPose]:
         if not tok:  # blank lines between entries; each pose line's next line is its points
             continue
         i += 1
-        out[tok[9]] = (cams[int(tok[8])], quat_to_rotmat(tok[1:5]), np.array(tok[5:8], float))
+        out[tok[9]] = (cams[int(tok[8])], quaternion_to_rotmat(np.array(tok[1:5], float)),
+                       np.array(tok[5:8], float))
     return out

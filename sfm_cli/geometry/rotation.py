@@ -2,12 +2,14 @@
 
 An angle-axis vector ``w`` is the rotation by ``|w|`` radians about ``w / |w|``; matrices
 are proper rotations (``R.T @ R = I``, ``det R = 1``). Every function accepts arrays of
-shape (..., 3) or (..., 3, 3) and keeps the leading dimensions.
+shape (..., 3) or (..., 3, 3) and keeps the leading dimensions. Quaternions are COLMAP's
+(w, x, y, z), (..., 4), and are read and written only at the COLMAP file boundary.
 
     R = angle_axis_to_rotmat(np.array([0.0, 0.0, np.pi / 2]))    # 90 degrees about z
     w = rotmat_to_angle_axis(R)                                   # back to [0, 0, pi/2]
     rotation_angle_deg(R, np.eye(3))                              # 90.0
     skew(v) @ x == np.cross(v, x)
+    q = rotmat_to_quaternion(R)                                   # (w, x, y, z), w >= 0
 """
 
 from __future__ import annotations
@@ -97,3 +99,30 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
     sin = 0.5 * np.linalg.norm(_vee(R), axis=-1)
     return np.degrees(np.arctan2(sin, cos))
+
+
+def quaternion_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) as (w, x, y, z), normalised first."""
+    q = np.asarray(q, np.float64)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    R = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    return np.moveaxis(np.array(R), (0, 1), (-2, -1))
+
+
+def rotmat_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4), (w, x, y, z) with w >= 0, of rotation matrices (..., 3, 3)."""
+    R = np.asarray(R, np.float64)
+    r = R.reshape(*R.shape[:-2], 9)
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = np.moveaxis(r, -1, 0)
+    # Bar-Itzhack: the quaternion is the top eigenvector of this symmetric matrix; unlike
+    # branchy formulas it is vectorised, stable near 180 degrees and tolerates a not quite
+    # orthonormal R (it returns the nearest rotation).
+    K = np.array([[xx - yy - zz, yx + xy, zx + xz, zy - yz],
+                  [yx + xy, yy - xx - zz, zy + yz, xz - zx],
+                  [zx + xz, zy + yz, zz - xx - yy, yx - xy],
+                  [zy - yz, xz - zx, yx - xy, xx + yy + zz]]) / 3.0
+    _, vecs = np.linalg.eigh(np.moveaxis(K, (0, 1), (-2, -1)))
+    q = vecs[..., [3, 0, 1, 2], -1]  # eigh sorts ascending; (x, y, z, w) -> (w, x, y, z)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SfmError
+from ..geometry.rotation import quaternion_to_rotmat, rotmat_to_quaternion
 from ..scene.reconstruction import Camera, Image, Reconstruction
 from .files import atomic_path
 
@@ -44,34 +45,6 @@ _POINT2D = np.dtype([("xy", "<f8", 2), ("point3D_id", "<i8")])  # -1 <=> 2**64 -
 _POINT_HEAD = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"),
                         ("track_length", "<u8")])  # packed: 51 bytes, as in the file
 _TRACK_EL = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])
-
-
-# --- rotations --------------------------------------------------------------------------------
-def _qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4) as (w, x, y, z), normalised first."""
-    q = np.asarray(q, np.float64)
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    R = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
-    return np.moveaxis(np.array(R), (0, 1), (-2, -1))
-
-
-def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4), (w, x, y, z) with w >= 0, of rotation matrices (..., 3, 3)."""
-    R = np.asarray(R, np.float64)
-    r = R.reshape(*R.shape[:-2], 9)
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = np.moveaxis(r, -1, 0)
-    # Bar-Itzhack: the quaternion is the top eigenvector of this symmetric matrix; unlike
-    # branchy formulas it is vectorised, stable near 180 degrees and tolerates a not quite
-    # orthonormal R (it returns the nearest rotation).
-    K = np.array([[xx - yy - zz, yx + xy, zx + xz, zy - yz],
-                  [yx + xy, yy - xx - zz, zy + yz, xz - zx],
-                  [zx + xz, zy + yz, zz - xx - yy, yx - xy],
-                  [zy - yz, xz - zx, yx - xy, xx + yy + zz]]) / 3.0
-    _, vecs = np.linalg.eigh(np.moveaxis(K, (0, 1), (-2, -1)))
-    q = vecs[..., [3, 0, 1, 2], -1]  # eigh sorts ascending; (x, y, z, w) -> (w, x, y, z)
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
 # --- layout of variable-length records --------------------------------------------------------
@@ -127,7 +100,7 @@ def _images_binary(rec: Reconstruction) -> bytes:
     out = [struct.pack("<Q", len(rec.images))]
     for iid in sorted(rec.images):
         img = rec.images[iid]
-        out.append(_IMAGE_HEAD.pack(iid, *_rotmat_to_qvec(img.R), *img.t, img.camera_id))
+        out.append(_IMAGE_HEAD.pack(iid, *rotmat_to_quaternion(img.R), *img.t, img.camera_id))
         out.append(img.name.encode() + b"\0")
         points2d = np.empty(len(img.keypoints), _POINT2D)
         points2d["xy"] = img.keypoints
@@ -190,7 +163,7 @@ def _images_text(rec: Reconstruction) -> str:
              f"# Number of images: {len(rec.images)}, mean observations per image: {mean_obs}"]
     for iid in sorted(rec.images):
         img = rec.images[iid]
-        pose = _fmt(np.concatenate([_rotmat_to_qvec(img.R), img.t]))
+        pose = _fmt(np.concatenate([rotmat_to_quaternion(img.R), img.t]))
         lines.append(f"{iid} {pose} {img.camera_id} {img.name}")
         xy = img.keypoints.tolist()
         ids = rec.point3d_ids_of(iid).tolist()
@@ -295,7 +268,7 @@ def _read_binary(folder: Path) -> Reconstruction:
         if iid in images or cid not in cameras:
             raise f.corrupt(f"image {iid}: duplicate id or unknown camera {cid}")
         # COLMAP writes only registered images, so every image here has a pose.
-        images[iid] = Image(iid, name, cid, _qvec_to_rotmat([qw, qx, qy, qz]), [tx, ty, tz],
+        images[iid] = Image(iid, name, cid, quaternion_to_rotmat([qw, qx, qy, qz]), [tx, ty, tz],
                             points2d["xy"].astype(np.float64))
     f.done()
 
@@ -386,7 +359,7 @@ def _read_text(folder: Path) -> Reconstruction:
                 raise ValueError(f"unknown camera {cid}")
         except ValueError as err:
             raise _parse_error(path, lineno, err) from err
-        images[int(iid)] = Image(int(iid), name, int(cid), _qvec_to_rotmat(pose[:4]), pose[4:],
+        images[int(iid)] = Image(int(iid), name, int(cid), quaternion_to_rotmat(pose[:4]), pose[4:],
                                  kps)
 
     path = folder / "points3D.txt"
