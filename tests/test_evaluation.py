@@ -15,6 +15,7 @@ from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.geometry import similarity
 from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.geometry.similarity import align_similarity, robust_align
+from sfm_cli.io.colmap_model import read_model, write_model
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
@@ -194,9 +195,14 @@ def write_colmap_text(poses: dict, folder: Path) -> Path:
     return folder
 
 
+def write_colmap_binary(poses: dict, folder: Path) -> Path:
+    write_model(read_model(write_colmap_text(poses, folder.with_name("text"))), folder)
+    return folder
+
+
 @pytest.mark.parametrize("name,writer", [
     ("strecha", write_strecha), ("middlebury", write_middlebury),
-    ("bundler", write_bundler), ("colmap", write_colmap_text),
+    ("bundler", write_bundler), ("colmap", write_colmap_text), ("colmap", write_colmap_binary),
 ])
 def test_readers_agree(gt: dict, tmp_path: Path, name: str, writer) -> None:
     folder = writer(gt, tmp_path / name)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SfmError
-from ..geometry.rotation import quaternion_to_rotmat
+from ..io.colmap_model import read_model
 
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
@@ -152,30 +152,8 @@ def camera_matrix(model: str, params: Sequence[float]) -> np.ndarray:
 
 
 def read_colmap_gt(path: Path) -> dict[str, GtPose]:
-    """A COLMAP model folder: text (read here) or binary (via ``sfm_cli.io.colmap_model``)."""
-    if not (path / "images.txt").is_file():
-        try:
-            from ..io.colmap_model import read_model
-        except ImportError as exc:
-            raise SfmError(f"{path}: no images.txt, and no reader for binary models") from exc
-        rec = read_model(path)
-        return {img.name: (camera_matrix(rec.cameras[img.camera_id].model,
-                                         rec.cameras[img.camera_id].params), img.R, img.t)
-                for img in rec.images.values()}
-    cams = {}
-    for ln in (path / "cameras.txt").read_text().splitlines():
-        tok = ln.split()
-        if tok and not tok[0].startswith("#"):
-            cams[int(tok[0])] = camera_matrix(tok[1], tok[4:])
-    out = {}
-    lines = [ln for ln in (path / "images.txt").read_text().splitlines() if not ln.startswith("#")]
-    i = 0
-    while i < len(lines):
-        tok = lines[i].split()
-        i += 1
-        if not tok:  # blank lines between entries; each pose line's next line is its points
-            continue
-        i += 1
-        out[tok[9]] = (cams[int(tok[8])], quaternion_to_rotmat(np.array(tok[1:5], float)),
-                       np.array(tok[5:8], float))
-    return out
+    """A COLMAP model folder, binary or text (a complete model: cameras, images, points3D)."""
+    rec = read_model(path)
+    return {img.name: (camera_matrix(rec.cameras[img.camera_id].model,
+                                     rec.cameras[img.camera_id].params), img.R, img.t)
+            for img in rec.images.values()}
