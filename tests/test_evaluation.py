@@ -132,6 +132,14 @@ def test_one_image_missing(gt: dict) -> None:
     assert res["auc"][10] == pytest.approx(100 * 36 / 45)  # 9 of 45 pairs failed
 
 
+def test_too_few_registered_images_have_no_statistics(gt: dict) -> None:
+    est = {n: p for n, p in transform(gt, *SIM).items() if n in ("img00.png", "img01.png")}
+    res = evaluate_poses(est, gt)
+    assert res["num_registered"] == 2 and res["per_image"] == {}
+    for key in ("rotation_error_deg", "center_error"):
+        assert all(np.isnan(v) for v in res[key].values())  # NaN: written as null
+
+
 def test_pose_auc() -> None:
     assert pose_auc([0.0, 0.0])[3] == pytest.approx(100)
     assert pose_auc([float("inf")] * 3)[3] == 0

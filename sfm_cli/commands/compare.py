@@ -26,6 +26,8 @@ from rich.console import Console
 from rich.table import Table
 
 from ..errors import SfmError
+from ..evaluation.metrics import error_statistics
+from ..geometry.rotation import rotation_angle_deg
 from ..geometry.similarity import robust_align
 from ..io.colmap_model import read_model
 from ..io.files import write_json
@@ -40,20 +42,6 @@ OUR_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle
 TIME_ROWS = (("features", ("detect",), ("extraction",)),
              ("matching", ("match",), ("matching",)),
              ("mapping", OUR_STAGES[2:], ("mapping",)))
-
-
-def rotation_angles_deg(M: np.ndarray) -> np.ndarray:
-    """Angles (deg) of rotation matrices (N, 3, 3); the atan2 form, accurate near 0."""
-    axis = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
-                    axis=1)
-    cos = (np.trace(M, axis1=1, axis2=2) - 1) / 2
-    return np.degrees(np.arctan2(np.linalg.norm(axis, axis=1) / 2, cos))
-
-
-def stats(v: np.ndarray) -> dict[str, float]:
-    if len(v) == 0:
-        return {"median": math.nan, "mean": math.nan, "max": math.nan}
-    return {"median": float(np.median(v)), "mean": float(np.mean(v)), "max": float(np.max(v))}
 
 
 def model_summary(rec: Reconstruction) -> dict[str, Any]:
@@ -86,8 +74,9 @@ def differences(ours: Reconstruction, ref: Reconstruction) -> dict[str, Any]:
         "only_ours": sorted(set(mine) - set(theirs)),
         "only_reference": sorted(set(theirs) - set(mine)),
         "alignment": {"common_images": len(common), "inliers": 0, "scale": math.nan},
-        "per_image": {}, "rotation_diff_deg": stats(np.zeros(0)),
-        "center_diff": stats(np.zeros(0)), "center_diff_relative": stats(np.zeros(0)),
+        "per_image": {}, "rotation_diff_deg": error_statistics(np.zeros(0)),
+        "center_diff": error_statistics(np.zeros(0)),
+        "center_diff_relative": error_statistics(np.zeros(0)),
     }
     if len(common) < 3:  # a similarity needs three centres
         return out
@@ -97,15 +86,15 @@ def differences(ours: Reconstruction, ref: Reconstruction) -> dict[str, Any]:
     C_r = np.stack([theirs[n].center for n in common])
     s, Ra, ta, inl = robust_align(C_o, C_r)
     d_center = np.linalg.norm(s * C_o @ Ra.T + ta - C_r, axis=1)
-    d_rot = rotation_angles_deg(R_o @ Ra.T @ R_r.transpose(0, 2, 1))
+    d_rot = rotation_angle_deg(R_o @ Ra.T, R_r)
     rel = d_center / scene if scene > 0 else np.full(len(common), math.nan)
     out["alignment"] = {"common_images": len(common), "inliers": int(inl.sum()), "scale": s,
                         "rotation": Ra, "translation": ta}
     out["per_image"] = {n: {"rotation_diff_deg": float(r), "center_diff": float(c),
                             "center_diff_relative": float(q), "inlier": bool(i)}
                         for n, r, c, q, i in zip(common, d_rot, d_center, rel, inl)}
-    out.update(rotation_diff_deg=stats(d_rot), center_diff=stats(d_center),
-               center_diff_relative=stats(rel))
+    out.update(rotation_diff_deg=error_statistics(d_rot), center_diff=error_statistics(d_center),
+               center_diff_relative=error_statistics(rel))
     return out
 
 

@@ -10,23 +10,18 @@ Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from ..geometry.rotation import rotation_angle_deg
 from ..geometry.similarity import robust_align
 
 Pose = tuple[np.ndarray, np.ndarray]  # (R 3x3 world-to-camera, t 3)
 
 AUC_THRESHOLDS = (1, 3, 5, 10)
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """The angle of a rotation matrix, in degrees (atan2 form: accurate near 0 even for a
-    slightly non-orthonormal matrix, e.g. one printed with 6 digits)."""
-    sin = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-    return float(np.degrees(np.arctan2(sin, (np.trace(R) - 1) / 2)))
 
 
 def vector_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -57,9 +52,11 @@ def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOL
     return out
 
 
-def _stats(v: np.ndarray) -> dict[str, float]:
+def error_statistics(v: np.ndarray) -> dict[str, float]:
+    """Median, mean and max of errors; NaN for none (no errors is not a zero or an infinite
+    error; strict JSON writes it as null)."""
     if len(v) == 0:
-        return {"median": float("inf"), "mean": float("inf"), "max": float("inf")}
+        return {"median": math.nan, "mean": math.nan, "max": math.nan}
     return {"median": float(np.median(v)), "mean": float(np.mean(v)), "max": float(np.max(v))}
 
 
@@ -81,7 +78,8 @@ def relative_pose_errors(est: Mapping[str, Pose], gt: Mapping[str, Pose]) -> lis
         (Ga, ga), (Gb, gb) = _pose(gt[a]), _pose(gt[b])
         R_rel, G_rel = Rb @ Ra.T, Gb @ Ga.T
         t_rel, g_rel = tb - R_rel @ ta, gb - G_rel @ ga
-        errors.append(max(rotation_angle_deg(R_rel.T @ G_rel), vector_angle_deg(t_rel, g_rel)))
+        errors.append(max(float(rotation_angle_deg(R_rel.T, G_rel.T)),
+                          vector_angle_deg(t_rel, g_rel)))
     return errors
 
 
@@ -96,7 +94,7 @@ def evaluate_poses(
     similarity); rotation errors are of ``R_est @ R_align.T`` vs ``R_gt``, centre errors are in
     gt units. Returns num_gt, num_registered, num_inliers, scale, per_image
     ``{name: {"rotation_error_deg", "center_error"}}``, rotation_error_deg and center_error
-    (median/mean/max; inf if fewer than 3 images are registered) and auc ``{1,3,5,10: %}``.
+    (median/mean/max; NaN if fewer than 3 images are registered) and auc ``{1,3,5,10: %}``.
     """
     common = sorted(set(est) & set(gt))
     res: dict[str, Any] = {"num_gt": len(gt), "num_registered": len(common), "num_inliers": 0,
@@ -109,12 +107,12 @@ def evaluate_poses(
         c_gt = np.array([-R.T @ t for R, t in G])
         s, Ra, ta, inl = robust_align(c_est, c_gt, threshold)
         ctr_err = np.linalg.norm(s * c_est @ Ra.T + ta - c_gt, axis=1)
-        rot_err = np.array([rotation_angle_deg(Re @ Ra.T @ Rg.T)
+        rot_err = np.array([rotation_angle_deg(Re @ Ra.T, Rg)
                             for (Re, _), (Rg, _) in zip(E, G, strict=True)])
         res.update(num_inliers=int(inl.sum()), scale=s)
         res["per_image"] = {n: {"rotation_error_deg": float(r), "center_error": float(c)}
                             for n, r, c in zip(common, rot_err, ctr_err, strict=True)}
-    res["rotation_error_deg"] = _stats(rot_err)
-    res["center_error"] = _stats(ctr_err)
+    res["rotation_error_deg"] = error_statistics(rot_err)
+    res["center_error"] = error_statistics(ctr_err)
     res["auc"] = pose_auc(relative_pose_errors(est, gt))
     return res
