@@ -22,7 +22,6 @@ from ..io.colmap_model import read_model
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
 GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler")
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm")
 
 # COLMAP models whose first parameters are (f, cx, cy); all others start (fx, fy, cx, cy).
 _SINGLE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE",
@@ -112,7 +111,8 @@ def _image_size(path: Path) -> tuple[int, int] | None:
 
 def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     """Bundler v0.3 ``bundle.out``, cameras in the order of ``list.txt`` (if present, next to
-    it) or of the sorted images (in ``images/`` next to it, or the folder itself).
+    it) or of the sorted images (in ``images/`` next to it, or the folder itself), with the
+    extensions that ``sfm detect`` lists.
 
     Bundler's camera looks down -z with y up: ours is ``diag(1,-1,-1)`` times its R and t.
     K has the principal point at the image centre (NaN where the image is not found) and
@@ -124,6 +124,8 @@ def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     if list_txt.is_file():
         files = [folder / ln.split()[0] for ln in list_txt.read_text().splitlines() if ln.strip()]
     else:
+        from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for this case
+
         img_dir = folder / "images" if (folder / "images").is_dir() else folder
         files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
     lines = [ln for ln in bundle.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
