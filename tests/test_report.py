@@ -13,8 +13,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from sfm_cli.commands.report import camera_frusta, error_series, up_axis, view_basis
+from sfm_cli.commands.report import error_series
 from sfm_cli.io.colmap_model import read_model
+from sfm_cli.scene.view_geometry import camera_frusta, up_axis, view_basis
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data"

@@ -9,7 +9,8 @@ opens in any browser without a server and can be mailed: a top and a side view o
 per image, and, where ``WS/evaluation.json`` or ``WS/compare.json`` exist, per-image rotation
 and centre errors. Tables: a summary of the model and the wall time of each stage report.
 
-The frustum and view helpers (``camera_frusta``, ``up_axis``) are shared with ``sfm view``.
+The camera frusta and the viewing frame come from ``sfm_cli.scene.view_geometry``, as in
+``sfm view``.
 """
 
 from __future__ import annotations
@@ -27,87 +28,13 @@ from typing import Any
 import numpy as np
 
 from ..io.files import atomic_path
-from ..scene.reconstruction import Camera, Reconstruction
+from ..scene.reconstruction import Reconstruction
+from ..scene.view_geometry import camera_frusta, view_basis
 from ..workspace import Workspace
 
 MAX_FIGURE_POINTS = 50_000
 # Our stages in pipeline order (``run`` is their sum and ``reference`` is pycolmap's).
 PIPELINE_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle_adjust")
-
-
-# --- geometry shared with the viewer ------------------------------------------------------
-def _image_corner_rays(cam: Camera) -> np.ndarray:
-    """Normalized (x/z, y/z) directions of the 4 image corners (4, 2), clockwise from top-left."""
-    from ..geometry.camera_models import pixel_to_normalized
-
-    w, h = float(cam.width), float(cam.height)
-    corners = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
-    try:
-        rays = pixel_to_normalized(cam.model, cam.params, corners)
-        if np.all(np.isfinite(rays)):
-            return rays
-    except ValueError:  # a model camera_models does not know (fisheye, ...): a plain pinhole
-        pass
-    f = float(cam.params[0]) if len(cam.params) and cam.params[0] > 0 else 1.2 * max(w, h)
-    return (corners - [w / 2, h / 2]) / f
-
-
-def scene_scale(rec: Reconstruction) -> float:
-    """A robust size of the scene: the diagonal of the 2-98 % box of points and camera centres."""
-    centers = np.array([im.center for im in rec.images.values()]).reshape(-1, 3)
-    xyz = np.concatenate([rec.xyz, centers])
-    if len(xyz) < 2:
-        return 1.0
-    lo, hi = np.percentile(xyz, [2, 98], axis=0)
-    size = float(np.linalg.norm(hi - lo))
-    return size if size > 0 else 1.0
-
-
-def camera_frusta(rec: Reconstruction, depth: float | None = None
-                  ) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Names (sorted), centres (N, 3) and image corners (N, 4, 3) in world coordinates.
-
-    The corners are the image corners back-projected to ``depth`` (default 4 % of the scene).
-    """
-    depth = 0.04 * scene_scale(rec) if depth is None else depth
-    images = sorted(rec.images.values(), key=lambda im: im.name)
-    centers = np.zeros((len(images), 3))
-    corners = np.zeros((len(images), 4, 3))
-    for i, im in enumerate(images):
-        rays = np.c_[_image_corner_rays(rec.cameras[im.camera_id]), np.ones(4)]
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        centers[i] = im.center
-        corners[i] = im.center + depth * rays @ im.R  # camera-frame rays to world: R.T @ ray
-    return [im.name for im in images], centers, corners
-
-
-def up_axis(rec: Reconstruction) -> np.ndarray:
-    """The world direction of "up": the mean image-up (-y) axis of the cameras.
-
-    Falls back to the normal of the points' best-fit plane, then to +z.
-    """
-    if rec.images:
-        up = -np.mean([im.R[1] for im in rec.images.values()], axis=0)  # R[1] = R.T @ e_y
-        if np.linalg.norm(up) > 0.2:
-            return up / np.linalg.norm(up)
-    if rec.num_points >= 3:
-        _, _, vt = np.linalg.svd(rec.xyz - rec.xyz.mean(axis=0), full_matrices=False)
-        return vt[2]
-    return np.array([0.0, 0.0, 1.0])
-
-
-def view_basis(rec: Reconstruction) -> np.ndarray:
-    """Rows (e1, e2, up), right-handed: e1 is the main horizontal direction of the scene."""
-    up = up_axis(rec)
-    pts = np.concatenate([rec.xyz, [im.center for im in rec.images.values()]]).reshape(-1, 3)
-    flat = pts - pts.mean(axis=0) if len(pts) else np.zeros((0, 3))
-    flat = flat - np.outer(flat @ up, up)
-    e1 = np.linalg.svd(flat, full_matrices=False)[2][0] if len(flat) >= 2 else np.zeros(3)
-    e1 = e1 - (e1 @ up) * up
-    if np.linalg.norm(e1) < 1e-9:  # no horizontal spread: any direction orthogonal to up
-        e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(up, e1), up])
 
 
 # --- reading the workspace defensively ----------------------------------------------------
@@ -352,6 +279,84 @@ def _figure(fig_id: str, uri: str, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
+def _summary(ws: Workspace, model: Path, rec: Reconstruction, finite: np.ndarray) -> str:
+    """The table of counts, mean errors and cameras."""
+    total = None
+    if ws.features_path.exists():
+        from ..io.features import read_image_names
+
+        total = len(read_image_names(ws.features_path))
+    rows = [("model", str(model)),
+            ("images registered", f"{len(rec.images)}" + (f" / {total}" if total else "")),
+            ("points", f"{rec.num_points:,}"), ("observations", f"{rec.num_observations:,}"),
+            ("mean track length", f"{rec.mean_track_length():.2f}"),
+            ("mean reprojection error", f"{finite.mean():.3f} px" if len(finite) else "n/a")]
+    rows += [(f"camera {cam.camera_id}", f"{cam.model} {cam.width}x{cam.height} "
+              + ", ".join(f"{p:.6g}" for p in cam.params)) for cam in rec.cameras.values()]
+    return f'<h2 id="summary">Summary</h2>{_table(rows)}'
+
+
+def _stage_times(ws: Workspace) -> str:
+    """The table of each stage report's wall time; empty without reports."""
+    times = stage_times(ws)
+    if not times:
+        return ""
+    ours = [(s, t) for s, t in times if s in PIPELINE_STAGES]
+    rows = [(s, f"{t:.2f} s") for s, t in times]
+    if ours:
+        rows.append(("total of our stages", f"{sum(t for _, t in ours):.2f} s"))
+    return (f'<h2 id="stage-times">Stage times</h2>{_table(rows, ("stage", "time"))}'
+            "<p class=muted>Sum of the <code>timings</code> of each "
+            "<code>reports/&lt;stage&gt;.json</code>; <code>run</code> is the sum of "
+            "the stages it ran.</p>")
+
+
+def _model_figures(rec: Reconstruction, errors: np.ndarray, finite: np.ndarray) -> str:
+    """The views of cameras and points, then the error, track-length and observation plots."""
+    rng = np.random.default_rng(0)
+    views = '<h2 id="views">Cameras and points</h2>' + _figure(
+        "fig-views", _views(rec, rng),
+        "Cameras as frusta (red) and points in their colours; 'up' is the mean image-up "
+        "direction of the cameras.")
+    return views + '<h2 id="statistics">Statistics</h2>' + _figure(
+        "fig-reprojection-errors",
+        _histogram(finite, "reprojection error per observation", "pixels"),
+        f"{len(finite):,} observations ({len(errors) - len(finite)} behind their camera); "
+        "the last bin holds everything above the 99.5th percentile.") \
+        + _figure("fig-track-lengths",
+                  _histogram(rec.track_lengths(), "track length per point",
+                             "images observing the point", integer=True),
+                  f"{rec.num_points:,} points") \
+        + _figure("fig-observations", _observation_counts(rec),
+                  "3D points observed by each registered image")
+
+
+def _accuracy_figures(ws: Workspace) -> list[str]:
+    """Per-image error bars of ``evaluation.json`` and ``compare.json``, where they exist."""
+    figures = []
+    for path, label, title, kind, unit in (
+            (ws.root / "evaluation.json", "ours", "errors against the ground truth", "error",
+             "ground-truth units"),
+            (ws.root / "compare.json", "ours vs reference", "differences from the reference",
+             "difference", "reference units")):
+        series = error_series(_read_json(path), label)
+        if series:
+            figures.append(_figure(f"fig-{path.stem}-errors",
+                                   _error_bars(series, title, kind, unit),
+                                   f"per-image {title} ({path.name}, after similarity "
+                                   "alignment)"))
+    return figures
+
+
+def _page(ws: Workspace, model: Path, sections: list[str]) -> str:
+    return (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8>"
+            f"<title>sfm report: {html.escape(str(ws.root))}</title><style>{_CSS}</style></head>"
+            f"<body><h1>sfm report: {html.escape(str(ws.root))}</h1>"
+            f"<p class=muted>written {time.strftime('%Y-%m-%d %H:%M:%S')} from "
+            f"<code>{html.escape(str(model))}</code></p>" + "".join(sections)
+            + "</body></html>\n")
+
+
 def run(ws: Workspace, model: Path | None = None, output: Path | None = None) -> dict[str, Any]:
     """Write the HTML report of ``model`` (default: the final model) to ``output``
     (default ``WS/report.html``); returns counts for the CLI summary."""
@@ -365,75 +370,14 @@ def run(ws: Workspace, model: Path | None = None, output: Path | None = None) ->
     model = ws.final_model(model)
     output = Path(output) if output is not None else ws.root / "report.html"
     rec = read_model(model)
-    total = None
-    if ws.features_path.exists():
-        from ..io.features import read_image_names
-
-        total = len(read_image_names(ws.features_path))
     errors = observation_errors(rec)
     finite = errors[np.isfinite(errors)]
-    tracks = rec.track_lengths()
-
-    sections = []
-    summary = [("model", str(model)),
-               ("images registered", f"{len(rec.images)}" + (f" / {total}" if total else "")),
-               ("points", f"{rec.num_points:,}"), ("observations", f"{rec.num_observations:,}"),
-               ("mean track length", f"{rec.mean_track_length():.2f}"),
-               ("mean reprojection error",
-                f"{finite.mean():.3f} px" if len(finite) else "n/a")]
-    summary += [(f"camera {cam.camera_id}", f"{cam.model} {cam.width}x{cam.height} "
-                 + ", ".join(f"{p:.6g}" for p in cam.params)) for cam in rec.cameras.values()]
-    sections.append(f'<h2 id="summary">Summary</h2>{_table(summary)}')
-
-    times = stage_times(ws)
-    if times:
-        ours = [(s, t) for s, t in times if s in PIPELINE_STAGES]
-        rows = [(s, f"{t:.2f} s") for s, t in times]
-        if ours:
-            rows.append(("total of our stages", f"{sum(t for _, t in ours):.2f} s"))
-        sections.append(f'<h2 id="stage-times">Stage times</h2>{_table(rows, ("stage", "time"))}'
-                        "<p class=muted>Sum of the <code>timings</code> of each "
-                        "<code>reports/&lt;stage&gt;.json</code>; <code>run</code> is the sum of "
-                        "the stages it ran.</p>")
-
-    rng = np.random.default_rng(0)
-    sections.append('<h2 id="views">Cameras and points</h2>' + _figure(
-        "fig-views", _views(rec, rng),
-        "Cameras as frusta (red) and points in their colours; 'up' is the mean image-up "
-        "direction of the cameras."))
-    sections.append('<h2 id="statistics">Statistics</h2>' + _figure(
-        "fig-reprojection-errors",
-        _histogram(finite, "reprojection error per observation", "pixels"),
-        f"{len(finite):,} observations ({len(errors) - len(finite)} behind their camera); "
-        "the last bin holds everything above the 99.5th percentile.")
-        + _figure("fig-track-lengths",
-                  _histogram(tracks, "track length per point", "images observing the point",
-                             integer=True), f"{rec.num_points:,} points")
-        + _figure("fig-observations", _observation_counts(rec),
-                  "3D points observed by each registered image"))
-
-    accuracy = []
-    for path, label, title, kind, unit in (
-            (ws.root / "evaluation.json", "ours", "errors against the ground truth", "error",
-             "ground-truth units"),
-            (ws.root / "compare.json", "ours vs reference", "differences from the reference",
-             "difference", "reference units")):
-        series = error_series(_read_json(path), label)
-        if series:
-            accuracy.append(_figure(f"fig-{path.stem}-errors",
-                                    _error_bars(series, title, kind, unit),
-                                    f"per-image {title} ({path.name}, after similarity "
-                                    "alignment)"))
+    sections = [_summary(ws, model, rec, finite), _stage_times(ws),
+                _model_figures(rec, errors, finite)]
+    accuracy = _accuracy_figures(ws)
     if accuracy:
         sections.append('<h2 id="per-image-errors">Per-image errors</h2>' + "".join(accuracy))
-
-    page = (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8>"
-            f"<title>sfm report: {html.escape(str(ws.root))}</title><style>{_CSS}</style></head>"
-            f"<body><h1>sfm report: {html.escape(str(ws.root))}</h1>"
-            f"<p class=muted>written {time.strftime('%Y-%m-%d %H:%M:%S')} from "
-            f"<code>{html.escape(str(model))}</code></p>" + "".join(sections)
-            + "</body></html>\n")
     with atomic_path(output) as tmp:
-        tmp.write_text(page, encoding="utf-8")
+        tmp.write_text(_page(ws, model, sections), encoding="utf-8")
     return {"counts": {"figures": 3 + len(accuracy), "images": len(rec.images),
                        "points": rec.num_points, "report": str(output)}}

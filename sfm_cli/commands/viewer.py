@@ -49,7 +49,7 @@ def run(ws: Workspace, model: Path) -> None:
                        "(Debian: apt-get install libusb-1.0-0); or use `sfm report`") from None
 
     from ..io.colmap_model import read_model
-    from .report import camera_frusta
+    from ..scene.view_geometry import camera_frusta
 
     rec = read_model(model)
     pcd = o3d.geometry.PointCloud()
