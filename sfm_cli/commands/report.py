@@ -29,6 +29,7 @@ import numpy as np
 
 from ..io.files import atomic_path
 from ..scene.reconstruction import Reconstruction
+from ..scene.statistics import mean_reprojection_error, observation_errors
 from ..scene.view_geometry import camera_frusta, view_basis
 from ..workspace import Workspace
 
@@ -279,18 +280,19 @@ def _figure(fig_id: str, uri: str, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def _summary(ws: Workspace, model: Path, rec: Reconstruction, finite: np.ndarray) -> str:
+def _summary(ws: Workspace, model: Path, rec: Reconstruction) -> str:
     """The table of counts, mean errors and cameras."""
     total = None
     if ws.features_path.exists():
         from ..io.features import read_image_names
 
         total = len(read_image_names(ws.features_path))
+    error = mean_reprojection_error(rec)
     rows = [("model", str(model)),
             ("images registered", f"{len(rec.images)}" + (f" / {total}" if total else "")),
             ("points", f"{rec.num_points:,}"), ("observations", f"{rec.num_observations:,}"),
             ("mean track length", f"{rec.mean_track_length():.2f}"),
-            ("mean reprojection error", f"{finite.mean():.3f} px" if len(finite) else "n/a")]
+            ("mean reprojection error", f"{error:.3f} px" if math.isfinite(error) else "n/a")]
     rows += [(f"camera {cam.camera_id}", f"{cam.model} {cam.width}x{cam.height} "
               + ", ".join(f"{p:.6g}" for p in cam.params)) for cam in rec.cameras.values()]
     return f'<h2 id="summary">Summary</h2>{_table(rows)}'
@@ -365,14 +367,13 @@ def run(ws: Workspace, model: Path | None = None, output: Path | None = None) ->
     matplotlib.use("Agg")
 
     from ..io.colmap_model import read_model
-    from ..scene.statistics import observation_errors
 
     model = ws.final_model(model)
     output = Path(output) if output is not None else ws.root / "report.html"
     rec = read_model(model)
     errors = observation_errors(rec)
     finite = errors[np.isfinite(errors)]
-    sections = [_summary(ws, model, rec, finite), _stage_times(ws),
+    sections = [_summary(ws, model, rec), _stage_times(ws),
                 _model_figures(rec, errors, finite)]
     accuracy = _accuracy_figures(ws)
     if accuracy:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..geometry.camera_models import project
@@ -24,6 +26,11 @@ def observation_errors(rec: Reconstruction) -> np.ndarray:
 
 
 def mean_reprojection_error(rec: Reconstruction) -> float:
-    """Mean over observations, as COLMAP reports it; nan for a model without points."""
+    """Mean pixel error over the observations in front of their camera; NaN if there are none.
+
+    Over observations, so that every residual counts once, as bundle adjustment weighs them;
+    COLMAP's ``ComputeMeanReprojectionError`` is the mean over points of their track's mean.
+    """
     err = observation_errors(rec)
-    return float(err.mean()) if len(err) else float("nan")
+    err = err[np.isfinite(err)]
+    return float(err.mean()) if len(err) else math.nan

@@ -20,6 +20,7 @@ from ..io.colmap_model import read_model, write_model
 from ..io.ply import write_ply
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
+from ..scene.statistics import mean_reprojection_error
 from ..sfm.incremental_mapper import IncrementalMapper
 from ..workspace import Workspace
 from .common import DEFAULT_CONTEXT, StageContext, Timer
@@ -65,7 +66,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         models.append({"input": str(path), "images": len(rec.images), "points": rec.num_points,
                        "observations": rec.num_observations,
                        "mean_track_length": rec.mean_track_length(),
-                       "mean_reprojection_error": float(rec.errors.mean()) if rec.num_points
+                       "mean_reprojection_error": mean_reprojection_error(rec) if rec.num_points
                        else None,
                        "passes": [first, second], "principal_points": principal_points})
     with timer("write"):
