@@ -5,8 +5,9 @@
     report = run(ws, Path("images"), opts, mapper="incremental")
     report["failed"], report["cached"], report["counts"]["registered"]
 
-pycolmap is the yardstick, never the engine: only this module calls it (scripts/accuracy.py and
-the tests go through it too).
+pycolmap is the yardstick, never the engine: in the package only this module calls it
+(``scripts/bench.py`` runs it as ``sfm reference``; the tests also use pycolmap directly, as an
+independent reader and writer of COLMAP models).
 It runs SIFT extraction, exhaustive matching and pycolmap's incremental (or global, GLOMAP)
 mapper with our camera options (camera model, known intrinsics from ``camera_params`` or the
 ``intrinsics`` file, kept fixed in bundle adjustment as in ours; one camera when ours would

@@ -34,13 +34,6 @@ def estimate_pose_ransac(X: np.ndarray, y: np.ndarray, threshold: float, seed: i
     return R, tvec.ravel(), mask
 
 
-def pose_residuals(R: np.ndarray, t: np.ndarray, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Normalised reprojection residuals (N, 2); points behind the camera get a large one."""
-    Xc = X @ R.T + t
-    z = np.where(Xc[:, 2] > 1e-9, Xc[:, 2], 1e-9)
-    return Xc[:, :2] / z[:, None] - y
-
-
 def refine_pose(R: np.ndarray, t: np.ndarray, X: np.ndarray, y: np.ndarray, huber: float,
                 iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton with Huber weights on the reprojection error, over (rotation, t).

@@ -105,13 +105,6 @@ class Reconstruction:
         self.obs_keypoint = np.concatenate([self.obs_keypoint, np.asarray(obs_keypoint, np.int64)])
         return new_ids
 
-    def keep_observations(self, keep: np.ndarray) -> None:
-        """Drop observations where ``keep`` is False, then points left with fewer than 2."""
-        self.obs_point = self.obs_point[keep]
-        self.obs_image = self.obs_image[keep]
-        self.obs_keypoint = self.obs_keypoint[keep]
-        self.keep_points(self.track_lengths() >= 2)
-
     def keep_points(self, keep: np.ndarray) -> None:
         """Drop points where ``keep`` is False, with their observations."""
         new_row = np.cumsum(keep) - 1
