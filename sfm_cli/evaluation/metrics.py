@@ -78,6 +78,7 @@ def relative_pose_errors(est: Mapping[str, Pose], gt: Mapping[str, Pose]) -> lis
         (Ga, ga), (Gb, gb) = _pose(gt[a]), _pose(gt[b])
         R_rel, G_rel = Rb @ Ra.T, Gb @ Ga.T
         t_rel, g_rel = tb - R_rel @ ta, gb - G_rel @ ga
+        # rotation_angle_deg(A, B) is the angle of A @ B.T: here of R_rel.T @ G_rel.
         errors.append(max(float(rotation_angle_deg(R_rel.T, G_rel.T)),
                           vector_angle_deg(t_rel, g_rel)))
     return errors
