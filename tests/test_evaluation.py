@@ -1,4 +1,5 @@
-"""Tests of sfm_cli.evaluation: metrics on synthetic poses, and the ground-truth readers."""
+"""Tests of sfm_cli.evaluation: metrics on synthetic poses (with the similarity alignment they
+use), and the ground-truth readers."""
 
 from __future__ import annotations
 
@@ -9,15 +10,12 @@ import pytest
 from PIL import Image
 
 from sfm_cli.errors import SfmError
-from sfm_cli.evaluation import (
-    align_similarity,
-    evaluate_poses,
-    pose_auc,
-    read_gt,
-    robust_align,
-)
+from sfm_cli.evaluation.metrics import evaluate_poses, pose_auc
+from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.geometry import similarity
 from sfm_cli.geometry.rotation import rotation_angle_deg
+from sfm_cli.geometry.similarity import align_similarity, robust_align
+from sfm_cli.io.colmap_model import read_model, write_model
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
@@ -134,6 +132,14 @@ def test_one_image_missing(gt: dict) -> None:
     assert res["auc"][10] == pytest.approx(100 * 36 / 45)  # 9 of 45 pairs failed
 
 
+def test_too_few_registered_images_have_no_statistics(gt: dict) -> None:
+    est = {n: p for n, p in transform(gt, *SIM).items() if n in ("img00.png", "img01.png")}
+    res = evaluate_poses(est, gt)
+    assert res["num_registered"] == 2 and res["per_image"] == {}
+    for key in ("rotation_error_deg", "center_error"):
+        assert all(np.isnan(v) for v in res[key].values())  # NaN: written as null
+
+
 def test_pose_auc() -> None:
     assert pose_auc([0.0, 0.0])[3] == pytest.approx(100)
     assert pose_auc([float("inf")] * 3)[3] == 0
@@ -197,9 +203,14 @@ def write_colmap_text(poses: dict, folder: Path) -> Path:
     return folder
 
 
+def write_colmap_binary(poses: dict, folder: Path) -> Path:
+    write_model(read_model(write_colmap_text(poses, folder.with_name("text"))), folder)
+    return folder
+
+
 @pytest.mark.parametrize("name,writer", [
     ("strecha", write_strecha), ("middlebury", write_middlebury),
-    ("bundler", write_bundler), ("colmap", write_colmap_text),
+    ("bundler", write_bundler), ("colmap", write_colmap_text), ("colmap", write_colmap_binary),
 ])
 def test_readers_agree(gt: dict, tmp_path: Path, name: str, writer) -> None:
     folder = writer(gt, tmp_path / name)

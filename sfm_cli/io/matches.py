@@ -1,8 +1,8 @@
 """``matches.h5``: putative and verified matches of image pairs (stage `match`).
 
-Layout (HDF5), one row per pair in every table of ``pairs/``. (Layout 1 had a group per pair
-with 17 attributes, ~0.8 ms per pair to write and again to read: 17 s each way for 20000
-pairs, against 0.6-1.0 s and 0.5-3.1 s for these tables; ``scripts/bench_match_file.py``.)::
+Layout (HDF5), one row per pair in every table of ``pairs/`` rather than a group per pair:
+HDF5's cost is per object, so tables keep thousands of pairs cheap to write and read
+(docs/DECISIONS.md has the numbers)::
 
     /                     attrs: format_version (sfm_cli.WORKSPACE_FORMAT_VERSION),
                                  kind = "matches", sfm_cli_version,

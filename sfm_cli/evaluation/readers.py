@@ -1,0 +1,151 @@
+"""Ground-truth cameras: Strecha, Middlebury, COLMAP and Bundler readers, and format detection.
+
+    gt = read_gt(Path("../shared/datasets/strecha-fountain-P11/gt"))   # {name: (K, R, t)}
+    fmt = detect_gt_format(Path("sample_data/gt"))                      # "colmap"
+
+Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package. Formats:
+``colmap`` (model folder), ``strecha`` (``gt/*.camera``), ``middlebury`` (``*_par.txt``),
+``bundler`` (``bundle.out``). Pure numpy (pillow only to read the image sizes a Bundler file
+does not hold).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SfmError
+from ..geometry.camera_models import to_K
+from ..io.colmap_model import read_model
+
+GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
+
+GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler")
+
+def read_gt(path: Path | str, fmt: str = "auto") -> dict[str, GtPose]:
+    """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses)."""
+    path = Path(path)
+    if fmt == "auto":
+        fmt = detect_gt_format(path)
+    readers = {"colmap": read_colmap_gt, "strecha": read_strecha_gt,
+               "middlebury": read_middlebury_gt, "bundler": read_bundler_gt}
+    if fmt not in readers:
+        raise SfmError(f"unknown ground-truth format {fmt!r}: use one of {', '.join(GT_FORMATS)}"
+                       " or auto")
+    if not path.exists():
+        raise SfmError(f"ground truth {path} does not exist")
+    return readers[fmt](path)
+
+
+def detect_gt_format(path: Path) -> str:
+    """Guess the ground-truth format of a file or folder from the file names in it."""
+    path = Path(path)
+    if path.is_file():
+        if path.name.endswith("_par.txt"):
+            return "middlebury"
+        if path.suffix == ".out":
+            return "bundler"
+    elif path.is_dir():
+        names = {p.name for p in path.iterdir()}
+        if {"images.txt", "cameras.txt"} <= names or {"images.bin", "cameras.bin"} <= names:
+            return "colmap"
+        if any(n.endswith(".camera") for n in names) or (path / "gt").is_dir():
+            return "strecha"
+        if any(n.endswith("_par.txt") for n in names):
+            return "middlebury"
+        if "bundle.out" in names:
+            return "bundler"
+    raise SfmError(f"cannot tell the ground-truth format of {path}: pass one of "
+                   f"{', '.join(GT_FORMATS)}")
+
+
+def _rows(text: str) -> list[list[float]]:
+    return [[float(v) for v in line.replace(";", " ").split()]
+            for line in text.splitlines() if line.strip()]
+
+
+def read_strecha_gt(path: Path) -> dict[str, GtPose]:
+    """Strecha's ``<image>.camera`` files: K, distortion, R camera-to-world (rows), C, size."""
+    if not any(path.glob("*.camera")) and (path / "gt").is_dir():
+        path = path / "gt"
+    out = {}
+    for f in sorted(path.glob("*.camera")):
+        v = np.array([x for row in _rows(f.read_text()) for x in row], dtype=np.float64)
+        K, R_wc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
+        R = R_wc.T
+        out[f.name[: -len(".camera")]] = (K, R, -R @ C)
+    if not out:
+        raise SfmError(f"no *.camera files in {path}")
+    return out
+
+
+def read_middlebury_gt(path: Path) -> dict[str, GtPose]:
+    """Middlebury's ``*_par.txt``: a count, then ``name k11..k33 r11..r33 t1 t2 t3`` lines."""
+    if path.is_dir():
+        found = sorted(path.glob("*_par.txt"))
+        if not found:
+            raise SfmError(f"no *_par.txt in {path}")
+        path = found[0]
+    lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    out = {}
+    for tok in lines[1:]:
+        v = np.array(tok[1:22], dtype=np.float64)
+        out[tok[0]] = (v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21])
+    return out
+
+
+def _image_size(path: Path) -> tuple[int, int] | None:
+    if not path.is_file():
+        return None
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.size
+
+
+def read_bundler_gt(path: Path) -> dict[str, GtPose]:
+    """Bundler v0.3 ``bundle.out``, cameras in the order of ``list.txt`` (if present, next to
+    it) or of the sorted images (in ``images/`` next to it, or the folder itself), with the
+    extensions that ``sfm detect`` lists.
+
+    Bundler's camera looks down -z with y up: ours is ``diag(1,-1,-1)`` times its R and t.
+    K has the principal point at the image centre (NaN where the image is not found) and
+    ignores Bundler's radial distortion. Cameras with f = 0 were not reconstructed: skipped.
+    """
+    bundle = path / "bundle.out" if path.is_dir() else path
+    folder = bundle.parent
+    list_txt = folder / "list.txt"
+    if list_txt.is_file():
+        files = [folder / ln.split()[0] for ln in list_txt.read_text().splitlines() if ln.strip()]
+    else:
+        from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for this case
+
+        img_dir = folder / "images" if (folder / "images").is_dir() else folder
+        files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+    lines = [ln for ln in bundle.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    num_cameras = int(lines[0].split()[0])
+    if len(files) < num_cameras:
+        raise SfmError(f"{bundle} has {num_cameras} cameras but only {len(files)} images listed")
+    flip = np.diag([1.0, -1.0, -1.0])
+    out = {}
+    for i in range(num_cameras):
+        v = np.array(_rows("\n".join(lines[1 + 5 * i: 6 + 5 * i])), dtype=np.float64)
+        f, R_b, t_b = v[0, 0], v[1:4], v[4]
+        if f == 0:
+            continue
+        size = _image_size(files[i])
+        cx, cy = (size[0] / 2, size[1] / 2) if size else (np.nan, np.nan)
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+        out[files[i].name] = (K, flip @ R_b, flip @ t_b)
+    return out
+
+
+def read_colmap_gt(path: Path) -> dict[str, GtPose]:
+    """A COLMAP model folder, binary or text (a complete model: cameras, images, points3D)."""
+    rec = read_model(path)
+    try:
+        K = {cam.camera_id: to_K(cam.model, cam.params) for cam in rec.cameras.values()}
+    except ValueError as err:
+        raise SfmError(f"ground truth {path}: {err}") from err
+    return {img.name: (K[img.camera_id], img.R, img.t) for img in rec.images.values()}
