@@ -33,14 +33,14 @@ from ..io.colmap_model import read_model
 from ..io.files import write_json
 from ..scene.reconstruction import Reconstruction
 from ..scene.statistics import mean_reprojection_error
+from ..stages.registry import STAGES
 from ..workspace import Workspace
 from .reference import STAGE as REFERENCE_STAGE
-from .reference import model_dir
 
-OUR_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle_adjust")
+OUR_STAGES = tuple(stage.report for stage in STAGES)
 # Rows of the time table: (label, our stages, the reference's stages).
-TIME_ROWS = (("features", ("detect",), ("extraction",)),
-             ("matching", ("match",), ("matching",)),
+TIME_ROWS = (("features", OUR_STAGES[:1], ("extraction",)),
+             ("matching", OUR_STAGES[1:2], ("matching",)),
              ("mapping", OUR_STAGES[2:], ("mapping",)))
 
 
@@ -103,13 +103,13 @@ def run(ws: Workspace, reference: Path | None = None) -> dict[str, Any]:
     ours_path = ws.sparse_dir(0)
     if not ours_path.is_dir():
         raise SfmError(f"{ours_path} does not exist: run `sfm run IMAGES -w {ws.root}` first")
-    ref_path = Path(reference) if reference is not None else model_dir(ws)
+    ref_path = Path(reference) if reference is not None else ws.reference_model_dir
     if not ref_path.is_dir():
         raise SfmError(f"{ref_path} does not exist: run `sfm reference IMAGES -w {ws.root}` "
                        "first, or pass --reference MODEL (any COLMAP model, text or binary)")
     ours, ref = read_model(ours_path), read_model(ref_path)
     ref_report = ws.read_report(REFERENCE_STAGE)
-    same_ref = ref_report is not None and ref_path.resolve() == model_dir(ws).resolve()
+    same_ref = ref_report is not None and ref_path.resolve() == ws.reference_model_dir.resolve()
     ref_times = {k: float(v) for k, v in ref_report["timings"].items()} if same_ref else {}
     result = {
         "ours": {"model": str(ours_path), **model_summary(ours), "timings": our_timings(ws)},
@@ -120,7 +120,7 @@ def run(ws: Workspace, reference: Path | None = None) -> dict[str, Any]:
     for side in ("ours", "reference"):
         t = result[side]["timings"]
         result[side]["total_seconds"] = sum(t.values()) if t else math.nan
-    write_json(ws.root / "compare.json", result)
+    write_json(ws.compare_path, result)
     return result
 
 

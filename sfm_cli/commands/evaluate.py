@@ -66,7 +66,7 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     result = {"model": str(model_path), "gt": str(gt), "gt_format": fmt,
               "unregistered": sorted(set(truth) - set(est)), **res,
               "auc": {str(t): v for t, v in res["auc"].items()}}
-    result["output"] = str(Path(output) if output is not None else ws.root / "evaluation.json")
+    result["output"] = str(Path(output) if output is not None else ws.evaluation_path)
     write_json(Path(result["output"]), result)
     return result
 

@@ -43,15 +43,6 @@ MAPPERS = ("incremental", "global")
 log = logging.getLogger("sfm_cli")
 
 
-def reference_dir(ws: Workspace) -> Path:
-    return ws.root / "reference"
-
-
-def model_dir(ws: Workspace) -> Path:
-    """The reference's largest model: ``WS/reference/sparse/0``."""
-    return reference_dir(ws) / "sparse" / "0"
-
-
 def _camera_mode(images_dir: Path, names: list[str], cam: CameraOptions) -> str:
     """SINGLE where ours shares one camera between all images, else PER_IMAGE."""
     if cam.single_camera is not None:
@@ -97,7 +88,7 @@ def _cached(ws: Workspace, key: str) -> dict[str, Any] | None:
     old = ws.read_report(STAGE)
     if old is None or old.get("inputs_hash") != key:
         return None
-    if not old.get("failed") and not (model_dir(ws) / "images.bin").is_file():
+    if not old.get("failed") and not (ws.reference_model_dir / "images.bin").is_file():
         return None
     return old
 
@@ -200,7 +191,7 @@ def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "increment
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
     try:
-        with atomic_path(reference_dir(ws)) as tmp:
+        with atomic_path(ws.reference_dir) as tmp:
             tmp.mkdir()
             try:
                 models = _pycolmap_pipeline(tmp, images_dir, names, settings, timer)
@@ -224,8 +215,8 @@ def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "increment
     report = {
         "images_dir": str(images_dir.resolve()), "mapper": mapper, "cached": False,
         "failed": failed, "message": message, "inputs_hash": key, "settings": settings,
-        "database_path": str(reference_dir(ws) / "database.db"),
-        "model_path": str(model_dir(ws)) if models else None, "counts": counts,
+        "database_path": str(ws.reference_dir / "database.db"),
+        "model_path": str(ws.reference_model_dir) if models else None, "counts": counts,
         "unregistered_images": unregistered, "timings": dict(timer.seconds),
         "seconds_total": sum(timer.seconds.values()),
     }

@@ -31,11 +31,12 @@ from ..io.files import atomic_path
 from ..scene.reconstruction import Reconstruction
 from ..scene.statistics import mean_reprojection_error, observation_errors
 from ..scene.view_geometry import camera_frusta, view_basis
+from ..stages.registry import STAGES
 from ..workspace import Workspace
 
 MAX_FIGURE_POINTS = 50_000
 # Our stages in pipeline order (``run`` is their sum and ``reference`` is pycolmap's).
-PIPELINE_STAGES = ("detect", "match", "bootstrap", "triangulate", "register", "bundle_adjust")
+PIPELINE_STAGES = tuple(stage.report for stage in STAGES)
 
 
 # --- reading the workspace defensively ----------------------------------------------------
@@ -337,9 +338,9 @@ def _accuracy_figures(ws: Workspace) -> list[str]:
     """Per-image error bars of ``evaluation.json`` and ``compare.json``, where they exist."""
     figures = []
     for path, label, title, kind, unit in (
-            (ws.root / "evaluation.json", "ours", "errors against the ground truth", "error",
+            (ws.evaluation_path, "ours", "errors against the ground truth", "error",
              "ground-truth units"),
-            (ws.root / "compare.json", "ours vs reference", "differences from the reference",
+            (ws.compare_path, "ours vs reference", "differences from the reference",
              "difference", "reference units")):
         series = error_series(_read_json(path), label)
         if series:
@@ -369,7 +370,7 @@ def run(ws: Workspace, model: Path | None = None, output: Path | None = None) ->
     from ..io.colmap_model import read_model
 
     model = ws.final_model(model)
-    output = Path(output) if output is not None else ws.root / "report.html"
+    output = Path(output) if output is not None else ws.report_html_path
     rec = read_model(model)
     errors = observation_errors(rec)
     finite = errors[np.isfinite(errors)]
