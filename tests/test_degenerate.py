@@ -27,6 +27,7 @@ from sfm_cli.options import Options
 from sfm_cli.scene.correspondence_graph import load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
+from sfm_cli.sfm.incremental_pipeline import initialize
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
 from sfm_cli.stages.match import VerifyOptions, verify_pair
 from sfm_cli.workspace import Workspace
@@ -233,7 +234,7 @@ def test_pure_rotation_pair_is_panoramic_and_does_not_bootstrap(tmp_path):
     assert (0, 1) not in candidates and candidates
     assert not mapper.register_initial_pair(0, 1)  # forced: the angle check refuses it
     assert not mapper.registered.any() and not mapper.triangulated.any()
-    pair = bootstrap.initialize(mapper)
+    pair = initialize(mapper)
     assert pair in {(0, 2), (1, 2)}
     i, j = pair
     R_rel = mapper.R[j] @ mapper.R[i].T
@@ -687,7 +688,7 @@ def test_narrow_field_principal_point_is_refined_when_any_std_is_accepted(narrow
 def test_principal_point_of_a_known_camera_is_never_refined(wide_field):
     """Only priors are candidates: with K known, nothing is refined, whatever max_std."""
     mapper = mapper_of(wide_field.ws)
-    # a copy of the graph: the loaded one is shared with later loads of the workspace
+    # a copy of the graph: its known flags are the loaded files' (a cache may share them)
     mapper.graph = replace(mapper.graph,
                            known_intrinsics={**mapper.graph.known_intrinsics, 1: True})
     mapper.load_reconstruction(read_model(wide_field.ws.registered_dir(0)))

@@ -5,6 +5,8 @@ order, and written to models with ``image_id = index + 1`` so ids are stable acr
 
     graph = load_correspondence_graph(ws)
     graph.pairs[0].images, graph.pairs[0].inliers     # (i, j), (L, 2) keypoint indices
+    graphs = GraphCache()                             # a caller running several stages
+    load_correspondence_graph(ws, graphs) is load_correspondence_graph(ws, graphs)
 """
 
 from __future__ import annotations
@@ -57,21 +59,28 @@ def _file_identity(path: Path) -> tuple[str, int, int, int]:
     return str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns
 
 
-# `sfm run` loads the same graph in four stages of one process: the last one is kept, keyed
-# by both files' identity (a rewritten file has a new inode or mtime), and never modified.
-_LAST_LOADED: tuple[tuple, CorrespondenceGraph] | None = None
+class GraphCache:
+    """The last graph loaded, for a caller that runs several stages: `sfm run` loads the same
+    graph in four stages, and reads it once. Keyed by both files' identity (a rewritten file
+    has a new inode or mtime); the graph is never modified."""
+
+    def __init__(self) -> None:
+        self._last: tuple[tuple, CorrespondenceGraph] | None = None
+
+    def load(self, ws: Workspace, key: tuple) -> CorrespondenceGraph:
+        if self._last is None or self._last[0] != key:
+            self._last = None  # the old graph's memory is free before the new one is read
+            self._last = key, _read_correspondence_graph(ws)
+        return self._last[1]
 
 
-def load_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
-    """The graph of the workspace's features.h5 and matches.h5 (the same object again while
-    neither file changed)."""
-    global _LAST_LOADED
+def load_correspondence_graph(ws: Workspace, cache: GraphCache | None = None
+                              ) -> CorrespondenceGraph:
+    """The graph of the workspace's features.h5 and matches.h5; with a cache, the same object
+    again while neither file changed."""
     key = (_file_identity(ws.require(ws.features_path, "detect")),
            _file_identity(ws.require(ws.matches_path, "match")))
-    if _LAST_LOADED is None or _LAST_LOADED[0] != key:
-        _LAST_LOADED = None  # the old graph's memory is free before the new one is read
-        _LAST_LOADED = key, _read_correspondence_graph(ws)
-    return _LAST_LOADED[1]
+    return _read_correspondence_graph(ws) if cache is None else cache.load(ws, key)
 
 
 def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
@@ -107,7 +116,7 @@ def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
 
 
 def _freeze(value: object) -> None:
-    """Make every array of the graph read-only: it is shared by the loads of one process."""
+    """Make every array of the graph read-only: a cache shares it between stages."""
     if isinstance(value, np.ndarray):
         value.setflags(write=False)
     elif isinstance(value, (list, tuple)):

@@ -1,9 +1,9 @@
 """The incremental mapper: the steps of incremental SfM, each a method named after it.
 
-The loop that sequences the steps lives in the stages (bootstrap, triangulate, register);
-the mapper holds the state they share. Points are tracks of the correspondence graph: a
-track is triangulated or not, and its elements in registered images are its observations
-unless they were rejected as outliers.
+The loop that sequences the steps lives in ``incremental_pipeline``; the mapper holds the
+state they share. Points are tracks of the correspondence graph: a track is triangulated or
+not, and its elements in registered images are its observations unless they were rejected
+as outliers.
 
     mapper = IncrementalMapper(graph, options, ba_options)
     for i, j in mapper.find_initial_pairs():
@@ -32,6 +32,7 @@ from ..geometry.bundle_adjustment import (
     bundle_adjust,
     intrinsics_step_and_std,
 )
+from ..geometry.rotation import rotation_angle_deg
 from ..geometry.similarity import robust_align
 from ..geometry.triangulation import (
     max_triangulation_angle,
@@ -45,15 +46,72 @@ from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
 
 # A local adjustment only polishes a neighbourhood that the next global one revisits; as in
-# COLMAP, a few iterations give most of its benefit. (templeSparseRing with known K: register
-# 2.57 s -> 1.78 s at a tolerance of 1e-3 instead of 1e-6, median rotation error 0.109 ->
-# 0.111 deg.)
+# COLMAP, a few iterations give most of its benefit (measured in docs/DECISIONS.md).
 LOCAL_BA_MAX_ITERATIONS = 25
 LOCAL_BA_FUNCTION_TOLERANCE = 1e-3
+GLOBAL_BA_FUNCTION_TOLERANCE = 1e-6
+
+# A model of up to this many images is still finding its shape: every registration adjusts
+# it globally, whatever global_ba_growth says.
+GLOBAL_BA_EVERY_IMAGE_UP_TO = 5
+
+# Intrinsics are refined once this many images are registered: two views cannot tell a
+# focal length from the depth of the scene.
+MIN_IMAGES_TO_REFINE_INTRINSICS = 3
 
 # A prior's principal point is refined only when the data would move it by this many of its
 # standard deviations: below that the move is noise (see select_principal_points).
 PRINCIPAL_POINT_MIN_SIGNIFICANCE = 3.0
+
+# An initial pair's triangulation angle helps up to this many degrees; beyond, matches, not
+# geometry, limit the accuracy, so a wider pair scores no better.
+INITIAL_PAIR_MAX_USEFUL_ANGLE_DEG = 15.0
+
+# Triangulation rounds: a point with a large error loses its worst element and is
+# triangulated again from the rest, up to twice.
+TRIANGULATION_ROUNDS = 3
+
+# Levels of the visibility pyramid that scores the next images (2 x 2 up to 64 x 64 cells),
+# COLMAP's default.
+VISIBILITY_PYRAMID_LEVELS = 6
+
+# A weak PnP pose is trusted when it agrees with a verified two-view pose this well: the
+# rotation within 2 deg and the baseline's direction (known only up to scale) within 10 deg.
+TWO_VIEW_MAX_ROTATION_DEG = 2.0
+TWO_VIEW_MAX_DIRECTION_DEG = 10.0
+
+# Two models merge through at least this many shared points, of which at least this
+# fraction (and this many) fit the similarity: fewer could agree by coincidence.
+MERGE_MIN_COMMON_POINTS = 10
+MERGE_MIN_INLIER_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class PointFilter:
+    """What an observation and a point need to stay in the model."""
+
+    max_reproj_error: float  # px: observations with a larger error are rejected
+    min_tri_angle: float     # deg: points with a smaller triangulation angle are dropped
+
+    @staticmethod
+    def of(options: MapperOptions) -> PointFilter:
+        """The mapper's own thresholds, those of the incremental steps."""
+        return PointFilter(options.max_reproj_error, options.min_tri_angle)
+
+
+@dataclass(frozen=True, eq=False)
+class AdjustmentConfig:
+    """What a bundle adjustment moves (COLMAP's BundleAdjustmentConfig); the rest is held.
+
+    Which intrinsics of a refined camera move is the bundle options' choice; a camera whose
+    K is known is held unless they say to refine known intrinsics too."""
+
+    free_images: np.ndarray          # (I,) bool: the poses that move
+    refine_intrinsics: bool = False  # the cameras' intrinsics move
+    focal_only: bool = False         # of them, only the focal length
+    fixed_points: bool = False       # the points are held (the poses fit to them)
+    # Cameras whose principal point moves besides the mapper's principal_point_cameras.
+    principal_point_cameras: frozenset[int] = frozenset()
 
 
 @dataclass
@@ -70,10 +128,12 @@ class MapperStats:
 
 class IncrementalMapper:
     def __init__(self, graph: CorrespondenceGraph, options: MapperOptions,
-                 ba_options: BundleOptions, allowed_images: np.ndarray | None = None):
+                 ba_options: BundleOptions, allowed_images: np.ndarray | None = None,
+                 point_filter: PointFilter | None = None):
         self.graph = graph
         self.options = options
         self.ba_options = ba_options
+        self.point_filter = point_filter or PointFilter.of(options)
         n = graph.num_images
         self.allowed = np.ones(n, bool) if allowed_images is None else allowed_images.copy()
         self.registered = np.zeros(n, dtype=bool)
@@ -131,12 +191,22 @@ class IncrementalMapper:
         cam = self.cameras[int(self.graph.image_camera[image])]
         return float(camera_models.focal_length(cam.model, cam.params))
 
+    def principal_point(self, camera: int) -> list[float]:
+        cam = self.cameras[camera]
+        return [float(cam.params[k]) for k in camera_models.principal_point_indices(cam.model)]
+
     def centers(self) -> np.ndarray:
         return -np.einsum("nji,nj->ni", self.R, self.t)
 
     @property
     def num_registered(self) -> int:
         return int(self.registered.sum())
+
+    def num_visible_points(self) -> np.ndarray:
+        """Per image, how many triangulated points it observes (registered or not)."""
+        tr = self.graph.tracks
+        seen = self.triangulated[tr.elem_track] & self.elem_valid
+        return np.bincount(tr.elem_image[seen], minlength=self.graph.num_images)
 
     # --- initial pair ---------------------------------------------------------------------
     def find_initial_pairs(self) -> list[tuple[int, int]]:
@@ -165,8 +235,8 @@ class IncrementalMapper:
                 continue
             calibrated = all(self.graph.known_intrinsics[int(self.graph.image_camera[k])]
                              for k in (i, j))
-            # Angle helps up to ~15 deg; beyond that matches, not geometry, limit accuracy.
-            quality = n * min(angle if np.isfinite(angle) else o.init_min_tri_angle, 15.0)
+            quality = n * min(angle if np.isfinite(angle) else o.init_min_tri_angle,
+                              INITIAL_PAIR_MAX_USEFUL_ANGLE_DEG)
             candidates.append((planar, not calibrated, -quality, i, j))
         return [(i, j) for *_, i, j in sorted(candidates)]
 
@@ -226,11 +296,11 @@ class IncrementalMapper:
         element of a point with a large error is rejected and the point re-triangulated, up
         to twice."""
         tr = self.graph.tracks
-        o = self.options
+        limits = self.point_filter
         todo = np.zeros(tr.num_tracks, dtype=bool)
         todo[tracks] = True
         todo &= ~self.triangulated
-        for _ in range(3):
+        for _ in range(TRIANGULATION_ROUNDS):
             elems = np.flatnonzero(todo[tr.elem_track] & self.registered[tr.elem_image]
                                    & self.elem_valid)
             counts = np.bincount(tr.elem_track[elems], minlength=tr.num_tracks)
@@ -245,7 +315,7 @@ class IncrementalMapper:
             X = refine_points(X, local, self.R[img], self.t[img], self.elem_y[elems])
             self.xyz[track_ids] = X
             err = self.reprojection_errors(elems)
-            bad = ~(err <= o.max_reproj_error)
+            bad = ~(err <= limits.max_reproj_error)
             if not bad.any():
                 break
             # One wrong element spoils the whole point: reject only the worst of each point
@@ -256,9 +326,9 @@ class IncrementalMapper:
         depth_ok = point_depths(X, local, self.R[img], self.t[img]) > 0
         all_front = np.bincount(local, weights=~depth_ok, minlength=len(track_ids)) == 0
         angle = max_triangulation_angle(X, local, self.centers()[img])
-        good = all_front & (angle >= o.min_tri_angle)
+        good = all_front & (angle >= limits.min_tri_angle)
         err = self.reprojection_errors(elems)
-        good &= np.bincount(local, weights=err > o.max_reproj_error,
+        good &= np.bincount(local, weights=err > limits.max_reproj_error,
                             minlength=len(track_ids)) == 0
         self.triangulated[track_ids[good]] = True
         return int(good.sum())
@@ -270,7 +340,7 @@ class IncrementalMapper:
         mine = np.flatnonzero((tr.elem_image == image) & self.elem_valid)
         cont = mine[self.triangulated[tr.elem_track[mine]]]
         err = self.reprojection_errors(cont)
-        self.elem_valid[cont[err > self.options.max_reproj_error]] = False
+        self.elem_valid[cont[err > self.point_filter.max_reproj_error]] = False
         new_tracks = tr.elem_track[mine[~self.triangulated[tr.elem_track[mine]]]]
         return self.triangulate_tracks(new_tracks)
 
@@ -306,7 +376,7 @@ class IncrementalMapper:
                          for c in self.graph.image_camera], np.float64)[img]
         counts = np.bincount(img, minlength=self.graph.num_images)
         score = np.zeros(self.graph.num_images)
-        for level in range(1, 7):
+        for level in range(1, VISIBILITY_PYRAMID_LEVELS + 1):
             cells = 2**level
             cx = np.clip((xy[:, 0] / size[:, 0] * cells).astype(np.int64), 0, cells - 1)
             cy = np.clip((xy[:, 1] / size[:, 1] * cells).astype(np.int64), 0, cells - 1)
@@ -350,14 +420,12 @@ class IncrementalMapper:
             # The image's own camera, with only a prior focal: refine it with the pose.
             free = np.zeros(self.graph.num_images, bool)
             free[image] = True
-            self._bundle_adjust(elems[inliers], free, refine_intrinsics=True, fix_points=True,
-                                focal_only=True)
+            self._bundle_adjust(elems[inliers], AdjustmentConfig(
+                free, refine_intrinsics=True, focal_only=True, fixed_points=True))
         self.registered[image] = True
         return True
 
-    def confirmed_by_two_view(self, image: int, R: np.ndarray, t: np.ndarray,
-                              max_rotation_deg: float = 2.0,
-                              max_direction_deg: float = 10.0) -> bool:
+    def confirmed_by_two_view(self, image: int, R: np.ndarray, t: np.ndarray) -> bool:
         """Whether a pose agrees with the verified relative pose of a pair with a registered
         image: a weak PnP (few 2D-3D inliers across a weak link of the view graph) is trusted
         when two independent estimates agree."""
@@ -377,11 +445,10 @@ class IncrementalMapper:
                 R_rel_model = R @ self.R[other].T
                 baseline = self.R[other] @ (C - self.centers()[other])
                 baseline_pair = -p.R.T @ p.t
-            cos_r = (np.trace(R_rel_model @ p.R.T) - 1) / 2
-            rot_deg = np.degrees(np.arccos(np.clip(cos_r, -1, 1)))
+            rot_deg = rotation_angle_deg(R_rel_model, p.R)
             cos_d = baseline @ baseline_pair / max(np.linalg.norm(baseline), 1e-300)
             dir_deg = np.degrees(np.arccos(np.clip(cos_d, -1, 1)))
-            if rot_deg < max_rotation_deg and dir_deg < max_direction_deg:
+            if rot_deg < TWO_VIEW_MAX_ROTATION_DEG and dir_deg < TWO_VIEW_MAX_DIRECTION_DEG:
                 return True
         return False
 
@@ -406,24 +473,24 @@ class IncrementalMapper:
         free[image] = True
         local_tracks = np.zeros(tr.num_tracks, bool)
         local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
-        summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]], free,
-                                      refine_intrinsics=False,
+        summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]],
+                                      AdjustmentConfig(free),
                                       max_iterations=LOCAL_BA_MAX_ITERATIONS,
                                       function_tolerance=LOCAL_BA_FUNCTION_TOLERANCE)
         self.stats.local_ba += 1
         self.filter_observations(np.flatnonzero(local_tracks))
         return summary
 
-    def adjust_global_bundle(self, loss_scale: float | None = None) -> dict[str, Any] | None:
+    def adjust_global_bundle(self) -> dict[str, Any] | None:
         """Adjust every registered image and point; intrinsics as the options say."""
-        free = self._free_for_global()
-        refine = self.num_registered >= 3
-        summary = self._bundle_adjust(self.observations(), free, refine_intrinsics=refine,
-                                      loss_scale=loss_scale)
+        config = AdjustmentConfig(
+            self._free_for_global(),
+            refine_intrinsics=self.num_registered >= MIN_IMAGES_TO_REFINE_INTRINSICS)
+        summary = self._bundle_adjust(self.observations(), config)
         self.num_reg_at_last_global_ba = self.num_registered
         if summary is not None:
             self.stats.global_ba.append(summary)
-        self.filter_observations(np.flatnonzero(self.triangulated))
+        self.filter_points()
         return summary
 
     def _free_for_global(self) -> np.ndarray:
@@ -449,8 +516,8 @@ class IncrementalMapper:
         result: dict[str, Any] = {"max_std_px": max_std, "cameras": {}}
         if not candidates or len(obs) == 0:
             return result
-        problem, _, _, cam_ids = self._ba_problem(obs, free, True,
-                                                  principal_point_cameras=candidates)
+        problem, _, _, cam_ids = self._ba_problem(obs, AdjustmentConfig(
+            free, refine_intrinsics=True, principal_point_cameras=frozenset(candidates)))
         ba = self.ba_options
         steps, stds = intrinsics_step_and_std(problem, BAOptions(loss=ba.loss,
                                                                  loss_scale=ba.loss_scale))
@@ -471,19 +538,19 @@ class IncrementalMapper:
     def needs_global_bundle(self) -> bool:
         last = max(self.num_reg_at_last_global_ba, 1)
         return self.num_registered >= last * (1 + self.options.global_ba_growth) + 1 \
-            or self.num_registered <= 5
+            or self.num_registered <= GLOBAL_BA_EVERY_IMAGE_UP_TO
 
-    def _bundle_adjust(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
-                       loss_scale: float | None = None, max_iterations: int | None = None,
-                       fix_points: bool = False, focal_only: bool = False,
-                       function_tolerance: float = 1e-6) -> dict[str, Any] | None:
+    def _bundle_adjust(self, obs: np.ndarray, config: AdjustmentConfig,
+                       max_iterations: int | None = None,
+                       function_tolerance: float = GLOBAL_BA_FUNCTION_TOLERANCE
+                       ) -> dict[str, Any] | None:
+        """Adjust the observations ``obs`` as ``config`` says and take the result back."""
         if len(obs) == 0:
             return None
-        problem, img_ids, trk_ids, cam_ids = self._ba_problem(
-            obs, free_images, refine_intrinsics, fix_points, focal_only)
+        problem, img_ids, trk_ids, cam_ids = self._ba_problem(obs, config)
         ba = self.ba_options
         summary = bundle_adjust(problem, BAOptions(
-            loss=ba.loss, loss_scale=loss_scale or ba.loss_scale,
+            loss=ba.loss, loss_scale=ba.loss_scale,
             max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations),
             function_tolerance=function_tolerance))
         self.R[img_ids], self.t[img_ids] = problem.R, problem.t
@@ -494,35 +561,34 @@ class IncrementalMapper:
             self._normalize_elements()
         return summary.as_dict()
 
-    def _ba_problem(self, obs: np.ndarray, free_images: np.ndarray, refine_intrinsics: bool,
-                    fix_points: bool = False, focal_only: bool = False,
-                    principal_point_cameras: set[int] | frozenset = frozenset()
+    def _refined_params(self, camera: int, config: AdjustmentConfig) -> np.ndarray:
+        """Indices of the camera's parameters that an adjustment with ``config`` refines."""
+        ba = self.ba_options
+        known = self.graph.known_intrinsics[camera] and not ba.refine_intrinsics
+        if not config.refine_intrinsics or known:
+            return np.zeros(0, np.int64)
+        model = self.cameras[camera].model
+        pp_cameras = self.principal_point_cameras | config.principal_point_cameras
+        idx = []
+        if ba.refine_focal or config.focal_only:
+            idx += list(camera_models.focal_indices(model))
+        if (ba.refine_principal_point or camera in pp_cameras) and not config.focal_only:
+            idx += list(camera_models.principal_point_indices(model))
+        if ba.refine_distortion and not config.focal_only:
+            idx += list(camera_models.distortion_indices(model))
+        return np.array(sorted(idx), np.int64)
+
+    def _ba_problem(self, obs: np.ndarray, config: AdjustmentConfig
                     ) -> tuple[BAProblem, np.ndarray, np.ndarray, list[int]]:
-        """The adjustment of the observations ``obs``, with the image, track and camera ids
-        of its images, points and cameras. Principal points are refined for the cameras of
-        ``principal_point_cameras`` and ``self.principal_point_cameras`` (or every prior's,
-        by the options)."""
+        """The adjustment of the observations ``obs`` as ``config`` says, with the image,
+        track and camera ids of its images, points and cameras."""
         tr = self.graph.tracks
+        free_images = config.free_images
         img_ids, obs_img = np.unique(tr.elem_image[obs], return_inverse=True)
         trk_ids, obs_pt = np.unique(tr.elem_track[obs], return_inverse=True)
         cam_ids = sorted({int(self.graph.image_camera[i]) for i in img_ids})
         cam_index = {c: k for k, c in enumerate(cam_ids)}
-        pp_cameras = self.principal_point_cameras | set(principal_point_cameras)
-        refine_params = []
-        for c in cam_ids:
-            cam = self.cameras[c]
-            known = self.graph.known_intrinsics[c] and not self.ba_options.refine_intrinsics
-            if not refine_intrinsics or known:
-                refine_params.append(np.zeros(0, np.int64))
-                continue
-            idx = []
-            if self.ba_options.refine_focal or focal_only:
-                idx += list(camera_models.focal_indices(cam.model))
-            if (self.ba_options.refine_principal_point or c in pp_cameras) and not focal_only:
-                idx += list(camera_models.principal_point_indices(cam.model))
-            if self.ba_options.refine_distortion and not focal_only:
-                idx += list(camera_models.distortion_indices(cam.model))
-            refine_params.append(np.array(sorted(idx), np.int64))
+        refine_params = [self._refined_params(c, config) for c in cam_ids]
         fixed_scale_image, fixed_scale_coord = -1, 0
         if self.gauge is not None and free_images[self.gauge[1]] and \
                 not free_images[self.gauge[0]] and self.gauge[1] in img_ids:
@@ -537,7 +603,7 @@ class IncrementalMapper:
             points=self.xyz[trk_ids].copy(),
             obs_image=obs_img, obs_point=obs_pt, obs_xy=self.elem_xy[obs],
             fixed_images=~free_images[img_ids],
-            fixed_points=np.ones(len(trk_ids), bool) if fix_points else None,
+            fixed_points=np.ones(len(trk_ids), bool) if config.fixed_points else None,
             refine_params=refine_params,
             fixed_scale_image=fixed_scale_image, fixed_scale_coord=fixed_scale_coord)
         return problem, img_ids, trk_ids, cam_ids
@@ -550,7 +616,7 @@ class IncrementalMapper:
         obs = self.observations()
         obs = obs[np.isin(tr.elem_track[obs], tracks)]
         err = self.reprojection_errors(obs)
-        bad = ~(err <= self.options.max_reproj_error)
+        bad = ~(err <= self.point_filter.max_reproj_error)
         self.elem_valid[obs[bad]] = False
         obs = obs[~bad]
         counts = np.bincount(tr.elem_track[obs], minlength=tr.num_tracks)
@@ -558,20 +624,24 @@ class IncrementalMapper:
         self.triangulated[lost] = False
         keep = np.asarray(tracks)[counts[tracks] >= 2]
         angles = self._track_angles(keep) if len(keep) else np.zeros(0)
-        self.triangulated[keep[angles < self.options.min_tri_angle]] = False
+        self.triangulated[keep[angles < self.point_filter.min_tri_angle]] = False
         return int(bad.sum())
 
+    def filter_points(self) -> int:
+        """Filter the observations of every triangulated point (COLMAP's FilterPoints)."""
+        return self.filter_observations(np.flatnonzero(self.triangulated))
+
     # --- merging -------------------------------------------------------------------------
-    def merge_model(self, other: IncrementalMapper, min_common_points: int = 10) -> bool:
+    def merge_model(self, other: IncrementalMapper) -> bool:
         """Bring another model of the same graph into this one's frame, through the tracks
         both triangulated (a robust similarity on their 3D points), and take its images and
         points. Returns False, changing nothing, when too few common points agree."""
         common = np.flatnonzero(self.triangulated & other.triangulated)
-        if len(common) < min_common_points:
+        if len(common) < MERGE_MIN_COMMON_POINTS:
             return False
         s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
                                         seed=self.options.seed)
-        if inliers.sum() < max(min_common_points, 0.5 * len(common)):
+        if inliers.sum() < max(MERGE_MIN_COMMON_POINTS, MERGE_MIN_INLIER_RATIO * len(common)):
             return False
         # X_self = s R X_other + t, so x_cam = s (R_o R^T) (X_self - t) / s + s t_o.
         new_images = other.registered & ~self.registered
@@ -584,7 +654,7 @@ class IncrementalMapper:
         self.triangulated |= new_tracks
         self.elem_valid &= other.elem_valid
         self.stats.merged_models += 1
-        self.filter_observations(np.flatnonzero(self.triangulated))
+        self.filter_points()
         self.adjust_global_bundle()
         self.retriangulate()
         return True

@@ -11,47 +11,35 @@ from ..errors import SfmError
 from ..io.colmap_model import write_model
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
-from ..sfm.incremental_mapper import IncrementalMapper
+from ..sfm.incremental_pipeline import initialize_model
 from ..workspace import Workspace
 from .common import DEFAULT_CONTEXT, StageContext, Timer
-
-MAX_INITIAL_PAIR_TRIALS = 20  # candidate pairs tried, best first, before giving up
-
-
-def initialize(mapper: IncrementalMapper) -> tuple[int, int] | None:
-    """Register the best initial pair that survives its checks; None if none does."""
-    for i, j in mapper.find_initial_pairs()[:MAX_INITIAL_PAIR_TRIALS]:
-        if mapper.register_initial_pair(i, j):
-            return i, j
-    return None
 
 
 def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
     output = ctx.output or ws.bootstrap_dir
     with timer("load"):
-        graph = load_correspondence_graph(ws)
-    mapper = IncrementalMapper(graph, opts.mapper, opts.bundle_adjust)
-    candidates = len(mapper.find_initial_pairs())
+        graph = load_correspondence_graph(ws, ctx.graphs)
     with timer("initialize"):
-        pair = initialize(mapper)
-    if pair is None:
+        initial = initialize_model(graph, opts)
+    if initial.pair is None:
         raise SfmError(
             f"{ws.matches_path}: no image pair is a good initial pair (needs "
             f">= {opts.mapper.init_min_inliers} inliers and a median triangulation angle >= "
             f"{opts.mapper.init_min_tri_angle} deg, which a pure rotation does not have); "
             f"{len(graph.pairs)} verified pairs. The images may have no baseline or too little "
             "overlap; try lowering mapper.init_min_inliers or init_min_tri_angle")
-    rec = mapper.to_reconstruction()
+    rec = initial.mapper.to_reconstruction()
     with timer("write"):
         write_model(rec, output, text=ctx.text)
     report = {
         "timings": timer.seconds,
         "counts": {"images": graph.num_images, "verified_pairs": len(graph.pairs),
                    "tracks": graph.tracks.num_tracks, "points": rec.num_points,
-                   "candidate_pairs": candidates},
-        "initial_pair": list(mapper.stats.initial_pair or ()),
-        "bundle_adjustment": mapper.stats.global_ba,
+                   "candidate_pairs": initial.candidate_pairs},
+        "initial_pair": list(initial.mapper.stats.initial_pair or ()),
+        "bundle_adjustment": initial.mapper.stats.global_ba,
         "output": str(output),
         "options": opts.as_dict(),
     }

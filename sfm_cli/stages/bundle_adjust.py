@@ -10,17 +10,15 @@ largest, with colours sampled from the images at detection).
 
 from __future__ import annotations
 
-import copy
 import shutil
 from typing import Any
 
 from ..errors import SfmError
-from ..geometry.camera_models import principal_point_indices
 from ..io.colmap_model import read_model, write_model
 from ..io.ply import write_ply
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
-from ..sfm.incremental_mapper import IncrementalMapper
+from ..sfm.incremental_pipeline import adjust_final, final_point_filter, load_model
 from ..workspace import Workspace
 from .common import DEFAULT_CONTEXT, StageContext, Timer
 
@@ -34,32 +32,15 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     if not inputs:
         raise SfmError(f"{model_root}: holds no model folders 0/, 1/, ...: run `sfm register`")
     with timer("load"):
-        graph = load_correspondence_graph(ws)
-    # The final pass filters with the stage's own thresholds.
-    mapper_opts = copy.copy(opts.mapper)
-    mapper_opts.max_reproj_error = opts.bundle_adjust.filter_max_reproj_error
-    mapper_opts.min_tri_angle = opts.bundle_adjust.filter_min_tri_angle
+        graph = load_correspondence_graph(ws, ctx.graphs)
+    point_filter = final_point_filter(opts.bundle_adjust)
     models = []
     recs = []
     for path in inputs:
-        mapper = IncrementalMapper(graph, mapper_opts, opts.bundle_adjust)
         with timer("load"):
-            mapper.load_reconstruction(read_model(path))
+            mapper = load_model(graph, opts, read_model(path), point_filter)
         with timer("bundle_adjust"):
-            # Chosen before the first pass filters at the final threshold: a principal point
-            # still at the prior would lose the peripheral observations it spoils, and the one
-            # refined on the rest would be pulled towards the prior.
-            principal_points = None
-            if opts.bundle_adjust.principal_point_max_std > 0:
-                principal_points = mapper.select_principal_points(
-                    opts.bundle_adjust.principal_point_max_std)
-            first = mapper.adjust_global_bundle()
-            mapper.retriangulate()
-            second = mapper.adjust_global_bundle()
-            for c, entry in (principal_points or {}).get("cameras", {}).items():
-                if entry["refined"]:
-                    entry["principal_point"] = [float(mapper.cameras[c].params[k]) for k in
-                                                principal_point_indices(mapper.cameras[c].model)]
+            final = adjust_final(mapper, opts.bundle_adjust.principal_point_max_std)
         rec = mapper.to_reconstruction()
         recs.append(rec)
         models.append({"input": str(path), "images": len(rec.images), "points": rec.num_points,
@@ -67,7 +48,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
                        "mean_track_length": rec.mean_track_length(),
                        "mean_reprojection_error": float(rec.errors.mean()) if rec.num_points
                        else None,
-                       "passes": [first, second], "principal_points": principal_points})
+                       "passes": final.passes, "principal_points": final.principal_points})
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)

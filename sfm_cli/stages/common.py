@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..scene.correspondence_graph import GraphCache
+
 
 @dataclass(frozen=True)
 class StageContext:
@@ -27,6 +29,7 @@ class StageContext:
     output: Path | None = None   # where to write instead of the workspace's path
     text: bool = False           # write COLMAP's text format instead of binary
     progress: Any = None         # a rich Progress to add tasks to, or None
+    graphs: GraphCache | None = None  # graphs shared by the stages of one run, or None: read
 
 
 DEFAULT_CONTEXT = StageContext()  # the workspace's own paths, binary models, no progress

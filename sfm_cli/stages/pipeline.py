@@ -20,6 +20,7 @@ from ..errors import SfmError
 from ..io.files import newest_mtime
 from ..io.images import list_images
 from ..options import Options
+from ..scene.correspondence_graph import GraphCache
 from ..workspace import Workspace
 from . import bootstrap, bundle_adjust, detect, match, register, triangulate
 from .common import StageContext
@@ -96,19 +97,21 @@ def run(ws: Workspace, images: Path, opts: Options, force: bool = False,
     started = time.perf_counter()
     image_files = [images / name for name in list_images(images)]
     mapper = ["mapper", "bundle_adjust"]
+    # The four mapper stages load one correspondence graph; it is read once for all of them.
+    mapper_ctx = StageContext(text=text, graphs=GraphCache())
     steps = [
         (Step("detect", ["camera", "detect"], [images, *image_files], ws.features_path),
          lambda: detect.run(ws, opts, StageContext(images=images, progress=progress))),
         (Step("match", ["match"], [ws.features_path], ws.matches_path),
          lambda: match.run(ws, opts, StageContext(progress=progress))),
         (Step("bootstrap", mapper, [ws.features_path, ws.matches_path], ws.bootstrap_dir),
-         lambda: bootstrap.run(ws, opts, StageContext(text=text))),
+         lambda: bootstrap.run(ws, opts, mapper_ctx)),
         (Step("triangulate", mapper, [ws.bootstrap_dir], ws.triangulated_dir),
-         lambda: triangulate.run(ws, opts, StageContext(text=text))),
+         lambda: triangulate.run(ws, opts, mapper_ctx)),
         (Step("register", mapper, [ws.triangulated_dir], ws.registered_root),
-         lambda: register.run(ws, opts, StageContext(text=text))),
+         lambda: register.run(ws, opts, mapper_ctx)),
         (Step("bundle_adjust", mapper, [ws.registered_root], ws.sparse_root),
-         lambda: bundle_adjust.run(ws, opts, StageContext(text=text))),
+         lambda: bundle_adjust.run(ws, opts, mapper_ctx)),
     ]
     ran, skipped = [], []
     timings: dict[str, float] = {}

@@ -8,102 +8,17 @@ model, further models ``1/``, ``2/``, ... seeded with the bootstrap and triangul
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..io.colmap_model import write_model
+from ..io.colmap_model import read_model, write_model
 from ..options import Options
-from ..scene.correspondence_graph import CorrespondenceGraph
-from ..scene.tracks import connected_components
-from ..sfm.incremental_mapper import IncrementalMapper
+from ..scene.correspondence_graph import load_correspondence_graph
+from ..sfm.incremental_pipeline import load_model, reconstruct_all, unregistered_reasons
 from ..workspace import Workspace
-from .bootstrap import initialize
 from .common import DEFAULT_CONTEXT, StageContext, Timer
-from .triangulate import load_mapper, triangulate_all
-
-# An image that failed PnP is tried again once it sees this much more of the model.
-RETRY_GROWTH = 1.2
-
-
-def reconstruct(mapper: IncrementalMapper, on_register: Callable[[int], None] | None = None
-                ) -> None:
-    """Register images one at a time, best first: PnP, triangulation, local bundle
-    adjustment, and global adjustment with re-triangulation as the model grows. When no
-    image registers, a re-triangulation and global adjustment may make more points visible:
-    the loop goes on until a round registers nothing and adds no point."""
-    while True:
-        registered = _register_until_stuck(mapper, on_register)
-        added = mapper.retriangulate()
-        mapper.adjust_global_bundle()
-        if registered == 0 and added == 0:
-            break
-
-
-def _register_until_stuck(mapper: IncrementalMapper,
-                          on_register: Callable[[int], None] | None) -> int:
-    tr = mapper.graph.tracks
-    failed_at = np.zeros(mapper.graph.num_images)
-    registered = 0
-    while True:
-        sees = np.bincount(tr.elem_image[mapper.triangulated[tr.elem_track] & mapper.elem_valid],
-                           minlength=mapper.graph.num_images)
-        for image in mapper.find_next_images():
-            if failed_at[image] and sees[image] < RETRY_GROWTH * failed_at[image]:
-                continue
-            if mapper.register_next_image(image):
-                registered += 1
-                mapper.triangulate_image(image)
-                mapper.adjust_local_bundle(image)
-                if mapper.needs_global_bundle():
-                    mapper.adjust_global_bundle()
-                    mapper.retriangulate()
-                if on_register:
-                    on_register(image)
-                break
-            failed_at[image] = max(sees[image], 1)
-        else:
-            return registered
-
-
-def seed_further_model(graph: CorrespondenceGraph, opts: Options,
-                       seed_images: np.ndarray) -> IncrementalMapper | None:
-    """A new model whose initial pair is among ``seed_images`` (those no model holds yet);
-    it may then grow into any image. None if no pair initialises."""
-    mapper = IncrementalMapper(graph, opts.mapper, opts.bundle_adjust, seed_images)
-    if initialize(mapper) is None:
-        return None
-    triangulate_all(mapper)
-    mapper.allowed[:] = True
-    return mapper
-
-
-def reconstruct_all(first: IncrementalMapper, opts: Options,
-                    on_register: Callable[[int], None] | None = None
-                    ) -> list[IncrementalMapper]:
-    """Grow the first model; then seed further models from the images left out, grow them,
-    and merge each into an earlier model when they share enough points (the merged model
-    then grows again). Returns the models, largest first."""
-    reconstruct(first, on_register)
-    models = [first]
-    in_model = first.registered.copy()
-    for _ in range(opts.mapper.max_models * 2):
-        further = seed_further_model(first.graph, opts, ~in_model)
-        if further is None:
-            break
-        reconstruct(further, on_register)
-        in_model |= further.registered
-        target = next((m for m in models if m.merge_model(further)), None)
-        if target is not None:
-            reconstruct(target, on_register)
-            in_model |= target.registered
-        elif further.num_registered >= opts.mapper.min_model_size:
-            models.append(further)
-            if len(models) >= opts.mapper.max_models:
-                break
-    return sorted(models, key=lambda m: -m.num_registered)
 
 
 def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
@@ -115,8 +30,9 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         task = ctx.progress.add_task("registering images", total=None)
         on_register = lambda _: ctx.progress.advance(task)  # noqa: E731
     with timer("load"):
-        mapper, _ = load_mapper(ws, opts, model, "triangulate")
-        graph = mapper.graph
+        rec_in = read_model(ws.require(model, "triangulate"))
+        graph = load_correspondence_graph(ws, ctx.graphs)
+        mapper = load_model(graph, opts, rec_in)
     with timer("register"):
         mappers = reconstruct_all(mapper, opts, on_register)
     with timer("write"):
@@ -151,32 +67,6 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     }
     ws.write_report("register", report)
     return report
-
-
-def unregistered_reasons(graph: CorrespondenceGraph, registered: np.ndarray,
-                         pnp_failures: dict[str, int], min_model_size: int) -> dict[str, str]:
-    """Why each image is in no model, for the report: a name -> a short explanation."""
-    n = graph.num_images
-    ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
-    group = connected_components(n, ij[:, 0], ij[:, 1])
-    degree = np.bincount(ij.ravel(), minlength=n)
-    reasons = {}
-    for i in np.flatnonzero(~registered):
-        name = graph.names[i]
-        members = group == group[i]
-        if degree[i] == 0:
-            reasons[name] = "no verified pair with any other image"
-        elif not registered[members].any():
-            size = int(members.sum())
-            reasons[name] = (f"its group of {size} images connected by verified pairs "
-                             "shares none with the models"
-                             + (f" and is smaller than min_model_size={min_model_size}"
-                                if size < min_model_size else " and made no model"))
-        elif name in pnp_failures:
-            reasons[name] = f"PnP failed ({pnp_failures[name]} tries)"
-        else:
-            reasons[name] = "too few of its matches are triangulated points of a model"
-    return reasons
 
 
 def unregistered_message(report: dict[str, Any], report_path: Path) -> str | None:
