@@ -79,8 +79,8 @@ _DENSE_COUPLING_MAX_ENTRIES = 25_000_000
 
 
 def _sparse():
-    """scipy.sparse (with its linalg), imported for the first sparse problem only: the import
-    costs 0.15 s, which every command paid when it was at the top."""
+    """scipy.sparse (with its linalg), imported for the first sparse problem only: at the top,
+    every command paid for the import (measured in docs/DECISIONS.md)."""
     import scipy.sparse
     import scipy.sparse.linalg
 
@@ -752,32 +752,29 @@ def bundle_adjust(problem: BAProblem, options: BAOptions | None = None) -> BASum
     residuals = _residuals(state, lay)
     initial_cost, initial_rmse = _cost(residuals, options), _rmse(residuals)
     num_parameters = lay.num_cols + 3 * lay.num_free_points
-
-    def summary(cost: float, iterations: int, termination: str) -> BASummary:
-        _write_back(problem, state)
-        return BASummary(initial_cost, cost, initial_rmse, _rmse(_residuals(state, lay)),
-                         iterations, time.perf_counter() - start, termination,
-                         len(lay.obs_image), num_parameters)
-
     if num_parameters == 0 or len(lay.obs_image) == 0:
-        return summary(initial_cost, 0, "nothing to optimise")
+        cost, iterations, termination = initial_cost, 0, "nothing to optimise"
+    else:
+        state, cost, iterations, termination = _levenberg_marquardt(state, lay, options)
+    _write_back(problem, state)
+    return BASummary(initial_cost, cost, initial_rmse, _rmse(_residuals(state, lay)),
+                     iterations, time.perf_counter() - start, termination,
+                     len(lay.obs_image), num_parameters)
+
+
+def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
+                         ) -> tuple[_State, float, int, str]:
+    """Ceres' trust-region loop from ``state``: the final state, its cost, the iterations
+    and the termination reason."""
     lin = _linearize(state, lay, options)
     if lin.gradient_max_norm() <= options.gradient_tolerance:
-        return summary(lin.cost, 0, "gradient tolerance")
-
+        return state, lin.cost, 0, "gradient tolerance"
     radius, decrease_factor = _INITIAL_RADIUS, 2.0
     for iteration in range(1, options.max_iterations + 1):
-        try:
-            delta_cams, delta_points = _solve(lin, lay, 1.0 / radius)
-            model_change = _model_cost_change(lin, lay, delta_cams, delta_points)
-            candidate = state.plus(lay, delta_cams, delta_points)
-            candidate_cost = _cost(_residuals(candidate, lay), options)
-            valid = np.isfinite(candidate_cost) and model_change > 0.0
-        except np.linalg.LinAlgError:
-            valid = False
-        if valid:
+        trial = _trial_step(state, lin, lay, radius, options)
+        if trial is not None:
+            candidate, candidate_cost, model_change, step_norm = trial
             cost_change = lin.cost - candidate_cost
-            step_norm = np.sqrt(np.sum(delta_cams**2) + np.sum(delta_points[:, :-1] ** 2))
             converged = None
             if step_norm <= options.parameter_tolerance * (state.norm(lay)
                                                            + options.parameter_tolerance):
@@ -787,8 +784,8 @@ def bundle_adjust(problem: BAProblem, options: BAOptions | None = None) -> BASum
             if converged:
                 # Ceres stops at the current point; a step that lowers the cost is kept.
                 if cost_change > 0.0:
-                    state, lin.cost = candidate, candidate_cost
-                return summary(lin.cost, iteration, converged)
+                    return candidate, candidate_cost, iteration, converged
+                return state, lin.cost, iteration, converged
             relative_decrease = cost_change / model_change
             if relative_decrease > _MIN_RELATIVE_DECREASE:
                 state = candidate
@@ -797,13 +794,30 @@ def bundle_adjust(problem: BAProblem, options: BAOptions | None = None) -> BASum
                 decrease_factor = 2.0
                 lin = _linearize(state, lay, options)
                 if lin.gradient_max_norm() <= options.gradient_tolerance:
-                    return summary(lin.cost, iteration, "gradient tolerance")
+                    return state, lin.cost, iteration, "gradient tolerance"
                 continue
         radius /= decrease_factor
         decrease_factor *= 2.0
         if radius < _MIN_RADIUS:
-            return summary(lin.cost, iteration, "trust region radius below its minimum")
-    return summary(lin.cost, options.max_iterations, "max iterations")
+            return state, lin.cost, iteration, "trust region radius below its minimum"
+    return state, lin.cost, options.max_iterations, "max iterations"
+
+
+def _trial_step(state: _State, lin: _Linearization, lay: _Layout, radius: float,
+                options: BAOptions) -> tuple[_State, float, float, float] | None:
+    """The damped step at this trust radius: the state it leads to, that state's cost, the
+    decrease the linear model predicts and the step's norm; None for an unusable step."""
+    try:
+        delta_cams, delta_points = _solve(lin, lay, 1.0 / radius)
+        model_change = _model_cost_change(lin, lay, delta_cams, delta_points)
+        candidate = state.plus(lay, delta_cams, delta_points)
+        candidate_cost = _cost(_residuals(candidate, lay), options)
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.isfinite(candidate_cost) and model_change > 0.0):
+        return None
+    step_norm = np.sqrt(np.sum(delta_cams**2) + np.sum(delta_points[:, :-1] ** 2))
+    return candidate, candidate_cost, model_change, step_norm
 
 
 def intrinsics_std(problem: BAProblem, options: BAOptions | None = None) -> list[np.ndarray]:
