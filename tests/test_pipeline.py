@@ -14,6 +14,8 @@ import pytest
 
 from sfm_cli.evaluation import evaluate_poses, read_gt
 from sfm_cli.io.colmap_model import read_model
+from sfm_cli.scene.correspondence_graph import GraphCache, load_correspondence_graph
+from sfm_cli.workspace import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data"
@@ -85,6 +87,23 @@ def test_a_second_run_skips_every_stage(sample_ws):
     report = json.loads((sample_ws / "reports" / "run.json").read_text())
     assert report["ran"] == [], proc.stderr
     assert (sample_ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns == before
+
+
+def test_a_graph_cache_reads_the_graph_once_until_a_file_changes(sample_ws, tmp_path):
+    """What `sfm run` passes to its four mapper stages; without a cache every load reads."""
+    for name in ("features.h5", "matches.h5"):
+        shutil.copy2(sample_ws / name, tmp_path / name)
+    ws = Workspace(tmp_path)
+    graphs = GraphCache()
+    graph = load_correspondence_graph(ws, graphs)
+    assert load_correspondence_graph(ws, graphs) is graph
+    assert not graph.keypoints[0].flags.writeable  # shared by the stages: read-only
+    uncached = load_correspondence_graph(ws)
+    assert uncached is not graph and len(uncached.pairs) == len(graph.pairs)
+    stat = ws.matches_path.stat()
+    os.utime(ws.matches_path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))
+    reread = load_correspondence_graph(ws, graphs)
+    assert reread is not graph and len(reread.pairs) == len(graph.pairs)
 
 
 def test_info_and_export(sample_ws, tmp_path):
