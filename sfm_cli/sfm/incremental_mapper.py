@@ -502,13 +502,12 @@ class IncrementalMapper:
 
     def select_principal_points(self, max_std: float) -> dict[str, Any]:
         """Choose the prior (not known) cameras whose principal point the next adjustments
-        refine: those the data determine, both coordinates' standard deviation (points
-        marginalised, at the current model) at most ``max_std`` px, and that the data would
-        move significantly, by at least PRINCIPAL_POINT_MIN_SIGNIFICANCE of those standard
-        deviations in one coordinate. A wide field of view over a deep scene pins it down
-        (Strecha's 3072 x 2048: 0.3-0.9 px, moved by ~20 px); a narrow one cannot tell it
-        from a rotation (templeSparseRing: 7-13 px); and a principal point at the image
-        centre (sample_data's) moves within its noise: both stay put."""
+        refine: those the data determine (both coordinates' standard deviation, points
+        marginalised, at most ``max_std`` px) and would move by at least
+        PRINCIPAL_POINT_MIN_SIGNIFICANCE of those standard deviations in one coordinate."""
+        # A wide field of view over a deep scene pins the principal point down; a narrow one
+        # cannot tell it from a rotation, and one at the image centre moves within its noise:
+        # those two stay put (the measured deviations are in docs/DECISIONS.md).
         candidates = {c for c in self.cameras
                       if not self.graph.known_intrinsics[c]} - self.principal_point_cameras
         free = self._free_for_global()
