@@ -14,9 +14,10 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..scene.correspondence_graph import GraphCache
+if TYPE_CHECKING:  # the stages that load a graph import it; detect and match need not
+    from ..scene.correspondence_graph import GraphCache
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,7 @@ class StageContext:
     output: Path | None = None   # where to write instead of the workspace's path
     text: bool = False           # write COLMAP's text format instead of binary
     progress: Any = None         # a rich Progress to add tasks to, or None
-    graphs: GraphCache | None = None  # graphs shared by the stages of one run, or None: read
+    graphs: GraphCache | None = None  # one graph for the stages of a run; None: each reads
 
 
 DEFAULT_CONTEXT = StageContext()  # the workspace's own paths, binary models, no progress

@@ -1,4 +1,5 @@
-"""Stage `register`: the incremental loop, until no further image can be registered.
+"""Stage `register`: the incremental loop (``sfm.incremental_pipeline.reconstruct_all``),
+until no further image can be registered.
 
 Reads ``stages/triangulated/`` with ``features.h5`` and ``matches.h5``; writes
 ``stages/registered/0/`` and, when a connected group of images could not join the first
