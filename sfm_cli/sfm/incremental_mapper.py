@@ -55,8 +55,8 @@ GLOBAL_BA_FUNCTION_TOLERANCE = 1e-6
 # it globally, whatever global_ba_growth says.
 GLOBAL_BA_EVERY_IMAGE_UP_TO = 5
 
-# Intrinsics are refined once this many images are registered: two views cannot tell a
-# focal length from the depth of the scene.
+# Intrinsics are refined once this many images are registered: a two-view model
+# determines a focal length poorly.
 MIN_IMAGES_TO_REFINE_INTRINSICS = 3
 
 # A prior's principal point is refined only when the data would move it by this many of its
@@ -71,8 +71,8 @@ INITIAL_PAIR_MAX_USEFUL_ANGLE_DEG = 15.0
 # triangulated again from the rest, up to twice.
 TRIANGULATION_ROUNDS = 3
 
-# Levels of the visibility pyramid that scores the next images (2 x 2 up to 64 x 64 cells),
-# COLMAP's default.
+# Levels of the visibility pyramid (COLMAP's) that scores the next images: grids of 2 x 2 up
+# to 64 x 64 cells, so that the finest level still tells a spread from a cluster.
 VISIBILITY_PYRAMID_LEVELS = 6
 
 # A weak PnP pose is trusted when it agrees with a verified two-view pose this well: the
