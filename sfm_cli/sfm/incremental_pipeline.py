@@ -4,7 +4,7 @@ calls one part of it.
 
     first = initialize_model(graph, opts).mapper        # sfm bootstrap
     triangulate_all(first)                              # sfm triangulate
-    models = reconstruct_all(first, opts)               # sfm register, largest first
+    models = reconstruct_all(first, opts).mappers       # sfm register, largest first
     final = load_model(graph, opts, models[0].to_reconstruction(),
                        final_point_filter(opts.bundle_adjust))
     adjust_final(final, opts.bundle_adjust.principal_point_max_std)  # sfm bundle-adjust
@@ -37,6 +37,16 @@ class InitialModel:
     mapper: IncrementalMapper
     candidate_pairs: int               # initial pairs the graph offers
     pair: tuple[int, int] | None       # the one registered; None if every candidate failed
+
+
+@dataclass(frozen=True)
+class Models:
+    """The models grown from one graph, and what they leave out."""
+
+    mappers: list[IncrementalMapper]      # largest first
+    registered: np.ndarray                # (I,) bool: the image is in a model
+    pnp_failures: dict[str, int]          # image name -> failed PnP tries, over the models
+    unregistered_reasons: dict[str, str]  # image name -> why it is in no model
 
 
 @dataclass(frozen=True)
@@ -128,11 +138,23 @@ def seed_further_model(graph: CorrespondenceGraph, opts: Options,
 
 
 def reconstruct_all(first: IncrementalMapper, opts: Options,
-                    on_register: Callable[[int], None] | None = None
-                    ) -> list[IncrementalMapper]:
+                    on_register: Callable[[int], None] | None = None) -> Models:
     """Grow the first model; then seed further models from the images left out, grow them,
     and merge each into an earlier model when they share enough points (the merged model
-    then grows again). Returns the models, largest first."""
+    then grows again)."""
+    mappers = _grow_and_merge(first, opts, on_register)
+    registered = np.zeros(first.graph.num_images, bool)
+    for m in mappers:
+        registered |= m.registered
+    pnp_failures = {k: v for m in mappers for k, v in m.stats.pnp_failures.items()}
+    return Models(mappers, registered, pnp_failures,
+                  unregistered_reasons(first.graph, registered, pnp_failures,
+                                       opts.mapper.min_model_size))
+
+
+def _grow_and_merge(first: IncrementalMapper, opts: Options,
+                    on_register: Callable[[int], None] | None) -> list[IncrementalMapper]:
+    """The models of reconstruct_all, largest first."""
     reconstruct(first, on_register)
     models = [first]
     in_model = first.registered.copy()

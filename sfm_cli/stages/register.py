@@ -12,12 +12,10 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..io.colmap_model import read_model, write_model
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
-from ..sfm.incremental_pipeline import load_model, reconstruct_all, unregistered_reasons
+from ..sfm.incremental_pipeline import load_model, reconstruct_all
 from ..workspace import Workspace
 from .common import DEFAULT_CONTEXT, StageContext, Timer
 
@@ -35,12 +33,12 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         graph = load_correspondence_graph(ws, ctx.graphs)
         mapper = load_model(graph, opts, rec_in)
     with timer("register"):
-        mappers = reconstruct_all(mapper, opts, on_register)
+        result = reconstruct_all(mapper, opts, on_register)
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)
         models = []
-        for k, m in enumerate(mappers):
+        for k, m in enumerate(result.mappers):
             rec = m.to_reconstruction()
             write_model(rec, output_root / str(k), text=ctx.text)
             models.append({"images": len(rec.images), "points": rec.num_points,
@@ -49,20 +47,17 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
                            "local_ba": m.stats.local_ba, "global_ba": len(m.stats.global_ba),
                            "merged_models": m.stats.merged_models,
                            "last_global_ba": (m.stats.global_ba or [None])[-1]})
-    registered = np.zeros(graph.num_images, bool)
-    for m in mappers:
-        registered |= m.registered
-    pnp_failures = {k: v for m in mappers for k, v in m.stats.pnp_failures.items()}
+    registered = result.registered
     report = {
         "timings": timer.seconds,
         "counts": {"images": graph.num_images, "registered": int(registered.sum()),
-                   "unregistered": int((~registered).sum()), "models": len(mappers)},
+                   "unregistered": int((~registered).sum()), "models": len(result.mappers)},
         "models": models,
         "unregistered_images": [n for n, r in zip(graph.names, registered) if not r],
-        "unregistered_reasons": unregistered_reasons(graph, registered, pnp_failures,
-                                                     opts.mapper.min_model_size),
-        "pnp_failures": pnp_failures,
-        "confirmed_by_two_view": [n for m in mappers for n in m.stats.confirmed_registrations],
+        "unregistered_reasons": result.unregistered_reasons,
+        "pnp_failures": result.pnp_failures,
+        "confirmed_by_two_view": [n for m in result.mappers
+                                  for n in m.stats.confirmed_registrations],
         "input": str(model), "output": str(output_root),
         "options": opts.as_dict(),
     }
