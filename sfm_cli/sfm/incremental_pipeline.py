@@ -34,6 +34,8 @@ RETRY_GROWTH = 1.2
 
 @dataclass(frozen=True)
 class InitialModel:
+    """A new model and how it started."""
+
     mapper: IncrementalMapper
     candidate_pairs: int               # initial pairs the graph offers
     pair: tuple[int, int] | None       # the one registered; None if every candidate failed
@@ -51,6 +53,8 @@ class Models:
 
 @dataclass(frozen=True)
 class FinalAdjustment:
+    """What the final adjustment of one model did, for the report."""
+
     passes: list[dict[str, Any] | None]       # the summaries of the two global adjustments
     principal_points: dict[str, Any] | None   # select_principal_points' choice, None if off
 
