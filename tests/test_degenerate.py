@@ -24,11 +24,12 @@ from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
 from sfm_cli.io.files import atomic_path
 from sfm_cli.io.matches import PairMatches, write_matches
 from sfm_cli.options import Options
-from sfm_cli.scene.correspondence_graph import load_correspondence_graph
+from sfm_cli.scene.correspondence_graph import GraphCache, load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
 from sfm_cli.sfm.incremental_pipeline import initialize
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
+from sfm_cli.stages.common import StageContext
 from sfm_cli.stages.match import VerifyOptions, verify_pair
 from sfm_cli.workspace import Workspace
 
@@ -167,10 +168,11 @@ def mapper_of(ws: Workspace, opts=None) -> IncrementalMapper:
 def reconstruct(ws: Workspace, opts=None):
     """The pipeline's stages after matching: bootstrap, triangulate, register, bundle-adjust."""
     opts = opts or options()
-    boot = bootstrap.run(ws, opts)
-    triangulate.run(ws, opts)
-    register.run(ws, opts)
-    bundle_adjust.run(ws, opts)
+    ctx = StageContext(graphs=GraphCache())  # one graph for the four stages, as in sfm run
+    boot = bootstrap.run(ws, opts, ctx)
+    triangulate.run(ws, opts, ctx)
+    register.run(ws, opts, ctx)
+    bundle_adjust.run(ws, opts, ctx)
     return boot, read_model(ws.sparse_dir(0))
 
 
@@ -536,9 +538,10 @@ class Registered:
         self.ws = write_workspace(root, self.views, camera(1.1 * focal, known=False))
         assert not load_correspondence_graph(self.ws).known_intrinsics[1]
         opts = options()
-        bootstrap.run(self.ws, opts)
-        triangulate.run(self.ws, opts)
-        register.run(self.ws, opts)
+        self.ctx = StageContext(graphs=GraphCache())  # one graph for every stage run here
+        bootstrap.run(self.ws, opts, self.ctx)
+        triangulate.run(self.ws, opts, self.ctx)
+        register.run(self.ws, opts, self.ctx)
         registered = read_model(self.ws.registered_dir(0))
         np.testing.assert_array_equal(registered.cameras[1].params[1:3], [W / 2, H / 2])
         self._runs: dict[tuple, tuple] = {}
@@ -550,7 +553,7 @@ class Registered:
             opts = options()
             for name, value in bundle.items():
                 setattr(opts.bundle_adjust, name, value)
-            report = bundle_adjust.run(self.ws, opts)
+            report = bundle_adjust.run(self.ws, opts, self.ctx)
             self._runs[key] = report["models"][0], read_model(self.ws.sparse_dir(0))
         return self._runs[key]
 
