@@ -466,11 +466,10 @@ class IncrementalMapper:
         counts[image] = 0
         neighbours = np.argsort(-counts, kind="stable")[: self.options.local_ba_images - 1]
         free = np.zeros(self.graph.num_images, bool)
-        free[image] = True
         free[neighbours[counts[neighbours] > 0]] = True
         if self.gauge is not None:
             free[list(self.gauge)] = False
-        free[image] = True
+        free[image] = True  # the new image always moves
         local_tracks = np.zeros(tr.num_tracks, bool)
         local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
         summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]],
