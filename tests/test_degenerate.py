@@ -24,10 +24,12 @@ from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
 from sfm_cli.io.files import atomic_path
 from sfm_cli.io.matches import PairMatches, write_matches
 from sfm_cli.options import Options
-from sfm_cli.scene.correspondence_graph import load_correspondence_graph
+from sfm_cli.scene.correspondence_graph import GraphCache, load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
+from sfm_cli.sfm.incremental_pipeline import initialize
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
+from sfm_cli.stages.common import StageContext
 from sfm_cli.stages.match import VerifyOptions, verify_pair
 from sfm_cli.workspace import Workspace
 
@@ -166,10 +168,11 @@ def mapper_of(ws: Workspace, opts=None) -> IncrementalMapper:
 def reconstruct(ws: Workspace, opts=None):
     """The pipeline's stages after matching: bootstrap, triangulate, register, bundle-adjust."""
     opts = opts or options()
-    boot = bootstrap.run(ws, opts)
-    triangulate.run(ws, opts)
-    register.run(ws, opts)
-    bundle_adjust.run(ws, opts)
+    ctx = StageContext(graphs=GraphCache())  # one graph for the four stages, as in sfm run
+    boot = bootstrap.run(ws, opts, ctx)
+    triangulate.run(ws, opts, ctx)
+    register.run(ws, opts, ctx)
+    bundle_adjust.run(ws, opts, ctx)
     return boot, read_model(ws.sparse_dir(0))
 
 
@@ -233,7 +236,7 @@ def test_pure_rotation_pair_is_panoramic_and_does_not_bootstrap(tmp_path):
     assert (0, 1) not in candidates and candidates
     assert not mapper.register_initial_pair(0, 1)  # forced: the angle check refuses it
     assert not mapper.registered.any() and not mapper.triangulated.any()
-    pair = bootstrap.initialize(mapper)
+    pair = initialize(mapper)
     assert pair in {(0, 2), (1, 2)}
     i, j = pair
     R_rel = mapper.R[j] @ mapper.R[i].T
@@ -535,9 +538,10 @@ class Registered:
         self.ws = write_workspace(root, self.views, camera(1.1 * focal, known=False))
         assert not load_correspondence_graph(self.ws).known_intrinsics[1]
         opts = options()
-        bootstrap.run(self.ws, opts)
-        triangulate.run(self.ws, opts)
-        register.run(self.ws, opts)
+        self.ctx = StageContext(graphs=GraphCache())  # one graph for every stage run here
+        bootstrap.run(self.ws, opts, self.ctx)
+        triangulate.run(self.ws, opts, self.ctx)
+        register.run(self.ws, opts, self.ctx)
         registered = read_model(self.ws.registered_dir(0))
         np.testing.assert_array_equal(registered.cameras[1].params[1:3], [W / 2, H / 2])
         self._runs: dict[tuple, tuple] = {}
@@ -549,7 +553,7 @@ class Registered:
             opts = options()
             for name, value in bundle.items():
                 setattr(opts.bundle_adjust, name, value)
-            report = bundle_adjust.run(self.ws, opts)
+            report = bundle_adjust.run(self.ws, opts, self.ctx)
             self._runs[key] = report["models"][0], read_model(self.ws.sparse_dir(0))
         return self._runs[key]
 
@@ -687,7 +691,7 @@ def test_narrow_field_principal_point_is_refined_when_any_std_is_accepted(narrow
 def test_principal_point_of_a_known_camera_is_never_refined(wide_field):
     """Only priors are candidates: with K known, nothing is refined, whatever max_std."""
     mapper = mapper_of(wide_field.ws)
-    # a copy of the graph: the loaded one is shared with later loads of the workspace
+    # a copy of the graph: its known flags are the loaded files' (a cache may share them)
     mapper.graph = replace(mapper.graph,
                            known_intrinsics={**mapper.graph.known_intrinsics, 1: True})
     mapper.load_reconstruction(read_model(wide_field.ws.registered_dir(0)))

@@ -19,6 +19,7 @@ from ..errors import SfmError
 from ..io.files import newest_mtime
 from ..io.images import list_images
 from ..options import Options
+from ..scene.correspondence_graph import GraphCache
 from ..workspace import Workspace
 from .common import StageContext
 from .registry import STAGES, Stage
@@ -91,6 +92,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     started = time.perf_counter()
     images = Path(ctx.images)
     image_files = [images / name for name in list_images(images)]
+    # The mapper stages load one correspondence graph: it is read once for all of them.
+    graphs = GraphCache()
     ran, skipped = [], []
     timings: dict[str, float] = {}
     parts: dict[str, dict[str, float]] = {}
@@ -101,9 +104,9 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
             skipped.append(stage.report)
         else:
             log.info("running %s", stage.name)
-            stage.run(ws, opts, StageContext(images=images, text=ctx.text,
-                                             progress=ctx.progress if stage.shows_progress
-                                             else None))
+            progress = ctx.progress if stage.shows_progress else None
+            stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
+                                             graphs=graphs))
             ran.append(stage.report)
         report = ws.read_report(stage.report) or {}
         timings[stage.report] = sum(report.get("timings", {}).values())
