@@ -10,7 +10,7 @@ camera:
 
 detect:
   max_image_size: 3200  # images are resized so their larger side is at most this
-  max_num_features: 8192  # keep at most this many keypoints per image (largest)
+  max_num_features: 8192  # keep at most this many keypoints per image (the strongest)
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold
   jobs: 0  # parallel workers for detection (0: the number of cores)

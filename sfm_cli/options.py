@@ -76,7 +76,7 @@ def parse_camera_params(text: str) -> list[float]:
 @dataclass
 class DetectOptions:
     max_image_size: int = opt(3200, "images are resized so their larger side is at most this")
-    max_num_features: int = opt(8192, "keep at most this many keypoints per image (largest)")
+    max_num_features: int = opt(8192, "keep at most this many keypoints per image (the strongest)")
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
     edge_threshold: float = opt(10.0, "SIFT edge threshold")
     jobs: int = opt(0, "parallel workers for detection (0: the number of cores)")
