@@ -3,10 +3,11 @@
 Every scene is built here with numpy: random 3D points, a known K, world-to-camera poses
 (``x_cam = R X + t``) and pixels in COLMAP's convention (the principal point of a W x H image
 is (W/2, H/2)), with Gaussian keypoint noise. The code under test is the real one: the match
-stage's :func:`verify_pair`, and the mapper (``find_initial_pairs``, ``register_initial_pair``
-and, for the multi-view cases, the stage functions bootstrap -> triangulate -> register ->
-bundle-adjust) on a workspace written with the project's own writers (features.h5 and
-matches.h5, the matches being the verdicts of ``verify_pair``).
+stage's verification (:func:`sfm_cli.features.verification.verify_pair`), and the mapper
+(``find_initial_pairs``, ``register_initial_pair`` and, for the multi-view cases, the stage
+functions bootstrap -> triangulate -> register -> bundle-adjust) on a workspace written with
+the project's own writers (features.h5 and matches.h5, the matches being the verdicts of
+``verify_pair``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 
 from sfm_cli.errors import SfmError
+from sfm_cli.features.verification import VerifyOptions, verify_pair
 from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
@@ -28,7 +30,6 @@ from sfm_cli.scene.correspondence_graph import load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
-from sfm_cli.stages.match import VerifyOptions, verify_pair
 from sfm_cli.workspace import Workspace
 
 W, H = 640, 480

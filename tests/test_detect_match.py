@@ -13,6 +13,9 @@ from conftest import detect_images
 
 from sfm_cli import WORKSPACE_FORMAT_VERSION
 from sfm_cli.errors import SfmError
+from sfm_cli.features.matching import match_descriptors, normalized_descriptors
+from sfm_cli.features.pairs import select_pairs
+from sfm_cli.features.verification import VerifyOptions, verify_pair
 from sfm_cli.io.features import (
     CameraPrior,
     ImageSize,
@@ -26,13 +29,6 @@ from sfm_cli.io.matches import check_matches_file, read_matches
 from sfm_cli.options import CameraOptions, Options
 from sfm_cli.stages import detect, match
 from sfm_cli.stages.common import StageContext
-from sfm_cli.stages.match import (
-    VerifyOptions,
-    match_descriptors,
-    normalized_descriptors,
-    select_pairs,
-    verify_pair,
-)
 from sfm_cli.workspace import Workspace
 
 W, H = 320, 240

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from conftest import detect_images
 
+from sfm_cli.features.sift import detection_options
 from sfm_cli.io.features import checkpoint_key, read_features
 from sfm_cli.io.images import file_hash
 from sfm_cli.options import Options
@@ -134,7 +135,7 @@ def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
     names = sorted(p.name for p in images.iterdir())
     opts = Options()
     opts.detect.jobs = 1
-    params = detect.detection_options(opts.detect)
+    params = detection_options(opts.detect)
     ws = Workspace(tmp_path / "ws")
 
     # Interrupt (as Ctrl-C would) when the sixth image is about to be detected.

@@ -1,4 +1,5 @@
-"""What every stage shares: the context it runs in and the timer of its parts.
+"""What every stage shares: the context it runs in, the timer of its parts, the worker pool
+and the progress handle.
 
     def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict:
         timer = Timer()
@@ -10,8 +11,11 @@
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
+import os
 import time
 from collections.abc import Iterator
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,15 +37,85 @@ DEFAULT_CONTEXT = StageContext()  # the workspace's own paths, binary models, no
 
 
 class Timer:
-    """Collects wall times of the named parts of a stage: ``with timer("match"): ...``."""
+    """Wall times of the named parts of a stage; parts nest:
+
+        with timer("detect"):
+            with timer("write"):
+                writer.add(image)
+
+    ``seconds`` has each part's own time, the parts nested in it left out, so the parts are
+    disjoint and add up to the time spent in the timer (a report's ``timings``); ``nested``
+    has the whole time of each nested part by its path (``"detect/write"``).
+    """
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.nested: dict[str, float] = {}
+        self._open: list[tuple[str, str, float]] = []  # (part, path, start), innermost last
+        self._mark = 0.0  # when the innermost open part last started counting its own time
+
+    def _count_own(self, now: float) -> None:
+        if self._open:
+            part = self._open[-1][0]
+            self.seconds[part] = self.seconds.get(part, 0.0) + now - self._mark
+        self._mark = now
 
     @contextlib.contextmanager
     def __call__(self, part: str) -> Iterator[None]:
         start = time.perf_counter()
+        self._count_own(start)
+        path = f"{self._open[-1][1]}/{part}" if self._open else part
+        self._open.append((part, path, start))
         try:
             yield
         finally:
-            self.seconds[part] = self.seconds.get(part, 0.0) + time.perf_counter() - start
+            end = time.perf_counter()
+            self._count_own(end)
+            self._open.pop()
+            if self._open:
+                self.nested[path] = self.nested.get(path, 0.0) + end - start
+
+
+# --- workers --------------------------------------------------------------------------------
+def resolve_jobs(jobs: int, tasks: int) -> int:
+    """The workers to start for ``tasks`` tasks: ``jobs``, 0 meaning one per core, at most one
+    per task and at least one."""
+    jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
+    return max(1, min(jobs, tasks))
+
+
+def worker_pool(jobs: int, threads: bool) -> Executor:
+    """``jobs`` worker threads, or ``jobs`` worker processes started with "spawn" (no fork of
+    a process that may hold OpenCV/BLAS threads; a script calling a stage with processes needs
+    the usual ``if __name__ == "__main__":`` guard)."""
+    if threads:
+        return ThreadPoolExecutor(max_workers=jobs)
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+
+# --- progress -------------------------------------------------------------------------------
+class _NoProgress:
+    def advance(self, n: int = 1) -> None:
+        pass
+
+
+class _RichTask:
+    def __init__(self, progress: Any, task: Any):
+        self.progress, self.task = progress, task
+
+    def advance(self, n: int = 1) -> None:
+        self.progress.advance(self.task, n)
+
+
+def progress_task(progress: Any, description: str, total: int) -> Any:
+    """An object with ``.advance(n=1)``.
+
+    ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable
+    ``progress(description, total)`` returning such an object.
+    """
+    if progress is None:
+        return _NoProgress()
+    if hasattr(progress, "add_task"):
+        return _RichTask(progress, progress.add_task(description, total=total))
+    handle = progress(description, total)
+    return handle if handle is not None else _NoProgress()

@@ -1,17 +1,24 @@
 """Stage `detect`: SIFT keypoints and RootSIFT descriptors of every image -> features.h5.
 
-    report = run(ws, Path("images"), opts)      # opts: {"camera": CameraOptions, "detect": ...}
+    report = run(ws, opts, StageContext(images=Path("images")))
 
-- Images whose content hash is unchanged since the last run (with the same detection options)
-  are re-used from the existing features.h5; the others are detected, in parallel over images
-  (``detect.jobs`` processes), results in input order so that a run is deterministic.
-- Every image detected is also saved in ``ws.detect_checkpoint_dir`` (one .npz per image, see
-  :func:`sfm_cli.io.features.write_checkpoint`, named by image name, content hash and detection
-  options), so that a run interrupted by Ctrl-C or a kill resumes: the next run takes those
-  images from the checkpoint (``counts.resumed``) exactly as it re-uses unchanged ones from
-  features.h5, and features.h5 has the same content as that of an uninterrupted run. A
-  checkpoint file that does not verify is ignored (the image is detected again); the folder
-  is removed once features.h5 is in place.
+The phases, in order (each a part of the report's ``timings``):
+
+- reuse: images whose content hash is unchanged since the last run (with the same detection
+  options) are taken from the existing features.h5.
+- resume: every image detected is also saved in ``ws.detect_checkpoint_dir`` (one .npz per
+  image, see :func:`sfm_cli.io.features.write_checkpoint`, named by image name, content hash
+  and detection options), so that a run interrupted by Ctrl-C or a kill resumes: the next run
+  takes those images from the checkpoint (``counts.resumed``) exactly as it re-uses unchanged
+  ones, and features.h5 has the same content as that of an uninterrupted run. A checkpoint
+  file that does not verify is ignored (the image is detected again); the folder is removed
+  once features.h5 is in place.
+- detect: the other images, in parallel over images (``detect.jobs`` workers), each added to
+  features.h5 (``write``) and to its checkpoint (``checkpoint``) as it comes.
+- cameras, write: cameras are assigned to images after detection (see
+  :func:`sfm_cli.io.features.assign_cameras`), on every run since they depend on the camera
+  options only; then features.h5 is finished and put in place.
+
 - Unreadable files (not an image, truncated, empty) are skipped with a warning and listed in
   the report's ``skipped_files``; fewer than two usable images is an error.
 - Pixels are used as stored (COLMAP's convention): images whose EXIF orientation is not 1 are
@@ -20,31 +27,12 @@
   scaling, :func:`sfm_cli.io.images.decode_for_detection`; the report's ``reduced_decoding``),
   so a 12000 x 9000 photo never exists at full resolution in memory; keypoints, width and
   height are still those of the full-resolution file, colours come from the reduced image.
-- Cameras are assigned to images after detection (see :func:`sfm_cli.io.features.assign_cameras`);
-  they are recomputed on every run since they depend on the camera options only.
 
-SIFT is OpenCV's (``cv2.SIFT_create``), on the gray image resized with INTER_AREA so that its
-larger side is at most ``max_image_size`` (OpenCV doubles it internally for the first octave,
-as COLMAP does; ``enable_precise_upscale`` is on, otherwise OpenCV's doubling shifts every
-keypoint of that octave by a quarter pixel). Thresholds, mapped from COLMAP's (VLFeat's)
-definitions:
-
-- COLMAP's ``peak_threshold`` is the minimum |DoG| of an extremum of an image in [0, 1].
-  OpenCV rejects an extremum when ``|DoG| * nOctaveLayers < contrastThreshold`` (also in [0, 1]
-  units), so ``contrastThreshold = peak_threshold * nOctaveLayers`` (3 layers, as COLMAP's
-  octave_resolution): COLMAP's default 0.0066 gives 0.0198 (OpenCV's own default 0.04 finds
-  about a quarter as many keypoints: 4339 vs 16247 on a fountain-P11 image at 1536 x 1024).
-- ``edge_threshold`` is the same ratio r of principal curvatures in both (default 10).
-
-``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
-descriptors are computed for those only); COLMAP keeps the largest scales instead.
-
-Images are detected in parallel (:func:`worker_pool`): by threads when every image is small
-(SIFT releases the GIL, and a process would cost more to start than the image to detect), else
-by worker processes started with the "spawn" method (no fork of a process that may hold
-OpenCV/BLAS threads): a script that calls ``run`` with jobs > 1 needs the usual
-``if __name__ == "__main__":`` guard. Each worker process keeps its freed memory mapped (see
-:func:`keep_heap`), which makes the second and later images of a worker ~2x faster.
+The SIFT itself is :func:`sfm_cli.features.sift.extract`. Images are detected in parallel
+(:func:`sfm_cli.stages.common.worker_pool`): by threads when every image is small (SIFT
+releases the GIL, and a process would cost more to start than the image to detect), else by
+spawned worker processes. Each worker process keeps its freed memory mapped (see
+:func:`keep_heap`), which makes its second and later images faster.
 """
 
 from __future__ import annotations
@@ -52,11 +40,12 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import multiprocessing
 import os
 import shutil
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from collections.abc import Iterator
+from concurrent.futures import as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +53,7 @@ import cv2
 import numpy as np
 
 from ..errors import SfmError
+from ..features.sift import detection_options, detector_summary, extract
 from ..io.features import (
     CameraPrior,
     FeatureFile,
@@ -86,70 +76,33 @@ from ..io.images import (
 )
 from ..options import DetectOptions, Options
 from ..workspace import Workspace
-from .common import DEFAULT_CONTEXT, StageContext, Timer
+from .common import (
+    DEFAULT_CONTEXT,
+    StageContext,
+    Timer,
+    progress_task,
+    resolve_jobs,
+    worker_pool,
+)
 
 log = logging.getLogger("sfm_cli")
 
 STAGE = "detect"
-N_OCTAVE_LAYERS = 3
-DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale"
-
-
-# --- progress -----------------------------------------------------------------------------
-class _NoProgress:
-    def advance(self, n: int = 1) -> None:
-        pass
-
-
-class _RichTask:
-    def __init__(self, progress: Any, task: Any):
-        self.progress, self.task = progress, task
-
-    def advance(self, n: int = 1) -> None:
-        self.progress.advance(self.task, n)
-
-
-def progress_task(progress: Any, description: str, total: int) -> Any:
-    """An object with ``.advance(n=1)``.
-
-    ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable
-    ``progress(description, total)`` returning such an object.
-    """
-    if progress is None:
-        return _NoProgress()
-    if hasattr(progress, "add_task"):
-        return _RichTask(progress, progress.add_task(description, total=total))
-    handle = progress(description, total)
-    return handle if handle is not None else _NoProgress()
-
-
-def resolve_jobs(jobs: int, tasks: int) -> int:
-    jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
-    return max(1, min(jobs, tasks))
-
+TIMINGS = ("list", "hash", "reuse", "resume", "detect", "checkpoint", "cameras", "write")
 
 # Up to this many pixels per image (after the max_image_size limit) detection runs in threads:
-# a worker process costs ~0.3 s to spawn and import, more than 16 images of 640 x 480 take
-# (templeSparseRing, 2 cores: `sfm detect` 1.54-1.78 s in processes, 1.37-1.46 s in threads).
+# a worker process costs more to spawn and import than a few small images take to detect.
 # Above, processes: SIFT's pyramid of a large image is allocated and freed per image, which
-# threads of one process cannot keep mapped (fountain-P11, 3072 x 2048: 9.3 s and 1.5 GB per
-# process against 12.9 s and 3.2 GB in threads).
+# threads of one process cannot keep mapped (slower, and twice the memory).
 THREADS_MAX_PIXELS = 1_000_000
 
 
-def worker_pool(jobs: int, threads: bool) -> Executor:
-    """``jobs`` worker threads, or ``jobs`` spawned worker processes."""
-    if threads:
-        return ThreadPoolExecutor(max_workers=jobs)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
-
-
+# --- detection of one image (in a worker thread or process) ----------------------------
 @contextlib.contextmanager
-def opencv_threads(count: int):
+def opencv_threads(count: int) -> Iterator[None]:
     """OpenCV's own thread count set to ``count`` for the block, then restored. SIFT splits
     its pyramid over OpenCV's threads; with one image per worker thread already, that only
-    oversubscribes the cores (templeSparseRing, 2 cores: `sfm detect` 5.6 CPU-s with 1,
-    6.0 with OpenCV's default of 2)."""
+    oversubscribes the cores."""
     previous = cv2.getNumThreads()
     cv2.setNumThreads(count)
     try:
@@ -168,83 +121,13 @@ def detected_pixels(header: Header | None, max_image_size: int) -> float:
     return width * height * scale * scale
 
 
-# --- detection of one image (in a worker thread or process) ----------------------------
-def detection_options(opts: DetectOptions) -> dict[str, Any]:
-    """The options the keypoints depend on (stored in features.h5; ``jobs`` is not one)."""
-    return {"max_image_size": int(opts.max_image_size),
-            "max_num_features": int(opts.max_num_features),
-            "peak_threshold": float(opts.peak_threshold),
-            "edge_threshold": float(opts.edge_threshold),
-            "detector": DETECTOR}
-
-
-def root_sift(desc: np.ndarray) -> np.ndarray:
-    """SIFT (N, 128) float -> RootSIFT uint8 as COLMAP stores it (L1, sqrt, *512, clip 255)."""
-    d = np.asarray(desc, dtype=np.float32).reshape(-1, 128)
-    d = np.maximum(d, 0)
-    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-    return np.clip(np.rint(np.sqrt(d) * 512.0), 0, 255).astype(np.uint8)
-
-
-def detect_array(img: np.ndarray, params: dict[str, Any],
-                 full_size: tuple[int, int] | None = None, reduction: int = 1
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors.
-
-    ``img`` may be the file decoded at 1/``reduction`` of its ``full_size`` (w, h) (see
-    :class:`sfm_cli.io.images.DecodedImage`); keypoints are in full-resolution pixels anyway
-    and colors are sampled from ``img``.
-    """
-    h_img, w_img = img.shape[:2]
-    w, h = full_size if full_size is not None else (w_img, h_img)
-    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    max_size = int(params["max_image_size"])
-    if max(w, h) > max_size:
-        # the detection size depends on the full size only, so a reduced decode detects on
-        # an image of the same size as a full decode would
-        scale = max_size / max(w, h)
-        size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        if size != (w_img, h_img):
-            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    # COLMAP coordinates scale exactly by src/dst for cv2.resize and by r for libjpeg's
-    # reduction (ceil(w / r) pixels: w / w_img would be off when r does not divide w)
-    sx = reduction * w_img / gray.shape[1]
-    sy = reduction * h_img / gray.shape[0]
-    n_max = int(params["max_num_features"])
-    sift = cv2.SIFT_create(nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
-                           contrastThreshold=float(params["peak_threshold"]) * N_OCTAVE_LAYERS,
-                           edgeThreshold=float(params["edge_threshold"]), sigma=1.6,
-                           enable_precise_upscale=True)
-    kps, desc = sift.detectAndCompute(gray, None)
-    if not kps or desc is None:
-        return (np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8),
-                np.zeros((0, 3), np.uint8))
-    raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps],
-                   dtype=np.float64)
-    # strongest first, ties broken by position so that the order never depends on threads
-    order = np.lexsort((raw[:, 3], raw[:, 2], raw[:, 1], raw[:, 0], -raw[:, 4]))[:n_max]
-    raw, desc = raw[order], desc[order]
-    kp = np.empty((len(raw), 4), np.float32)
-    kp[:, 0] = (raw[:, 0] + 0.5) * sx  # COLMAP convention, full resolution
-    kp[:, 1] = (raw[:, 1] + 0.5) * sy
-    kp[:, 2] = raw[:, 2] / 2.0 * (sx + sy) / 2.0  # OpenCV's size is the diameter 2 sigma
-    kp[:, 3] = np.deg2rad(raw[:, 3])
-    # the pixel of img under the keypoint: x_full / r in img's COLMAP coordinates
-    ix = np.clip(np.floor(kp[:, 0] / reduction).astype(np.int64), 0, w_img - 1)
-    iy = np.clip(np.floor(kp[:, 1] / reduction).astype(np.int64), 0, h_img - 1)
-    colors = img[iy, ix]
-    if colors.ndim == 1:
-        colors = np.repeat(colors[:, None], 3, axis=1)
-    return kp, root_sift(desc), np.ascontiguousarray(colors, dtype=np.uint8)
-
-
 def keep_heap() -> None:
     """In a worker process: keep freed memory in the heap instead of returning it to the OS.
 
-    SIFT of a 3072x2048 image allocates ~1.5 GB of pyramid buffers; glibc maps and unmaps such
-    blocks on every image, and faulting the fresh pages in again costs as much system time as
-    the detection itself. With mmap disabled and no trimming the pages stay mapped between
-    images (the worker's memory stays at its peak until it exits). No-op outside glibc.
+    SIFT of a large image allocates its pyramid buffers anew for every image; glibc maps and
+    unmaps such blocks each time, and faulting the fresh pages in again costs as much system
+    time as the detection itself. With mmap disabled and no trimming the pages stay mapped
+    between images (the worker's memory stays at its peak until it exits). No-op outside glibc.
     """
     global _HEAP_KEPT
     if _HEAP_KEPT:
@@ -264,6 +147,7 @@ _HEAP_KEPT = False
 
 
 def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> dict[str, Any]:
+    """Decode one image file and detect it: its features and EXIF as a dict, or its error."""
     path, name, params, threads, header = task
     if threads > 0:  # a worker process
         cv2.setNumThreads(threads)
@@ -280,7 +164,7 @@ def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> d
     exif = read_exif(Path(path), w, h)
     t1 = time.perf_counter()
     try:
-        kp, desc, colors = detect_array(dec.pixels, params, (w, h), dec.reduction)
+        kp, desc, colors = extract(dec.pixels, params, (w, h), dec.reduction)
     except cv2.error as err:
         return {"name": name, "error": f"{path}: SIFT failed: {err}"}
     return {"name": name, "width": w, "height": h, "keypoints": kp, "descriptors": desc,
@@ -289,15 +173,63 @@ def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> d
             "decode_seconds": t1 - t0, "sift_seconds": time.perf_counter() - t1}
 
 
-# --- the stage ----------------------------------------------------------------------------
-def _previous_images_dir(ws: Workspace) -> Path | None:
-    try:
+# --- what is written ----------------------------------------------------------------------
+class _FeatureSink:
+    """features.h5 being written (camera ids are set at the end), and what the report says of
+    the images added to it. Results are written as they come: memory stays bounded."""
+
+    def __init__(self, writer: FeatureWriter, timer: Timer):
+        self.writer, self.timer = writer, timer
+        self.sizes: dict[str, ImageSize] = {}
+        self.num_keypoints: dict[str, int] = {}
+        self.orientation: dict[str, int] = {}
+
+    def add(self, im: ImageFeatures) -> None:
+        with self.timer("write"):
+            self.writer.add(im)
+        self.num_keypoints[im.name] = im.num_keypoints
+        focal = None if math.isnan(im.exif_focal) else im.exif_focal
+        self.sizes[im.name] = ImageSize(im.name, im.width, im.height, focal, im.exif_make_model)
+        if im.exif_orientation != 1:
+            self.orientation[im.name] = im.exif_orientation
+
+
+@dataclass
+class _Detection:
+    """How the detect phase ran, and what it could not detect."""
+
+    jobs: int = 1
+    workers: str = "in-process"
+    skipped: list[dict[str, str]] = field(default_factory=list)
+    reductions: dict[str, int] = field(default_factory=dict)
+    worker_seconds: dict[str, float] = field(default_factory=lambda: {"decode": 0.0,
+                                                                       "sift": 0.0})
+
+
+# --- the phases -----------------------------------------------------------------------------
+def _images_dir(ws: Workspace, ctx: StageContext) -> Path:
+    """The image folder given, or the one of the previous run."""
+    if ctx.images is not None:
+        return Path(ctx.images)
+    with contextlib.suppress(OSError, ValueError):
         report = ws.read_report(STAGE)
-    except (OSError, ValueError):
-        return None
-    if report and report.get("images_dir"):
-        return Path(report["images_dir"])
-    return None
+        if report and report.get("images_dir"):
+            return Path(report["images_dir"])
+    raise SfmError("no image folder given (and no previous `sfm detect` run to take it from)")
+
+
+def _hash_images(images_dir: Path, names: list[str]
+                 ) -> tuple[dict[str, str], list[dict[str, str]]]:
+    """Content hashes of the readable files, and the files skipped as unreadable."""
+    hashes: dict[str, str] = {}
+    skipped: list[dict[str, str]] = []
+    for name in names:
+        try:
+            hashes[name] = file_hash(images_dir / name)
+        except SfmError as err:
+            skipped.append({"file": name, "reason": str(err)})
+            log.warning("skipping %s", err)
+    return hashes, skipped
 
 
 def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None, str]:
@@ -315,236 +247,141 @@ def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None
     return ff, ""
 
 
-def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
-    """Detect features of the images in ``ctx.images`` (default: the folder of the previous
-    run) into ``ws.features_path``."""
-    timer = Timer()
-    t_start = time.perf_counter()
-    det, cam_opts = opts.detect, opts.camera
-    det.check()
-    cam_opts.check()
-    images_dir, progress = ctx.images, ctx.progress
-    if images_dir is None:
-        images_dir = _previous_images_dir(ws)
-        if images_dir is None:
-            raise SfmError("no image folder given (and no previous `sfm detect` run to take "
-                           "it from)")
-    images_dir = Path(images_dir)
-    params = detection_options(det)
-
-    with timer("list"):
-        names = list_images(images_dir)
-    with timer("hash"):
-        hashes: dict[str, str] = {}
-        skipped: list[dict[str, str]] = []
-        for name in names:
-            try:
-                hashes[name] = file_hash(images_dir / name)
-            except SfmError as err:
-                skipped.append({"file": name, "reason": str(err)})
-                log.warning("skipping %s", err)
-
+def _reuse(ws: Workspace, params: dict[str, Any], hashes: dict[str, str], sink: _FeatureSink
+           ) -> tuple[list[str], list[str]]:
+    """Add the images of the existing features.h5 whose content is unchanged: (the names
+    re-used, those whose stored descriptors are damaged, to be detected again)."""
     old, why_not = _reusable(ws, params)
-    reuse: dict[str, ImageFeatures] = {}
-    sizes: dict[str, ImageSize] = {}
-    num_kp: dict[str, int] = {}
-    worker = {"decode": 0.0, "sift": 0.0}
-    t_write = 0.0
-    try:
-        if old is not None:
-            for name, digest in hashes.items():
-                if name in old:
-                    try:
-                        im = old.image(name, descriptors=False)
-                    except SfmError as err:  # a damaged image of the old file: detect it
-                        log.warning("re-detecting %s: %s", name, err)
-                        continue
-                    if im.content_hash == digest:
-                        reuse[name] = im
-        elif ws.features_path.exists():
+    if old is None:
+        if ws.features_path.exists():
             log.info("re-detecting all images: %s", why_not)
-        # Images detected by an interrupted run, if their checkpoint is intact (read below).
-        checkpoints = ws.detect_checkpoint_dir
-        keys = {n: checkpoint_key(n, hashes[n], params) for n in hashes if n not in reuse}
-        resumed: list[str] = []
-        orientation: dict[str, int] = {}
-        reductions: dict[str, int] = {}
-
-        # Results are written as they come (bounded memory); camera ids are set at the end.
-        with atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
-
-            def add(im: ImageFeatures) -> None:
-                nonlocal t_write
-                t0 = time.perf_counter()
-                writer.add(im)
-                t_write += time.perf_counter() - t0
-                num_kp[im.name] = im.num_keypoints
-                focal = None if math.isnan(im.exif_focal) else im.exif_focal
-                sizes[im.name] = ImageSize(im.name, im.width, im.height, focal,
-                                           im.exif_make_model)
-                if im.exif_orientation != 1:
-                    orientation[im.name] = im.exif_orientation
-
-            t0 = time.perf_counter()
-            for name in list(reuse):
+        return [], []
+    with old:
+        unchanged = []
+        for name, digest in hashes.items():
+            if name in old:
                 try:
-                    im = old.image(name, descriptors=True)
-                except SfmError as err:  # damaged descriptors: detect the image again
+                    im = old.image(name, descriptors=False)
+                except SfmError as err:  # a damaged image of the old file: detect it
                     log.warning("re-detecting %s: %s", name, err)
-                    del reuse[name]
-                    keys[name] = checkpoint_key(name, hashes[name], params)
                     continue
-                add(im)
-            timer.seconds["reuse"] = time.perf_counter() - t0 - t_write  # reading the old file
-            if old is not None:
-                old.close()
-                old = None
+                if im.content_hash == digest:
+                    unchanged.append(name)
+        reused, damaged = [], []
+        for name in unchanged:
+            try:
+                im = old.image(name, descriptors=True)
+            except SfmError as err:  # damaged descriptors: detect the image again
+                log.warning("re-detecting %s: %s", name, err)
+                damaged.append(name)
+                continue
+            sink.add(im)
+            reused.append(name)
+    return reused, damaged
 
-            # Resume exactly as the re-use above, one image at a time: the same arrays go into
-            # features.h5 as if they had just been detected.
-            t0, written_before = time.perf_counter(), t_write
-            for name, key in keys.items():
-                path = checkpoints / f"{key}.npz"
-                if not path.is_file():
-                    continue
-                im = read_checkpoint(path, key)
-                if im is None or im.name != name or im.content_hash != hashes[name]:
-                    log.warning("ignoring the damaged checkpoint %s of %s: detecting it again",
-                                path, name)
-                    continue
-                add(im)
-                resumed.append(name)
-            timer.seconds["resume"] = time.perf_counter() - t0 - (t_write - written_before)
-            if resumed:
-                log.info("resuming an interrupted detect: %d image(s) from %s", len(resumed),
-                         checkpoints)
-            to_detect = [n for n in keys if n not in sizes]
-            jobs = resolve_jobs(det.jobs, len(to_detect))
-            bar = progress_task(progress, "detect", len(to_detect))
-            t_checkpoint = 0.0
 
-            def take(name: str, r: dict[str, Any]) -> None:
-                nonlocal t_checkpoint
-                bar.advance()
-                worker["decode"] += r.get("decode_seconds", 0.0)
-                worker["sift"] += r.get("sift_seconds", 0.0)
-                if "error" in r:
-                    skipped.append({"file": name, "reason": r["error"]})
-                    log.warning("skipping %s", r["error"])
-                    return
-                im = ImageFeatures(
-                    name=name, width=r["width"], height=r["height"], content_hash=hashes[name],
-                    camera_id=0, keypoints=r["keypoints"], descriptors=r["descriptors"],
-                    colors=r["colors"], exif_make_model=r["exif_make_model"],
-                    exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
-                    exif_orientation=r["exif_orientation"])
-                if r["decode_reduction"] > 1:
-                    reductions[name] = r["decode_reduction"]
-                add(im)
-                # The checkpoint last: once it exists, features.h5's temporary file has the
-                # image too, and a kill from here on loses nothing of it.
-                t1 = time.perf_counter()
-                checkpoints.mkdir(parents=True, exist_ok=True)
-                with atomic_path(checkpoints / f"{keys[name]}.npz") as part, \
-                        open(part, "wb") as f:
-                    write_checkpoint(f, im, keys[name])
-                t_checkpoint += time.perf_counter() - t1
+def _resume(checkpoints: Path, keys: dict[str, str], hashes: dict[str, str],
+            sink: _FeatureSink) -> list[str]:
+    """Add the images an interrupted run detected, if their checkpoint is intact: the same
+    arrays go into features.h5 as if they had just been detected."""
+    resumed = []
+    for name, key in keys.items():
+        path = checkpoints / f"{key}.npz"
+        if not path.is_file():
+            continue
+        im = read_checkpoint(path, key)
+        if im is None or im.name != name or im.content_hash != hashes[name]:
+            log.warning("ignoring the damaged checkpoint %s of %s: detecting it again", path,
+                        name)
+            continue
+        sink.add(im)
+        resumed.append(name)
+    if resumed:
+        log.info("resuming an interrupted detect: %d image(s) from %s", len(resumed),
+                 checkpoints)
+    return resumed
 
-            t0, written_before = time.perf_counter(), t_write
-            headers = {n: image_header(images_dir / n) for n in to_detect}
-            in_threads = jobs > 1 and max(detected_pixels(h, det.max_image_size)
-                                          for h in headers.values()) <= THREADS_MAX_PIXELS
-            if jobs == 1:
-                for name in to_detect:
-                    take(name, _detect_task((str(images_dir / name), name, params, 0,
-                                             headers[name])))
-            else:
-                # 0: a thread of this process (OpenCV single-threaded meanwhile)
-                threads = 0 if in_threads else max(1, (os.cpu_count() or 1) // jobs)
-                tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in to_detect]
-                # (OpenCV's thread count is restored after the pool has joined its threads)
-                with opencv_threads(1) if in_threads else contextlib.nullcontext(), \
-                        worker_pool(jobs, in_threads) as pool:
-                    futures = {pool.submit(_detect_task, t): t[1] for t in tasks}
-                    try:
-                        for fut in as_completed(futures):
-                            # pop: a finished future holds its result (all the descriptors)
-                            # for as long as it is referenced
-                            take(futures.pop(fut), fut.result())
-                    except BaseException:
-                        # Ctrl-C or an error: do not wait for the queued images, only for
-                        # the running ones (the pool's exit joins the workers)
-                        for fut in futures:
-                            fut.cancel()
-                        raise
-            # the writes of the results are counted in "write" and "checkpoint", not here
-            timer.seconds["detect"] = (time.perf_counter() - t0 - (t_write - written_before)
-                                       - t_checkpoint)
-            timer.seconds["checkpoint"] = t_checkpoint
 
-            usable = [n for n in hashes if n in sizes]  # in name order
-            skipped.sort(key=lambda s: s["file"])
-            if len(usable) < 2:
-                raise SfmError(
-                    f"{images_dir}: only {len(usable)} usable image(s) of {len(names)} files; "
-                    f"at least two are needed"
-                    + (f" (skipped: {', '.join(s['file'] for s in skipped)})" if skipped
-                       else ""))
-            with timer("cameras"):
-                camera_of, cameras = assign_cameras([sizes[n] for n in usable], cam_opts)
-            t0 = time.perf_counter()
-            features_hash = writer.finish(cameras, camera_of)
-            t_write += time.perf_counter() - t0
-        # features.h5 is in place: the checkpoints are not needed any more
-        t0 = time.perf_counter()
-        _remove_checkpoints(ws)
-        t_write += time.perf_counter() - t0
-    finally:
-        if old is not None:
-            old.close()
-    timer.seconds["write"] = t_write
-    if orientation:
-        log.warning("%d image(s) have an EXIF orientation other than 1 (%s): their pixels are "
-                    "used as stored, not rotated (as COLMAP does)", len(orientation),
-                    ", ".join(f"{n}: {v}" for n, v in sorted(orientation.items())))
+def _detected(tasks: list[tuple[str, str, dict[str, Any], int, Header | None]], jobs: int,
+              in_threads: bool) -> Iterator[dict[str, Any]]:
+    """The results of :func:`_detect_task` for ``tasks``: in order in this process with one
+    job, else as the workers finish them. Closing the iterator early (Ctrl-C, an error)
+    cancels the queued images and waits for the running ones only."""
+    if jobs == 1:
+        for task in tasks:
+            yield _detect_task(task)
+        return
+    # (OpenCV's thread count is restored after the pool has joined its threads)
+    with opencv_threads(1) if in_threads else contextlib.nullcontext(), \
+            worker_pool(jobs, in_threads) as pool:
+        futures = {pool.submit(_detect_task, t) for t in tasks}
+        try:
+            for fut in as_completed(futures):
+                # discard: a finished future holds its result (all the descriptors) for as
+                # long as it is referenced
+                futures.discard(fut)
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
 
-    counts_kp = np.array(list(num_kp.values()), dtype=np.int64)
-    timings = dict(timer.seconds)  # disjoint parts: they add up to the stage's time
-    report = {
-        "images_dir": str(images_dir.resolve()),
-        "features_path": str(ws.features_path),
-        "features_hash": features_hash,
-        "jobs": jobs,
-        "workers": "threads" if in_threads else "processes" if jobs > 1 else "in-process",
-        "options": opts.as_dict(("camera", "detect")),
-        "detector": {"name": DETECTOR, "n_octave_layers": N_OCTAVE_LAYERS,
-                     "contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS,
-                     "edge_threshold": params["edge_threshold"]},
-        "counts": {
-            "files": len(names),
-            "images": len(usable),
-            "new": len(usable) - len(reuse) - len(resumed),
-            "reused": len(reuse),
-            "resumed": len(resumed),
-            "skipped": len(skipped),
-            "keypoints_total": int(counts_kp.sum()),
-            "keypoints_mean": float(counts_kp.mean()) if len(counts_kp) else 0.0,
-            "keypoints_min": int(counts_kp.min()) if len(counts_kp) else 0,
-            "keypoints_max": int(counts_kp.max()) if len(counts_kp) else 0,
-            "images_without_keypoints": int((counts_kp == 0).sum()),
-            "cameras": len(cameras),
-        },
-        "cameras": [_camera_summary(cam, camera_of) for cam in cameras.values()],
-        "keypoints_per_image": num_kp,
-        "exif_orientation": dict(sorted(orientation.items())),
-        "reduced_decoding": dict(sorted(reductions.items())),
-        "skipped_files": skipped,
-        "timings": timings,
-        "seconds_total": time.perf_counter() - t_start,
-        "worker_seconds": worker,
-    }
-    ws.write_report(STAGE, report)
-    return report
+
+def _checkpoint(checkpoints: Path, im: ImageFeatures, key: str) -> None:
+    """Save one detected image in its checkpoint file (atomically)."""
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    with atomic_path(checkpoints / f"{key}.npz") as part, open(part, "wb") as f:
+        write_checkpoint(f, im, key)
+
+
+def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
+            params: dict[str, Any], det: DetectOptions, ctx: StageContext,
+            sink: _FeatureSink, checkpoints: Path) -> _Detection:
+    """Detect the images of ``keys`` (name -> checkpoint key), adding each to features.h5 and
+    to its checkpoint as it comes."""
+    run = _Detection(jobs=resolve_jobs(det.jobs, len(keys)))
+    headers = {n: image_header(images_dir / n) for n in keys}
+    in_threads = run.jobs > 1 and max(detected_pixels(h, det.max_image_size)
+                                      for h in headers.values()) <= THREADS_MAX_PIXELS
+    if run.jobs > 1:
+        run.workers = "threads" if in_threads else "processes"
+    # OpenCV threads per worker process; 0: a thread of this process (or this process)
+    threads = 0 if in_threads or run.jobs == 1 else max(1, (os.cpu_count() or 1) // run.jobs)
+    tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in keys]
+    bar = progress_task(ctx.progress, "detect", len(keys))
+    with contextlib.closing(_detected(tasks, run.jobs, in_threads)) as results:
+        for r in results:
+            bar.advance()
+            name = r["name"]
+            run.worker_seconds["decode"] += r.get("decode_seconds", 0.0)
+            run.worker_seconds["sift"] += r.get("sift_seconds", 0.0)
+            if "error" in r:
+                run.skipped.append({"file": name, "reason": r["error"]})
+                log.warning("skipping %s", r["error"])
+                continue
+            im = ImageFeatures(
+                name=name, width=r["width"], height=r["height"], content_hash=hashes[name],
+                camera_id=0, keypoints=r["keypoints"], descriptors=r["descriptors"],
+                colors=r["colors"], exif_make_model=r["exif_make_model"],
+                exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
+                exif_orientation=r["exif_orientation"])
+            if r["decode_reduction"] > 1:
+                run.reductions[name] = r["decode_reduction"]
+            sink.add(im)
+            # The checkpoint last: once it exists, features.h5's temporary file has the image
+            # too, and a kill from here on loses nothing of it.
+            with sink.timer("checkpoint"):
+                _checkpoint(checkpoints, im, keys[name])
+    return run
+
+
+def _require_two(images_dir: Path, usable: list[str], files: int,
+                 skipped: list[dict[str, str]]) -> None:
+    if len(usable) < 2:
+        raise SfmError(
+            f"{images_dir}: only {len(usable)} usable image(s) of {files} files; at least two "
+            f"are needed"
+            + (f" (skipped: {', '.join(s['file'] for s in skipped)})" if skipped else ""))
 
 
 def _remove_checkpoints(ws: Workspace) -> None:
@@ -553,6 +390,101 @@ def _remove_checkpoints(ws: Workspace) -> None:
     shutil.rmtree(folder, ignore_errors=True)
     with contextlib.suppress(OSError):  # not empty (another stage's) or already gone
         folder.parent.rmdir()
+
+
+# --- the stage ----------------------------------------------------------------------------
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
+    """Detect features of the images in ``ctx.images`` (default: the folder of the previous
+    run) into ``ws.features_path``: reuse, resume, detect, write."""
+    timer, t_start = Timer(), time.perf_counter()
+    opts.detect.check()
+    opts.camera.check()
+    images_dir = _images_dir(ws, ctx)
+    params = detection_options(opts.detect)
+    checkpoints = ws.detect_checkpoint_dir
+    with timer("list"):
+        names = list_images(images_dir)
+    with timer("hash"):
+        hashes, skipped = _hash_images(images_dir, names)
+    with atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
+        sink = _FeatureSink(writer, timer)
+        with timer("reuse"):
+            reused, damaged = _reuse(ws, params, hashes, sink)
+        with timer("resume"):
+            # the damaged re-used images last, as they were found after the others
+            left = [n for n in hashes if n not in reused and n not in damaged] + damaged
+            keys = {n: checkpoint_key(n, hashes[n], params) for n in left}
+            resumed = _resume(checkpoints, keys, hashes, sink)
+        with timer("detect"):
+            detection = _detect(images_dir, {n: k for n, k in keys.items() if n not in resumed},
+                                hashes, params, opts.detect, ctx, sink, checkpoints)
+        skipped = sorted(skipped + detection.skipped, key=lambda s: s["file"])
+        usable = [n for n in hashes if n in sink.sizes]  # in name order
+        _require_two(images_dir, usable, len(names), skipped)
+        with timer("cameras"):
+            camera_of, cameras = assign_cameras([sink.sizes[n] for n in usable], opts.camera)
+        with timer("write"):
+            features_hash = writer.finish(cameras, camera_of)
+    with timer("write"):  # features.h5 is in place: the checkpoints are not needed any more
+        _remove_checkpoints(ws)
+    _warn_orientation(sink.orientation)
+    report = _report(ws, opts, params, images_dir, files=len(names), sink=sink,
+                     detection=detection, reused=reused, resumed=resumed, skipped=skipped,
+                     cameras=cameras, camera_of=camera_of, features_hash=features_hash)
+    report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
+    report["timings_nested"] = timer.nested  # where the writes and checkpoints happened
+    report["seconds_total"] = time.perf_counter() - t_start
+    report["worker_seconds"] = detection.worker_seconds
+    ws.write_report(STAGE, report)
+    return report
+
+
+def _warn_orientation(orientation: dict[str, int]) -> None:
+    if orientation:
+        log.warning("%d image(s) have an EXIF orientation other than 1 (%s): their pixels are "
+                    "used as stored, not rotated (as COLMAP does)", len(orientation),
+                    ", ".join(f"{n}: {v}" for n, v in sorted(orientation.items())))
+
+
+def _report(ws: Workspace, opts: Options, params: dict[str, Any], images_dir: Path, *,
+            files: int, sink: _FeatureSink, detection: _Detection, reused: list[str],
+            resumed: list[str], skipped: list[dict[str, str]], cameras: dict[int, CameraPrior],
+            camera_of: dict[str, int], features_hash: str) -> dict[str, Any]:
+    """The stage's report but its times."""
+    images = len(sink.sizes)
+    return {
+        "images_dir": str(images_dir.resolve()),
+        "features_path": str(ws.features_path),
+        "features_hash": features_hash,
+        "jobs": detection.jobs,
+        "workers": detection.workers,
+        "options": opts.as_dict(("camera", "detect")),
+        "detector": detector_summary(params),
+        "counts": {
+            "files": files,
+            "images": images,
+            "new": images - len(reused) - len(resumed),
+            "reused": len(reused),
+            "resumed": len(resumed),
+            "skipped": len(skipped),
+            **_keypoint_counts(np.array(list(sink.num_keypoints.values()), dtype=np.int64)),
+            "cameras": len(cameras),
+        },
+        "cameras": [_camera_summary(cam, camera_of) for cam in cameras.values()],
+        "keypoints_per_image": sink.num_keypoints,
+        "exif_orientation": dict(sorted(sink.orientation.items())),
+        "reduced_decoding": dict(sorted(detection.reductions.items())),
+        "skipped_files": skipped,
+    }
+
+
+def _keypoint_counts(counts: np.ndarray) -> dict[str, Any]:
+    """The report's keypoint statistics over the images."""
+    return {"keypoints_total": int(counts.sum()),
+            "keypoints_mean": float(counts.mean()) if len(counts) else 0.0,
+            "keypoints_min": int(counts.min()) if len(counts) else 0,
+            "keypoints_max": int(counts.max()) if len(counts) else 0,
+            "images_without_keypoints": int((counts == 0).sum())}
 
 
 def _camera_summary(cam: CameraPrior, camera_of: dict[str, int]) -> dict[str, Any]:

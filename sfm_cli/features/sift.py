@@ -1,0 +1,133 @@
+"""SIFT keypoints and RootSIFT descriptors of one decoded image, in COLMAP's conventions.
+
+    kp, desc, colors = extract(pixels, detection_options(opts.detect))
+
+SIFT is OpenCV's (``cv2.SIFT_create``), on the gray image resized with INTER_AREA so that its
+larger side is at most ``max_image_size`` (OpenCV doubles it internally for the first octave,
+as COLMAP does; ``enable_precise_upscale`` is on, otherwise OpenCV's doubling shifts every
+keypoint of that octave by a quarter pixel). Thresholds, mapped from COLMAP's (VLFeat's)
+definitions:
+
+- COLMAP's ``peak_threshold`` is the minimum |DoG| of an extremum of an image in [0, 1].
+  OpenCV rejects an extremum when ``|DoG| * nOctaveLayers < contrastThreshold`` (also in [0, 1]
+  units), so ``contrastThreshold = peak_threshold * nOctaveLayers`` (3 layers, as COLMAP's
+  octave_resolution). OpenCV's own default of 0.04 finds far fewer keypoints than COLMAP's.
+- ``edge_threshold`` is the same ratio r of principal curvatures in both (default 10).
+
+``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
+descriptors are computed for those only); COLMAP keeps the largest scales instead.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..options import DetectOptions
+
+N_OCTAVE_LAYERS = 3
+DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale"
+
+
+def detection_options(opts: DetectOptions) -> dict[str, Any]:
+    """The options the keypoints depend on (stored in features.h5; ``jobs`` is not one)."""
+    return {"max_image_size": int(opts.max_image_size),
+            "max_num_features": int(opts.max_num_features),
+            "peak_threshold": float(opts.peak_threshold),
+            "edge_threshold": float(opts.edge_threshold),
+            "detector": DETECTOR}
+
+
+def detector_summary(params: dict[str, Any]) -> dict[str, Any]:
+    """The OpenCV SIFT settings that ``params`` (see :func:`detection_options`) map to."""
+    return {"name": DETECTOR, "n_octave_layers": N_OCTAVE_LAYERS,
+            "contrast_threshold": params["peak_threshold"] * N_OCTAVE_LAYERS,
+            "edge_threshold": params["edge_threshold"]}
+
+
+def root_sift(desc: np.ndarray) -> np.ndarray:
+    """SIFT (N, 128) float -> RootSIFT uint8 as COLMAP stores it (L1, sqrt, *512, clip 255)."""
+    d = np.asarray(desc, dtype=np.float32).reshape(-1, 128)
+    d = np.maximum(d, 0)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.clip(np.rint(np.sqrt(d) * 512.0), 0, 255).astype(np.uint8)
+
+
+def detection_image(gray: np.ndarray, full_size: tuple[int, int], max_size: int) -> np.ndarray:
+    """``gray`` resized so that the larger side of the full-resolution image is ``max_size``.
+
+    The detection size depends on the full size only, so an image decoded reduced (see
+    :class:`sfm_cli.io.images.DecodedImage`) is detected at the same size as a full decode.
+    """
+    w, h = full_size
+    if max(w, h) <= max_size:
+        return gray
+    scale = max_size / max(w, h)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    if size == (gray.shape[1], gray.shape[0]):
+        return gray
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+
+def sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV SIFT of ``gray``: rows (x, y, size, angle, response) float64 in OpenCV's pixels,
+    strongest first, and their SIFT descriptors (N, 128) float32."""
+    n_max = int(params["max_num_features"])
+    detector = cv2.SIFT_create(
+        nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
+        contrastThreshold=float(params["peak_threshold"]) * N_OCTAVE_LAYERS,
+        edgeThreshold=float(params["edge_threshold"]), sigma=1.6, enable_precise_upscale=True)
+    kps, desc = detector.detectAndCompute(gray, None)
+    if not kps or desc is None:
+        return np.zeros((0, 5)), np.zeros((0, 128), np.float32)
+    raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps],
+                   dtype=np.float64)
+    # strongest first, ties broken by position so that the order never depends on threads
+    order = np.lexsort((raw[:, 3], raw[:, 2], raw[:, 1], raw[:, 0], -raw[:, 4]))[:n_max]
+    return raw[order], desc[order]
+
+
+def colmap_keypoints(raw: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """OpenCV keypoint rows of :func:`sift` -> (N, 4) float32 (x, y, scale, orientation) in
+    COLMAP's full-resolution pixels, the detection image being ``sx``, ``sy`` times smaller."""
+    kp = np.empty((len(raw), 4), np.float32)
+    kp[:, 0] = (raw[:, 0] + 0.5) * sx
+    kp[:, 1] = (raw[:, 1] + 0.5) * sy
+    kp[:, 2] = raw[:, 2] / 2.0 * (sx + sy) / 2.0  # OpenCV's size is the diameter 2 sigma
+    kp[:, 3] = np.deg2rad(raw[:, 3])
+    return kp
+
+
+def keypoint_colors(img: np.ndarray, kp: np.ndarray, reduction: int) -> np.ndarray:
+    """(N, 3) uint8 colours of ``img`` (decoded at 1/``reduction``) under full-resolution
+    keypoints ``kp``: the pixel of ``x_full / r`` in img's COLMAP coordinates."""
+    h_img, w_img = img.shape[:2]
+    ix = np.clip(np.floor(kp[:, 0] / reduction).astype(np.int64), 0, w_img - 1)
+    iy = np.clip(np.floor(kp[:, 1] / reduction).astype(np.int64), 0, h_img - 1)
+    colors = img[iy, ix]
+    if colors.ndim == 1:
+        colors = np.repeat(colors[:, None], 3, axis=1)
+    return np.ascontiguousarray(colors, dtype=np.uint8)
+
+
+def extract(img: np.ndarray, params: dict[str, Any], full_size: tuple[int, int] | None = None,
+            reduction: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors.
+
+    ``img`` may be the file decoded at 1/``reduction`` of its ``full_size`` (w, h) (see
+    :class:`sfm_cli.io.images.DecodedImage`); keypoints are in full-resolution pixels anyway
+    and colors are sampled from ``img``.
+    """
+    h_img, w_img = img.shape[:2]
+    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    gray = detection_image(gray, full_size or (w_img, h_img), int(params["max_image_size"]))
+    raw, desc = sift(gray, params)
+    if not len(raw):
+        return (np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8),
+                np.zeros((0, 3), np.uint8))
+    # COLMAP coordinates scale exactly by src/dst for cv2.resize and by r for libjpeg's
+    # reduction (ceil(w / r) pixels: w / w_img would be off when r does not divide w)
+    kp = colmap_keypoints(raw, reduction * w_img / gray.shape[1], reduction * h_img / gray.shape[0])
+    return kp, root_sift(desc), keypoint_colors(img, kp, reduction)
