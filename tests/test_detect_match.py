@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+import time
 from pathlib import Path
 
 import cv2
@@ -28,7 +30,7 @@ from sfm_cli.io.images import ExifInfo, jpeg_reduction, list_images, read_exif, 
 from sfm_cli.io.matches import check_matches_file, read_matches
 from sfm_cli.options import CameraOptions, Options
 from sfm_cli.stages import detect, match
-from sfm_cli.stages.common import StageContext
+from sfm_cli.stages.common import StageContext, Timer
 from sfm_cli.workspace import Workspace
 
 W, H = 320, 240
@@ -347,6 +349,29 @@ def test_match_verifies_the_homography_pair(scene):
         assert f.attrs["features_hash"] == fs.features_hash
         names = set(zip(f["pairs/name0"].asstr()[()], f["pairs/name1"].asstr()[()]))
         assert ("sub/with space é.jpg", "texture.png") in names and len(names) == len(pairs)
+        usac = json.loads(f.attrs["match_options"])["usac"]
+    # the report names the OpenCV methods whose flags the verification passed
+    assert [getattr(cv2, report["verification"][m]) for m in ("E", "F", "H")] == usac
+    assert sum(report["timings"].values()) == pytest.approx(report["seconds_total"], abs=0.05)
+
+
+def test_timer_parts_nest_and_stay_disjoint():
+    timer = Timer()
+    start = time.perf_counter()
+    with timer("detect"):
+        time.sleep(0.02)
+        for _ in range(2):
+            with timer("write"):
+                time.sleep(0.01)
+    wall = time.perf_counter() - start
+    with timer("write"):
+        time.sleep(0.01)
+    assert set(timer.seconds) == {"detect", "write"} and set(timer.nested) == {"detect/write"}
+    # detect's own time leaves its writes out: together they are the block's wall time
+    assert timer.seconds["detect"] >= 0.02 and timer.nested["detect/write"] >= 0.02
+    assert timer.seconds["detect"] + timer.nested["detect/write"] == pytest.approx(wall,
+                                                                                  abs=0.005)
+    assert timer.seconds["write"] - timer.nested["detect/write"] >= 0.01
 
 
 def test_match_rerun_reuses_pairs(scene, tmp_path):
