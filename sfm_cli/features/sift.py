@@ -71,7 +71,7 @@ def detection_image(gray: np.ndarray, full_size: tuple[int, int], max_size: int)
     return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
 
 
-def sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV SIFT of ``gray``: rows (x, y, size, angle, response) float64 in OpenCV's pixels,
     strongest first, and their SIFT descriptors (N, 128) float32."""
     n_max = int(params["max_num_features"])
@@ -90,7 +90,7 @@ def sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, np.ndarr
 
 
 def colmap_keypoints(raw: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """OpenCV keypoint rows of :func:`sift` -> (N, 4) float32 (x, y, scale, orientation) in
+    """OpenCV keypoint rows of :func:`opencv_sift` -> (N, 4) float32 (x, y, scale, orientation) in
     COLMAP's full-resolution pixels, the detection image being ``sx``, ``sy`` times smaller."""
     kp = np.empty((len(raw), 4), np.float32)
     kp[:, 0] = (raw[:, 0] + 0.5) * sx
@@ -123,7 +123,7 @@ def extract(img: np.ndarray, params: dict[str, Any], full_size: tuple[int, int] 
     h_img, w_img = img.shape[:2]
     gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     gray = detection_image(gray, full_size or (w_img, h_img), int(params["max_image_size"]))
-    raw, desc = sift(gray, params)
+    raw, desc = opencv_sift(gray, params)
     if not len(raw):
         return (np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8),
                 np.zeros((0, 3), np.uint8))

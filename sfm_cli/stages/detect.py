@@ -198,8 +198,8 @@ class _FeatureSink:
 class _Detection:
     """How the detect phase ran, and what it could not detect."""
 
-    jobs: int = 1
-    workers: str = "in-process"
+    jobs: int
+    workers: str  # "in-process", "threads" or "processes"
     skipped: list[dict[str, str]] = field(default_factory=list)
     reductions: dict[str, int] = field(default_factory=dict)
     worker_seconds: dict[str, float] = field(default_factory=lambda: {"decode": 0.0,
@@ -339,24 +339,24 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
             sink: _FeatureSink, checkpoints: Path) -> _Detection:
     """Detect the images of ``keys`` (name -> checkpoint key), adding each to features.h5 and
     to its checkpoint as it comes."""
-    run = _Detection(jobs=resolve_jobs(det.jobs, len(keys)))
+    jobs = resolve_jobs(det.jobs, len(keys))
     headers = {n: image_header(images_dir / n) for n in keys}
-    in_threads = run.jobs > 1 and max(detected_pixels(h, det.max_image_size)
-                                      for h in headers.values()) <= THREADS_MAX_PIXELS
-    if run.jobs > 1:
-        run.workers = "threads" if in_threads else "processes"
+    in_threads = jobs > 1 and max(detected_pixels(h, det.max_image_size)
+                                  for h in headers.values()) <= THREADS_MAX_PIXELS
+    detection = _Detection(jobs, "threads" if in_threads else "processes" if jobs > 1
+                           else "in-process")
     # OpenCV threads per worker process; 0: a thread of this process (or this process)
-    threads = 0 if in_threads or run.jobs == 1 else max(1, (os.cpu_count() or 1) // run.jobs)
+    threads = 0 if in_threads or jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
     tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in keys]
     bar = progress_task(ctx.progress, "detect", len(keys))
-    with contextlib.closing(_detected(tasks, run.jobs, in_threads)) as results:
+    with contextlib.closing(_detected(tasks, jobs, in_threads)) as results:
         for r in results:
             bar.advance()
             name = r["name"]
-            run.worker_seconds["decode"] += r.get("decode_seconds", 0.0)
-            run.worker_seconds["sift"] += r.get("sift_seconds", 0.0)
+            detection.worker_seconds["decode"] += r.get("decode_seconds", 0.0)
+            detection.worker_seconds["sift"] += r.get("sift_seconds", 0.0)
             if "error" in r:
-                run.skipped.append({"file": name, "reason": r["error"]})
+                detection.skipped.append({"file": name, "reason": r["error"]})
                 log.warning("skipping %s", r["error"])
                 continue
             im = ImageFeatures(
@@ -366,13 +366,13 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
                 exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
                 exif_orientation=r["exif_orientation"])
             if r["decode_reduction"] > 1:
-                run.reductions[name] = r["decode_reduction"]
+                detection.reductions[name] = r["decode_reduction"]
             sink.add(im)
             # The checkpoint last: once it exists, features.h5's temporary file has the image
             # too, and a kill from here on loses nothing of it.
             with sink.timer("checkpoint"):
                 _checkpoint(checkpoints, im, keys[name])
-    return run
+    return detection
 
 
 def _require_two(images_dir: Path, usable: list[str], files: int,

@@ -155,6 +155,8 @@ class _PairTask:
 
 @dataclass
 class _Plan:
+    """What the reuse phase decided: the pairs to compute and those already computed."""
+
     tasks: list[_PairTask]                      # the pairs to compute, in pair order
     reused: dict[Pair, PairMatches]             # the pairs read from the existing matches.h5
 
