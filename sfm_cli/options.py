@@ -19,7 +19,6 @@ from typing import Any
 import yaml
 
 from .errors import SfmError
-from .geometry import camera_models
 from .io.files import atomic_path
 
 
@@ -39,6 +38,10 @@ class CameraOptions:
     default_focal_factor: float = opt(1.2, "focal prior as a factor of the larger image side")
 
     def check(self) -> None:
+        # Imported here, not at the top: the table's module loads numpy, and the CLI imports
+        # this module before it parses anything (`sfm --help` stays free of numpy).
+        from .geometry import camera_models
+
         if self.camera_model not in camera_models.PROJECTED_MODELS:
             raise SfmError(f"unknown camera model {self.camera_model!r}; "
                            f"known: {', '.join(camera_models.PROJECTED_MODELS)}")

@@ -1,5 +1,7 @@
 """Options: the documented defaults file, config loading, validation, CLI flags."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -45,6 +47,13 @@ def test_unknown_section_or_option_is_an_error_naming_the_file(tmp_path):
 def test_camera_params_are_validated(model, params, message):
     with pytest.raises(SfmError, match=message):
         CameraOptions(camera_model=model, camera_params=params).check()
+
+
+def test_the_cli_starts_without_numpy():
+    """Options are parsed before numpy loads: `sfm --help` stays quick, and a Ctrl-C soon
+    after the start meets the CLI's handler (tests/test_interruption.py)."""
+    code = "import sys, sfm_cli.cli; sys.exit('numpy' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0
 
 
 def test_flags_override_the_config_file_and_are_saved(tmp_path):
