@@ -17,8 +17,9 @@ from sfm_cli.geometry.rotation import (
     skew,
 )
 from sfm_cli.io.colmap_model import read_model, write_model
-from sfm_cli.io.features import CameraPrior, known_intrinsics, read_intrinsics_file
+from sfm_cli.io.features import known_intrinsics, read_intrinsics_file
 from sfm_cli.options import CameraOptions
+from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
 
 # Realistic intrinsics of a 1600 x 1200 image: distortion of a few to tens of pixels at the

@@ -22,10 +22,11 @@ from sfm_cli.errors import SfmError
 from sfm_cli.features.verification import VerifyOptions, verify_pair
 from sfm_cli.geometry.rotation import angle_axis_to_rotmat, rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
-from sfm_cli.io.features import CameraPrior, ImageFeatures, write_features
+from sfm_cli.io.features import ImageFeatures, write_features
 from sfm_cli.io.files import atomic_path
 from sfm_cli.io.matches import PairMatches, write_matches
 from sfm_cli.options import Options
+from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.scene.correspondence_graph import GraphCache, load_correspondence_graph
 from sfm_cli.sfm import incremental_mapper
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper

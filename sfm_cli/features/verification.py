@@ -35,8 +35,8 @@ import cv2
 import numpy as np
 
 from ..geometry.two_view import essential_from_pose, prefer_homography_pose
-from ..io.features import CameraPrior
 from ..io.matches import PairMatches
+from ..scene.camera_prior import CameraPrior
 
 MAX_H_INLIER_RATIO = 0.8  # H inliers / E-or-F inliers above this: planar or panoramic
 MAX_RANSAC_ITERATIONS = 10000

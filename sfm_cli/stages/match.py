@@ -54,10 +54,11 @@ from ..features.verification import (
     VerifyOptions,
     verify_pair,
 )
-from ..io.features import CameraPrior, FeatureFile, ImageFeatures
+from ..io.features import FeatureFile, ImageFeatures
 from ..io.files import atomic_path
 from ..io.matches import MatchFile, PairMatches, write_matches
 from ..options import MatchOptions, Options
+from ..scene.camera_prior import CameraPrior
 from ..workspace import Workspace
 from .common import (
     DEFAULT_CONTEXT,
