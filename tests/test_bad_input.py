@@ -10,17 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import K_FILE, ROOT, SAMPLE, TEMPLE, copy_workspace, sfm, sfm_command
 
 from sfm_cli.io.colmap_model import read_model
-
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
-K_FILE = SAMPLE / "K.txt"
-
-
-def sfm(*args):
-    return subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=ROOT)
 
 
 def sample_images(folder: Path, count: int, names=None) -> list[Path]:
@@ -147,7 +139,7 @@ def test_bad_camera_params(tmp_path, params, message):
 
 
 # --- two unrelated scenes in one folder ---------------------------------------------------
-TEMPLE = ROOT.parent / "shared" / "datasets" / "middlebury-templeSparseRing" / "images"
+TEMPLE_IMAGES = TEMPLE / "images"
 
 
 def _one_line(text: str) -> str:
@@ -155,12 +147,12 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
-@pytest.mark.skipif(not TEMPLE.is_dir(), reason=f"{TEMPLE} is absent")
+@pytest.mark.skipif(not TEMPLE_IMAGES.is_dir(), reason=f"{TEMPLE_IMAGES} is absent")
 def test_two_unrelated_scenes_make_separate_models_and_list_the_rest(tmp_path):
     folder = tmp_path / "imgs"
     boxes = {p.name for p in sample_images(folder, 6)}
     temple = set()
-    for src in sorted(TEMPLE.glob("*.png"))[:6]:
+    for src in sorted(TEMPLE_IMAGES.glob("*.png"))[:6]:
         shutil.copy(src, folder / src.name)
         temple.add(src.name)
     ws = tmp_path / "ws"
@@ -203,11 +195,6 @@ def matched_ws(tmp_path_factory):
     return ws
 
 
-def _copy_ws(src: Path, dst: Path) -> Path:
-    shutil.copytree(src, dst)
-    return dst
-
-
 def _set_h5_version(path: Path, version: int) -> None:
     import h5py
 
@@ -218,7 +205,7 @@ def _set_h5_version(path: Path, version: int) -> None:
 def test_features_of_another_layout_version_are_refused_by_match(matched_ws, tmp_path):
     from sfm_cli import WORKSPACE_FORMAT_VERSION
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     (ws / "matches.h5").unlink()
     _set_h5_version(ws / "features.h5", WORKSPACE_FORMAT_VERSION + 1)
     proc = sfm("match", "-w", ws)
@@ -235,7 +222,7 @@ def test_features_of_another_layout_version_are_refused_by_match(matched_ws, tmp
 def test_matches_of_another_layout_version_are_refused_by_bootstrap(matched_ws, tmp_path):
     from sfm_cli import WORKSPACE_FORMAT_VERSION
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     shutil.rmtree(ws / "stages")
     _set_h5_version(ws / "matches.h5", 0)
     proc = sfm("bootstrap", "-w", ws)
@@ -253,7 +240,7 @@ def test_model_of_another_layout_version_is_refused_then_redone_by_run(matched_w
     a model whose report records another version; `sfm run` redoes that stage instead."""
     from sfm_cli import WORKSPACE_FORMAT_VERSION
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     report_path = ws / "reports" / "bootstrap.json"
     report = json.loads(report_path.read_text())
     assert report["format_version"] == WORKSPACE_FORMAT_VERSION
@@ -311,9 +298,8 @@ PEAK_RSS = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[1:]
 def test_huge_jpeg_is_detected_in_bounded_memory(tmp_path):
     """A 12000 x 9000 JPEG is decoded reduced (by 8 for max_image_size 1000), not at 324 MB.
 
-    Measured with `sfm detect --jobs 1 --max-image-size 1000` on this image and 3 sample
-    images: 166 MB without the huge image, 263 MB with it, 709 MB with the full-resolution
-    decode this replaced. The bound of 450 MB sits between: the full-resolution pixels alone
+    The bound of 450 MB sits between the peaks measured with the reduced decode and with the
+    full-resolution decode it replaced (docs/DECISIONS.md): the full-resolution pixels alone
     (324 MB as RGB, plus a second copy when converting from BGR) cannot fit beside the
     interpreter, OpenCV and SIFT.
     """
@@ -334,9 +320,9 @@ def test_huge_jpeg_is_detected_in_bounded_memory(tmp_path):
     del big
     buf.tofile(str(folder / "huge.jpg"))
     ws = tmp_path / "ws"
-    proc = subprocess.run([sys.executable, "-c", PEAK_RSS, sys.executable, "-m", "sfm_cli",
-                           "detect", str(folder), "-w", str(ws), "--jobs", "1",
-                           "--max-image-size", "1000", "-q"],
+    proc = subprocess.run([sys.executable, "-c", PEAK_RSS,
+                           *sfm_command("detect", folder, "-w", ws, "--jobs", "1",
+                                        "--max-image-size", "1000", "-q")],
                           capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     peak_mb = int(proc.stderr.strip().splitlines()[-1]) / 1024  # ru_maxrss is in KiB
@@ -358,7 +344,7 @@ def test_huge_jpeg_is_detected_in_bounded_memory(tmp_path):
 def test_damaged_image_in_features_is_detected_again(matched_ws, tmp_path):
     import h5py
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     with h5py.File(ws / "features.h5", "a") as f:
         victim = sorted(f["images"])[1]
         del f["images"][victim]["descriptors"]
@@ -374,7 +360,7 @@ def test_damaged_image_in_features_is_detected_again(matched_ws, tmp_path):
 def test_damaged_pair_in_matches_is_computed_again(matched_ws, tmp_path):
     import h5py
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     with h5py.File(ws / "matches.h5", "a") as f:
         victim = f["pairs/name0"].asstr()[0], f["pairs/name1"].asstr()[0]
         f["pairs/model"][0] = "bogus"
@@ -393,7 +379,7 @@ def test_damaged_matches_fail_their_checksum_and_are_computed_again(matched_ws, 
                                                                      dataset):
     import h5py
 
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     with h5py.File(ws / "matches.h5") as f:
         chunk = f["pairs"][dataset].id.get_chunk_info(0)
     with open(ws / "matches.h5", "r+b") as f:  # flip bytes inside the dataset's first chunk
@@ -414,7 +400,7 @@ def test_damaged_matches_fail_their_checksum_and_are_computed_again(matched_ws, 
 
 
 def test_damaged_report_makes_run_redo_the_stage_and_info_say_so(matched_ws, tmp_path):
-    ws = _copy_ws(matched_ws, tmp_path / "ws")
+    ws = copy_workspace(matched_ws, tmp_path / "ws")
     report = ws / "reports" / "match.json"
     report.write_text('{"stage": "match", "timings": {')  # cut short
     proc = sfm("run", matched_ws.parent / "imgs", "-w", ws, "-q")

@@ -9,10 +9,10 @@ from __future__ import annotations
 import copy
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import K_FILE, SAMPLE
 from typer.testing import CliRunner
 
 from sfm_cli.cli import app
@@ -20,12 +20,12 @@ from sfm_cli.geometry.camera_models import project
 from sfm_cli.io.colmap_model import read_model, write_model
 from sfm_cli.scene.reconstruction import Reconstruction
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
 GT = SAMPLE / "gt"
 
 
 def sfm(*args: object, code: int = 0) -> str:
+    """`sfm ARGS` in this process (not conftest's fresh interpreter, whose start-up alone
+    would exceed the 3 s that a cached `sfm reference` is given): its output on one line."""
     result = CliRunner().invoke(app, [str(a) for a in args])
     assert result.exit_code == code, result.output
     return " ".join(result.output.split())  # rich wraps long lines
@@ -146,8 +146,8 @@ def test_compare_without_a_model_says_what_to_run(tmp_path):
 
 
 def test_reference_registers_sample_data_and_is_cached(tmp_path):
-    """Slow-ish (~15 s on 2 cores): runs pycolmap's pipeline on the 10 sample images."""
-    K = np.loadtxt(SAMPLE / "K.txt")
+    """Slow-ish: runs pycolmap's pipeline on the 10 sample images."""
+    K = np.loadtxt(K_FILE)
     params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
     ws = tmp_path / "ws"
     args = ("reference", SAMPLE / "images", "-w", ws, "--camera-model", "PINHOLE",

@@ -3,24 +3,14 @@ time; each time the exit code, the file named and the stage to re-run."""
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from conftest import K_FILE, SAMPLE, copy_workspace, sfm
 
 from sfm_cli.io.colmap_model import read_model, write_model
-
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
-K_FILE = SAMPLE / "K.txt"
-
-
-def sfm(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=ROOT)
 
 
 def doctor(ws: Path) -> tuple[int, list[str], str]:
@@ -34,19 +24,9 @@ def problems(lines: list[str]) -> list[str]:
     return [line for line in lines if line.startswith("problem")]
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    ws = tmp_path_factory.mktemp("doctor") / "ws"
-    proc = sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", K_FILE, "-q")
-    assert proc.returncode == 0, proc.stderr
-    return ws
-
-
 @pytest.fixture
-def ws(built, tmp_path) -> Path:
-    copy = tmp_path / "ws"
-    shutil.copytree(built, copy)  # copy2: the timestamps are kept
-    return copy
+def ws(sample_ws, tmp_path) -> Path:
+    return copy_workspace(sample_ws, tmp_path / "ws")
 
 
 def snapshot(root: Path) -> dict[str, float]:

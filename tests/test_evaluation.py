@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATASETS
 from PIL import Image
 
 from sfm_cli.errors import SfmError
@@ -19,7 +20,6 @@ from sfm_cli.evaluation import (
 from sfm_cli.geometry import similarity
 from sfm_cli.geometry.rotation import rotation_angle_deg
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
 W, H = 64, 48
 

@@ -5,13 +5,12 @@ import json
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import detect_images
+from conftest import ROOT, SAMPLE, detect_images, sfm, sfm_command
 
 from sfm_cli.io.features import checkpoint_key, read_features
 from sfm_cli.io.images import file_hash
@@ -19,21 +18,9 @@ from sfm_cli.options import Options
 from sfm_cli.stages import detect
 from sfm_cli.workspace import Workspace
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
 RUN = ["run", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt", "-q"]
 MODEL_FILES = ["cameras.bin", "images.bin", "points3D.bin"]
 NUM_IMAGES = len(list((SAMPLE / "images").glob("*.jpg")))
-
-
-def sfm_cmd(*args):
-    return [sys.executable, "-m", "sfm_cli", *map(str, args)]
-
-
-def sfm(*args):
-    proc = subprocess.run(sfm_cmd(*args), capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    return proc
 
 
 def model_bytes(ws: Path) -> dict[str, bytes]:
@@ -41,17 +28,16 @@ def model_bytes(ws: Path) -> dict[str, bytes]:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    ws = tmp_path_factory.mktemp("reference") / "ws"
-    sfm(*RUN, "-w", ws)
-    return model_bytes(ws)
+def reference(sample_ws):
+    """The model of an uninterrupted `sfm run` (RUN) of sample_data."""
+    return model_bytes(sample_ws)
 
 
 def interrupt(args, ws: Path, sig: int, when) -> int:
     """Start ``sfm args``, send ``sig`` once ``when()`` holds, return the exit code."""
     # SIGINT's default action for the child, even where this test runs with SIGINT ignored
     # (a background job): Python then raises KeyboardInterrupt as in a terminal.
-    proc = subprocess.Popen(sfm_cmd(*args, "-w", ws), cwd=ROOT, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(sfm_command(*args, "-w", ws), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
@@ -72,7 +58,7 @@ def test_interrupted_detect_then_run_gives_the_same_model(tmp_path, reference, s
     assert not (ws / "features.h5").exists() or (ws / "reports" / "detect.json").exists()
     if sig == signal.SIGINT:
         assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
-    sfm(*RUN, "-w", ws)
+    sfm(*RUN, "-w", ws, code=0)
     assert model_bytes(ws) == reference
 
 
@@ -81,7 +67,7 @@ def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, referen
     ws = tmp_path / "ws"
     for stage in (("detect", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt"), ("match",),
                   ("bootstrap",), ("triangulate",)):
-        sfm(*stage, "-w", ws, "-q")
+        sfm(*stage, "-w", ws, "-q", code=0)
     # Interrupt register half-way (it takes a few seconds on sample_data).
     start = time.time()
     code = interrupt(["register", "-q"], ws, sig, lambda: time.time() - start > 1.0)
@@ -89,7 +75,7 @@ def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, referen
     assert not (ws / "stages" / "registered" / "0" / "images.bin").exists()
     if sig == signal.SIGINT:
         assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
-    sfm(*RUN[:-1], "-w", ws)
+    sfm(*RUN[:-1], "-w", ws, code=0)
     run_report = json.loads((ws / "reports" / "run.json").read_text())
     assert run_report["ran"] == ["register", "bundle_adjust"]
     assert model_bytes(ws) == reference
@@ -97,7 +83,7 @@ def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, referen
 
 def test_one_or_two_jobs_give_byte_identical_models(tmp_path, reference):
     ws = tmp_path / "ws"
-    sfm(*RUN, "-w", ws, "--jobs", "1")
+    sfm(*RUN, "-w", ws, "--jobs", "1", code=0)
     assert model_bytes(ws) == reference
 
 
@@ -117,7 +103,7 @@ def test_interrupted_detect_resumes_from_its_checkpoint(tmp_path, reference, sig
     assert 2 <= done < NUM_IMAGES
     if sig == signal.SIGINT:
         assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
-    sfm(*RUN, "-w", ws)
+    sfm(*RUN, "-w", ws, code=0)
     counts = json.loads((ws / "reports" / "detect.json").read_text())["counts"]
     assert counts["images"] == NUM_IMAGES and counts["reused"] == 0
     assert counts["resumed"] == done  # every checkpoint written before the signal is used

@@ -1,16 +1,13 @@
 """Options: the documented defaults file, config loading, validation, CLI flags."""
 
-from pathlib import Path
-
 import pytest
 import yaml
+from conftest import ROOT
 from typer.testing import CliRunner
 
 from sfm_cli.cli import app
 from sfm_cli.errors import SfmError
 from sfm_cli.options import CameraOptions, default_config_text, load_config
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_default_yaml_documents_every_option_with_its_default():

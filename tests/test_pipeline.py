@@ -4,40 +4,19 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
+from conftest import ROOT, SAMPLE, TEMPLE, copy_workspace, sfm, sfm_command
 
 from sfm_cli.evaluation import evaluate_poses, read_gt
 from sfm_cli.io.colmap_model import read_model
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
-DATASETS = ROOT.parent / "shared" / "datasets"
-TEMPLE = DATASETS / "middlebury-templeSparseRing"
-
-
-def sfm(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=ROOT)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"sfm {' '.join(map(str, args))} failed:\n{proc.stderr}")
-    return proc
-
 
 def poses(rec):
     return {im.name: (im.R, im.t) for im in rec.images.values()}
-
-
-@pytest.fixture(scope="module")
-def sample_ws(tmp_path_factory):
-    ws = tmp_path_factory.mktemp("sample") / "ws"
-    sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q")
-    return ws
 
 
 def test_sample_data_reconstructs_every_image_accurately(sample_ws):
@@ -79,29 +58,30 @@ def test_pycolmap_reads_our_final_model(sample_ws):
         np.testing.assert_allclose(image.cam_from_world().rotation.matrix(), mine.R, atol=1e-9)
 
 
-def test_a_second_run_skips_every_stage(sample_ws):
-    before = (sample_ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns
-    proc = sfm("run", SAMPLE / "images", "-w", sample_ws, "--intrinsics", SAMPLE / "K.txt")
-    report = json.loads((sample_ws / "reports" / "run.json").read_text())
+def test_a_second_run_skips_every_stage(sample_ws, tmp_path):
+    ws = copy_workspace(sample_ws, tmp_path / "ws")  # the second run writes its run.json
+    before = (ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns
+    proc = sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", code=0)
+    report = json.loads((ws / "reports" / "run.json").read_text())
     assert report["ran"] == [], proc.stderr
-    assert (sample_ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns == before
+    assert (ws / "sparse" / "0" / "images.bin").stat().st_mtime_ns == before
 
 
 def test_info_and_export(sample_ws, tmp_path):
-    proc = sfm("info", "-w", sample_ws)
+    proc = sfm("info", "-w", sample_ws, code=0)
     assert "10 / 10" in proc.stdout and "PINHOLE" in proc.stdout
-    sfm("export", "-w", sample_ws, "--format", "colmap-text", "-o", tmp_path / "text")
+    sfm("export", "-w", sample_ws, "--format", "colmap-text", "-o", tmp_path / "text", code=0)
     text = read_model(tmp_path / "text")
     binary = read_model(sample_ws / "sparse" / "0")
     assert (tmp_path / "text" / "images.txt").exists()
     np.testing.assert_allclose(text.xyz, binary.xyz, atol=1e-9)
-    sfm("export", "-w", sample_ws, "--format", "ply", "-o", tmp_path / "p.ply")
+    sfm("export", "-w", sample_ws, "--format", "ply", "-o", tmp_path / "p.ply", code=0)
     assert (tmp_path / "p.ply").read_bytes().startswith(b"ply\n")
 
 
 def test_same_seed_gives_byte_identical_models(sample_ws, tmp_path):
     ws = tmp_path / "again"
-    sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q")
+    sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q", code=0)
     for name in ["cameras.bin", "images.bin", "points3D.bin"]:
         assert (ws / "sparse" / "0" / name).read_bytes() == \
             (sample_ws / "sparse" / "0" / name).read_bytes(), name
@@ -111,7 +91,7 @@ def test_pipeline_makefile_runs_stages_by_their_dependencies(tmp_path):
     if shutil.which("make") is None:
         pytest.skip("GNU make is not installed")
     ws = tmp_path / "mk"
-    sfm_cmd = f"{sys.executable} -m sfm_cli"
+    sfm_cmd = " ".join(sfm_command())
     args = ["make", "-f", str(ROOT / "scripts" / "pipeline.mk"), f"IMAGES={SAMPLE / 'images'}",
             f"WS={ws}", f"SFM={sfm_cmd}", f"CAMERA=--intrinsics {SAMPLE / 'K.txt'}"]
     first = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
@@ -129,21 +109,21 @@ def test_pipeline_makefile_runs_stages_by_their_dependencies(tmp_path):
 
 
 def test_stage_without_its_input_names_the_stage_to_run(tmp_path):
-    proc = sfm("match", "-w", tmp_path / "empty", check=False)
+    proc = sfm("match", "-w", tmp_path / "empty")
     assert proc.returncode != 0
     assert "features.h5" in proc.stderr and "sfm detect" in proc.stderr
-    proc = sfm("register", "-w", tmp_path / "empty", check=False)
+    proc = sfm("register", "-w", tmp_path / "empty")
     assert proc.returncode != 0 and "sfm triangulate" in proc.stderr
 
 
 def test_bad_camera_params_and_folders_are_clear_errors(tmp_path):
     proc = sfm("detect", SAMPLE / "images", "-w", tmp_path / "ws", "--camera-model", "PINHOLE",
-               "--camera-params", "600,320,240", check=False)
+               "--camera-params", "600,320,240")
     assert proc.returncode != 0 and "3 values" in proc.stderr and "PINHOLE" in proc.stderr
-    proc = sfm("detect", tmp_path / "missing", "-w", tmp_path / "ws", check=False)
+    proc = sfm("detect", tmp_path / "missing", "-w", tmp_path / "ws")
     assert proc.returncode != 0 and "missing" in proc.stderr
     (tmp_path / "empty").mkdir()
-    proc = sfm("detect", tmp_path / "empty", "-w", tmp_path / "ws", check=False)
+    proc = sfm("detect", tmp_path / "empty", "-w", tmp_path / "ws")
     assert proc.returncode != 0 and "empty" in proc.stderr
     assert not (tmp_path / "ws" / "features.h5").exists()
 
@@ -155,7 +135,7 @@ def test_middlebury_temple_with_known_intrinsics(tmp_path):
     params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
     ws = tmp_path / "temple"
     sfm("run", TEMPLE / "images", "-w", ws, "--camera-model", "PINHOLE",
-        "--camera-params", params, "-q")
+        "--camera-params", params, "-q", code=0)
     rec = read_model(ws / "sparse" / "0")
     result = evaluate_poses(poses(rec), gt)
     assert result["num_registered"] >= 15

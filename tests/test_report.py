@@ -5,35 +5,24 @@ import io
 import json
 import os
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import matplotlib.image
 import numpy as np
 import pytest
+from conftest import copy_workspace, sfm
 
 from sfm_cli.commands.report import camera_frusta, error_series, up_axis, view_basis
 from sfm_cli.io.colmap_model import read_model
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SECTIONS = ["summary", "stage-times", "views", "fig-views", "statistics",
             "fig-reprojection-errors", "fig-track-lengths", "fig-observations"]
 
 
-def sfm(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=ROOT, env=env)
-
-
 @pytest.fixture(scope="module")
-def ws(tmp_path_factory):
-    ws = tmp_path_factory.mktemp("report") / "ws"
-    proc = sfm("run", SAMPLE / "images", "-w", ws, "--intrinsics", SAMPLE / "K.txt", "-q")
-    assert proc.returncode == 0, proc.stderr
-    return ws
+def ws(sample_ws, tmp_path_factory):
+    """A copy of the sample run, which the reports below write into."""
+    return copy_workspace(sample_ws, tmp_path_factory.mktemp("report") / "ws")
 
 
 def figures(page: str) -> list[np.ndarray]:
