@@ -24,8 +24,8 @@ GT = SAMPLE / "gt"
 
 
 def sfm(*args: object, code: int = 0) -> str:
-    """`sfm ARGS` in this process (not conftest's fresh interpreter, whose start-up alone
-    would exceed the 3 s that a cached `sfm reference` is given): its output on one line."""
+    """`sfm ARGS` in this process, not in conftest's fresh interpreter, whose start-up would
+    take most of the 3 s that a cached `sfm reference` is given; its output on one line."""
     result = CliRunner().invoke(app, [str(a) for a in args])
     assert result.exit_code == code, result.output
     return " ".join(result.output.split())  # rich wraps long lines
