@@ -26,7 +26,7 @@ TEMPLE = DATASETS / "middlebury-templeSparseRing"
 
 
 def sfm_command(*args: object) -> list[str]:
-    """The command line of `sfm ARGS`, for tests that start and signal the process."""
+    """The command line of `sfm ARGS`, for tests that start the process themselves."""
     return [sys.executable, "-m", "sfm_cli", *map(str, args)]
 
 
