@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATASETS
 from PIL import Image
 
 from sfm_cli.errors import SfmError
@@ -17,7 +18,6 @@ from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.geometry.similarity import align_similarity, robust_align
 from sfm_cli.io.colmap_model import read_model, write_model
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
 W, H = 64, 48
 
