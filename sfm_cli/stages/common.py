@@ -111,7 +111,7 @@ class _RichTask:
         self.progress.advance(self.task, n)
 
 
-def progress_task(progress: Any, description: str, total: int) -> Any:
+def progress_task(progress: Any, description: str, total: int | None) -> Any:
     """An object with ``.advance(n=1)``.
 
     ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable

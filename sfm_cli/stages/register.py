@@ -17,23 +17,20 @@ from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..sfm.incremental_pipeline import load_model, reconstruct_all
 from ..workspace import Workspace
-from .common import DEFAULT_CONTEXT, StageContext, Timer
+from .common import DEFAULT_CONTEXT, StageContext, Timer, progress_task
 
 
 def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     timer = Timer()
     model = ctx.input or ws.triangulated_dir
     output_root = ctx.output or ws.registered_root
-    on_register = None
-    if ctx.progress is not None:
-        task = ctx.progress.add_task("registering images", total=None)
-        on_register = lambda _: ctx.progress.advance(task)  # noqa: E731
+    task = progress_task(ctx.progress, "registering images", None)
     with timer("load"):
         rec_in = read_model(ws.require(model, "triangulate"))
         graph = load_correspondence_graph(ws, ctx.graphs)
         mapper = load_model(graph, opts, rec_in)
     with timer("register"):
-        result = reconstruct_all(mapper, opts, on_register)
+        result = reconstruct_all(mapper, opts, lambda _: task.advance())
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)
