@@ -33,10 +33,9 @@ from sfm_cli.evaluation.metrics import evaluate_poses
 from sfm_cli.evaluation.readers import read_gt
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.scene.statistics import mean_reprojection_error
+from sfm_cli.stages.registry import PHASES
 
 ROOT = Path(__file__).resolve().parents[1]
-OUR_STAGES = {"features": ["detect"], "matching": ["match"],
-              "mapping": ["bootstrap", "triangulate", "register", "bundle_adjust"]}
 REFERENCE_STAGES = {"features": "extraction", "matching": "matching", "mapping": "mapping"}
 # Run a command as a child and report its peak RSS: the largest process of its tree.
 PEAK_RSS = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[1:]); "
@@ -70,7 +69,7 @@ def run_system(system: str, entry: dict[str, Any], setting: str, ws: Path,
         return result
     if system == "ours":
         result["stages"] = {part: sum(sum((_report(ws, s).get("timings") or {}).values())
-                                      for s in stages) for part, stages in OUR_STAGES.items()}
+                                      for s in stages) for part, stages in PHASES.items()}
         model = ws / "sparse" / "0"
     else:
         timings = _report(ws, "reference").get("timings", {})

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, SAMPLE, detect_images, sfm, sfm_command
+from conftest import ROOT, SAMPLE, copy_workspace, detect_images, sfm, sfm_command
 
 from sfm_cli.features.sift import detection_options
 from sfm_cli.io.features import checkpoint_key, read_features
@@ -63,12 +63,21 @@ def test_interrupted_detect_then_run_gives_the_same_model(tmp_path, reference, s
     assert model_bytes(ws) == reference
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
-def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, reference, sig):
-    ws = tmp_path / "ws"
+@pytest.fixture(scope="module")
+def triangulated_ws(tmp_path_factory) -> Path:
+    """sample_data through `sfm triangulate`, stage by stage: the state register starts from.
+    Read it only; a test takes a copy."""
+    ws = tmp_path_factory.mktemp("triangulated") / "ws"
     for stage in (("detect", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt"), ("match",),
                   ("bootstrap",), ("triangulate",)):
         sfm(*stage, "-w", ws, "-q", code=0)
+    return ws
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, reference,
+                                                               triangulated_ws, sig):
+    ws = copy_workspace(triangulated_ws, tmp_path / "ws")
     # Interrupt register half-way (it takes a few seconds on sample_data).
     start = time.time()
     code = interrupt(["register", "-q"], ws, sig, lambda: time.time() - start > 1.0)

@@ -33,15 +33,15 @@ from ..io.colmap_model import read_model
 from ..io.files import write_json
 from ..scene.reconstruction import Reconstruction
 from ..scene.statistics import mean_reprojection_error
-from ..stages.registry import STAGES
+from ..stages.registry import PHASES, STAGES
 from ..workspace import Workspace
 from .reference import STAGE as REFERENCE_STAGE
 
 OUR_STAGES = tuple(stage.report for stage in STAGES)
 # Rows of the time table: (label, our stages, the reference's stages).
-TIME_ROWS = (("features", OUR_STAGES[:1], ("extraction",)),
-             ("matching", OUR_STAGES[1:2], ("matching",)),
-             ("mapping", OUR_STAGES[2:], ("mapping",)))
+TIME_ROWS = (("features", PHASES["features"], ("extraction",)),
+             ("matching", PHASES["matching"], ("matching",)),
+             ("mapping", PHASES["mapping"], ("mapping",)))
 
 
 def model_summary(rec: Reconstruction) -> dict[str, Any]:

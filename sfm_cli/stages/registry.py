@@ -34,6 +34,8 @@ class Stage:
 
     name: str                    # the command, `sfm <name>`
     module: str                  # sfm_cli.stages.<module>; also the report's name
+    phase: str                   # features, matching or mapping: the parts of a pipeline that
+                                 # the comparisons with COLMAP time side by side
     help: str                    # the command's help
     sections: tuple[str, ...]    # option sections it reads: its flags; a change redoes it
     output: str                  # the Workspace attribute of what it writes
@@ -77,31 +79,31 @@ class Stage:
 _MAPPER = ("mapper", "bundle_adjust")
 
 STAGES: tuple[Stage, ...] = (
-    Stage("detect", "detect",
+    Stage("detect", "detect", "features",
           "Detect SIFT features (RootSIFT) in every image: WS/features.h5.",
           ("camera", "detect"), "features_path", (), reads_images=True, shows_progress=True),
-    Stage("match", "match",
+    Stage("match", "match", "matching",
           "Match features between image pairs and verify them geometrically: WS/matches.h5.",
           ("match",), "matches_path", ("features_path",), shows_progress=True),
-    Stage("bootstrap", "bootstrap",
+    Stage("bootstrap", "bootstrap", "mapping",
           "Choose the initial pair and reconstruct it: WS/stages/bootstrap/.",
           _MAPPER, "bootstrap_dir", ("features_path", "matches_path"), models="one",
           output_help="model folder to write (default WS/stages/bootstrap)"),
-    Stage("triangulate", "triangulate",
+    Stage("triangulate", "triangulate", "mapping",
           "Triangulate every track seen by two posed images: WS/stages/triangulated/.",
           _MAPPER, "triangulated_dir", ("bootstrap_dir",), models="one",
           input_flag="model",
           input_help="posed model to triangulate (default WS/stages/bootstrap); any COLMAP "
                      "model, e.g. poses from odometry",
           output_help="model folder to write (default WS/stages/triangulated)"),
-    Stage("register", "register",
+    Stage("register", "register", "mapping",
           "Register further images incrementally (PnP, triangulation, bundle adjustment): "
           "WS/stages/registered/0/, 1/, ...",
           _MAPPER, "registered_root", ("triangulated_dir",), models="numbered",
           input_flag="input", input_help="model to grow (default WS/stages/triangulated)",
           output_help="folder of models to write (default WS/stages/registered)",
           shows_progress=True),
-    Stage("bundle-adjust", "bundle_adjust",
+    Stage("bundle-adjust", "bundle_adjust", "mapping",
           "Final robust bundle adjustment and filtering: WS/sparse/0/, WS/points.ply.",
           _MAPPER, "sparse_root", ("registered_root",), models="numbered",
           extra_outputs=("ply_path",),
@@ -110,6 +112,9 @@ STAGES: tuple[Stage, ...] = (
 )
 
 BY_NAME = {stage.name: stage for stage in STAGES}
+# phase -> the reports of its stages, in order
+PHASES = {phase: tuple(s.report for s in STAGES if s.phase == phase)
+          for phase in ("features", "matching", "mapping")}
 BY_REPORT = {stage.report: stage for stage in STAGES}
 
 
