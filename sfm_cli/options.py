@@ -134,7 +134,7 @@ class MapperOptions:
 
 
 @dataclass
-class BundleOptions:
+class BundleAdjustOptions:
     loss: str = opt("cauchy", "robust loss: trivial, huber, soft_l1 or cauchy")
     loss_scale: float = opt(1.0, "scale of the robust loss in pixels")
     max_iterations: int = opt(100, "Levenberg-Marquardt iterations at most")
@@ -165,7 +165,7 @@ class Options:
     detect: DetectOptions = field(default_factory=DetectOptions)
     match: MatchOptions = field(default_factory=MatchOptions)
     mapper: MapperOptions = field(default_factory=MapperOptions)
-    bundle_adjust: BundleOptions = field(default_factory=BundleOptions)
+    bundle_adjust: BundleAdjustOptions = field(default_factory=BundleAdjustOptions)
 
     def section(self, name: str) -> Any:
         return getattr(self, name)

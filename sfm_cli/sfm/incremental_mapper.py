@@ -41,7 +41,7 @@ from ..geometry.triangulation import (
     triangulate_dlt,
 )
 from ..geometry.two_view import estimate_essential, pose_from_essential, prefer_homography_pose
-from ..options import BundleOptions, MapperOptions
+from ..options import BundleAdjustOptions, MapperOptions
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction
 
@@ -128,7 +128,7 @@ class MapperStats:
 
 class IncrementalMapper:
     def __init__(self, graph: CorrespondenceGraph, options: MapperOptions,
-                 ba_options: BundleOptions, allowed_images: np.ndarray | None = None,
+                 ba_options: BundleAdjustOptions, allowed_images: np.ndarray | None = None,
                  point_filter: PointFilter | None = None):
         self.graph = graph
         self.options = options

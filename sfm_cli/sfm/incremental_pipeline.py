@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..options import BundleOptions, Options
+from ..options import BundleAdjustOptions, Options
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Reconstruction
 from ..scene.tracks import connected_components
@@ -205,7 +205,7 @@ def unregistered_reasons(graph: CorrespondenceGraph, registered: np.ndarray,
     return reasons
 
 
-def final_point_filter(ba_options: BundleOptions) -> PointFilter:
+def final_point_filter(ba_options: BundleAdjustOptions) -> PointFilter:
     """The final adjustment's own thresholds, stricter than the incremental steps'."""
     return PointFilter(ba_options.filter_max_reproj_error, ba_options.filter_min_tri_angle)
 
