@@ -95,8 +95,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     # The mapper stages load one correspondence graph: it is read once for all of them.
     graphs = GraphCache()
     ran, skipped = [], []
-    timings: dict[str, float] = {}
-    parts: dict[str, dict[str, float]] = {}
+    reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
     for stage in STAGES:
         inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
         if not force and is_up_to_date(ws, stage, inputs, opts):
@@ -108,11 +107,10 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
             stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
                                              graphs=graphs))
             ran.append(stage.report)
-        report = ws.read_report(stage.report) or {}
-        timings[stage.report] = sum(report.get("timings", {}).values())
-        parts[stage.report] = report.get("timings", {}) if stage.report in ran else {}
-    final = ws.read_report("bundle_adjust") or {}
-    registered = ws.read_report("register") or {}
+        reports[stage.report] = ws.read_report(stage.report) or {}
+    timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}
+    parts = {name: r.get("timings", {}) if name in ran else {} for name, r in reports.items()}
+    final, registered = reports["bundle_adjust"], reports["register"]
     models = final.get("models", [])
     unregistered = registered.get("unregistered_images", [])
     counts = {"images": registered.get("counts", {}).get("images", 0),
@@ -133,7 +131,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
                  ", ".join(f"{ws.sparse_dir(k)} ({m['images']} images)"
                            for k, m in enumerate(models)))
     for stage in STAGES:
-        message = stage.notice(ws, ws.read_report(stage.report) or {})
+        message = stage.notice(ws, reports[stage.report])
         if message:
             log.warning("%s", message)
     return report
