@@ -69,10 +69,11 @@ def test_cheirality_picks_the_true_pose_with_noise_and_outliers():
     # The cheirality test picks the right one of the four poses ...
     assert rotation_angle_deg(R_est, R) < 2.0
     assert np.degrees(np.arccos(t_est @ t / np.linalg.norm(t))) < 5.0
-    # ... and refinement on the Sampson error brings it to the accuracy of the noise.
+    # ... and refinement on the Sampson error keeps it at the accuracy of the noise (USAC's
+    # local optimisation has already brought it there).
     R_ref, t_ref = refine_relative_pose(R_est, t_est, y0[inliers], y1[inliers])
     assert rotation_angle_deg(R_ref, R) < 0.2
-    assert rotation_angle_deg(R_ref, R) < rotation_angle_deg(R_est, R)
+    assert rotation_angle_deg(R_ref, R) < rotation_angle_deg(R_est, R) + 0.01
     t_est = t_ref
     assert np.degrees(np.arccos(t_est @ t / np.linalg.norm(t))) < 1.0
     assert in_front.mean() > 0.95
@@ -159,6 +160,26 @@ def test_pnp_recovers_pose_with_noise_and_outliers():
     C, C_ref = -R.T @ t, -R_ref.T @ t_ref
     assert np.linalg.norm(C_ref - C) < 0.02
     assert rotation_angle_deg(R_ref, R) <= rotation_angle_deg(R_est, R) + 0.01
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_pnp_finds_the_true_inliers_at_a_large_focal_and_many_outliers(seed):
+    """At a focal of 2760 px the threshold of 8 px is 3e-3 in normalised units, where a
+    scoring that assumes pixels (MAGSAC) loses the true pose; every true inlier is found."""
+    rng = np.random.default_rng(100 + seed)
+    focal = 2760.0
+    n = int(rng.integers(60, 1500))
+    X = rng.uniform([-3, -3, 5], [3, 3, 15], size=(n, 3))
+    R = angle_axis_to_rotmat(rng.normal(0, 0.2, 3))
+    t = rng.normal(size=3)
+    y = project(R, t, X) + rng.normal(0, 1.0 / focal, (n, 2))
+    outliers = rng.random(n) < rng.uniform(0.2, 0.85)
+    y[outliers] = rng.uniform(-0.5, 0.5, (outliers.sum(), 2))
+    result = estimate_pose_ransac(X, y, threshold=8.0 / focal, seed=seed)
+    assert result is not None
+    found = result[2]
+    assert (found & ~outliers).sum() >= 0.98 * (~outliers).sum()
+    assert rotation_angle_deg(result[0], R) < 0.5
 
 
 def test_pnp_gives_up_on_too_few_points():

@@ -18,14 +18,22 @@ from .rotation import angle_axis_to_rotmat, skew
 def estimate_pose_ransac(X: np.ndarray, y: np.ndarray, threshold: float, seed: int,
                          confidence: float = 0.9999, max_iterations: int = 10000,
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """P3P minimal samples in USAC (MAGSAC scoring); None when no pose is found."""
+    """P3P minimal samples in USAC with MSAC scoring, SPRT and local optimisation
+    (``USAC_DEFAULT``); None when no pose is found.
+
+    Not ``USAC_MAGSAC``: its noise scale is quantised for pixel units, and at the normalised
+    thresholds used here (8 px / focal, ~3e-3) it misses the true pose. On 20 synthetic
+    problems (60-1500 points, 20-85 % outliers, 1 px noise) it found a median of 57 % of the
+    true inliers (0 % at worst) against 100 % for USAC_DEFAULT; on castle-P19 it registered
+    view 0015 45 deg off with 172 of 688 inliers where the true pose has 627.
+    """
     if len(X) < 6:
         return None
     cv2.setRNGSeed(seed)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         X.astype(np.float64), y.astype(np.float64), np.eye(3), None,
         iterationsCount=max_iterations, reprojectionError=threshold, confidence=confidence,
-        flags=cv2.USAC_MAGSAC)
+        flags=cv2.USAC_DEFAULT)
     if not ok or inliers is None or len(inliers) < 4:
         return None
     mask = np.zeros(len(X), dtype=bool)

@@ -65,7 +65,10 @@ def pose_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray
 
 def estimate_essential(y0: np.ndarray, y1: np.ndarray, threshold: float, seed: int,
                        confidence: float = 0.9999) -> tuple[np.ndarray | None, np.ndarray]:
-    """E by 5-point USAC-MAGSAC on normalised points; ``threshold`` in normalised units.
+    """E by 5-point USAC (MSAC scoring, SPRT, local optimisation: ``USAC_DEFAULT``, as the
+    match stage's verification) on normalised points; ``threshold`` in normalised units.
+    (MAGSAC's noise scale assumes pixel units: at normalised thresholds of ~1e-3 it loses
+    inliers, see ``absolute_pose``.)
 
     Returns (E, inlier mask); E is None when RANSAC found no model.
     """
@@ -75,7 +78,7 @@ def estimate_essential(y0: np.ndarray, y1: np.ndarray, threshold: float, seed: i
     cv2.setRNGSeed(seed)
     E, mask = cv2.findEssentialMat(
         y0.astype(np.float64), y1.astype(np.float64), np.eye(3),
-        method=cv2.USAC_MAGSAC, prob=confidence, threshold=threshold, maxIters=10000)
+        method=cv2.USAC_DEFAULT, prob=confidence, threshold=threshold, maxIters=10000)
     if E is None or E.shape[0] < 3:
         return None, np.zeros(n, dtype=bool)
     # findEssentialMat may stack several solutions; the first is the one its inliers belong to.
@@ -169,8 +172,10 @@ def prefer_homography_pose(R: np.ndarray, t: np.ndarray, in_front: np.ndarray, y
         return best
     cv2.setRNGSeed(seed)
     try:
-        H, _ = cv2.findHomography(y0.astype(np.float64), y1.astype(np.float64), cv2.USAC_MAGSAC,
-                                  threshold, maxIters=10000, confidence=0.9999)
+        # USAC_DEFAULT: MAGSAC's noise scale assumes pixels (see estimate_essential).
+        H, _ = cv2.findHomography(y0.astype(np.float64), y1.astype(np.float64),
+                                  cv2.USAC_DEFAULT, threshold, maxIters=10000,
+                                  confidence=0.9999)
     except cv2.error:
         return best
     if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
