@@ -34,4 +34,19 @@ datasets:
   - name: sceaux-castle
     images: ../shared/datasets/sceaux-castle/images
     intrinsics: ../shared/datasets/sceaux-castle/K.txt
+  - name: strecha-castle-P19
+    images: ../shared/datasets/strecha-castle-P19/images
+    gt: ../shared/datasets/strecha-castle-P19/gt
+    intrinsics: ../shared/datasets/strecha-castle-P19/K.txt
+    centre_unit: [mm, 1000.0]
+  - name: middlebury-templeRing
+    images: ../shared/datasets/middlebury-templeRing/images
+    gt: ../shared/datasets/middlebury-templeRing/templeR_par.txt
+    camera_params: "1520.4,1525.9,302.32,246.87"
+    centre_unit: [m, 1.0]
+  - name: middlebury-dinoRing
+    images: ../shared/datasets/middlebury-dinoRing/images
+    gt: ../shared/datasets/middlebury-dinoRing/dinoR_par.txt
+    camera_params: "3310.4,3325.5,316.73,200.55"
+    centre_unit: [m, 1.0]
 settings: [known_K, no_intrinsics]

@@ -11,6 +11,7 @@ camera:
 detect:
   max_image_size: 3200  # images are resized so their larger side is at most this
   max_num_features: 8192  # keep at most this many keypoints per image (the strongest)
+  min_num_features: 1024  # images with fewer keypoints are detected again with a lower peak threshold
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold
   jobs: 0  # parallel workers for detection (0: the number of cores)
@@ -27,6 +28,7 @@ match:
 
 mapper:
   seed: 0  # random seed of every RANSAC, so that a run is reproducible
+  max_rotation_error: 5.0  # drop pairs whose rotation disagrees with the view graph's loops by more (deg)
   init_min_inliers: 100  # initial pair: at least this many E inliers
   init_min_tri_angle: 4.0  # initial pair: median triangulation angle (deg)
   init_max_h_ratio: 0.8  # initial pair: at most this fraction of H inliers

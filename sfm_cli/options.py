@@ -73,6 +73,8 @@ def parse_camera_params(text: str) -> list[float]:
 class DetectOptions:
     max_image_size: int = opt(3200, "images are resized so their larger side is at most this")
     max_num_features: int = opt(8192, "keep at most this many keypoints per image (the strongest)")
+    min_num_features: int = opt(
+        1024, "images with fewer keypoints are detected again with a lower peak threshold")
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
     edge_threshold: float = opt(10.0, "SIFT edge threshold")
     jobs: int = opt(0, "parallel workers for detection (0: the number of cores)")
@@ -109,6 +111,8 @@ class MatchOptions:
 @dataclass
 class MapperOptions:
     seed: int = opt(0, "random seed of every RANSAC, so that a run is reproducible")
+    max_rotation_error: float = opt(
+        5.0, "drop pairs whose rotation disagrees with the view graph's loops by more (deg)")
     init_min_inliers: int = opt(100, "initial pair: at least this many E inliers")
     init_min_tri_angle: float = opt(4.0, "initial pair: median triangulation angle (deg)")
     init_max_h_ratio: float = opt(0.8, "initial pair: at most this fraction of H inliers")

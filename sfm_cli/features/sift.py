@@ -16,6 +16,13 @@ definitions:
 
 ``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
 descriptors are computed for those only); COLMAP keeps the largest scales instead.
+
+An image of weak texture (a dark, smooth object) yields few keypoints at the peak threshold:
+as OpenSfM does (``feature_min_frames``), an image with fewer than ``min_num_features`` is
+detected again with the threshold lowered, down to ``MIN_PEAK_THRESHOLD_FACTOR`` of it, and
+keeps the ``min_num_features`` strongest. OpenCV's keypoints at a threshold are those of a
+lower threshold with a larger response, so one second pass stands for lowering it step by
+step until the count is reached.
 """
 
 from __future__ import annotations
@@ -28,6 +35,10 @@ import numpy as np
 from ..options import DetectOptions
 
 N_OCTAVE_LAYERS = 3
+# The weakest peak threshold a weakly textured image is detected again with, as a fraction of
+# peak_threshold: a tenth still finds extrema well above the noise of 8-bit images after the
+# first octave's blur, where lower ones start to pick grain.
+MIN_PEAK_THRESHOLD_FACTOR = 0.1
 DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale"
 
 
@@ -35,6 +46,7 @@ def detection_options(opts: DetectOptions) -> dict[str, Any]:
     """The options the keypoints depend on (stored in features.h5; ``jobs`` is not one)."""
     return {"max_image_size": int(opts.max_image_size),
             "max_num_features": int(opts.max_num_features),
+            "min_num_features": int(opts.min_num_features),
             "peak_threshold": float(opts.peak_threshold),
             "edge_threshold": float(opts.edge_threshold),
             "detector": DETECTOR}
@@ -75,11 +87,12 @@ def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, n
     """OpenCV SIFT of ``gray``: rows (x, y, size, angle, response) float64 in OpenCV's pixels,
     strongest first, and their SIFT descriptors (N, 128) float32."""
     n_max = int(params["max_num_features"])
-    detector = cv2.SIFT_create(
-        nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
-        contrastThreshold=float(params["peak_threshold"]) * N_OCTAVE_LAYERS,
-        edgeThreshold=float(params["edge_threshold"]), sigma=1.6, enable_precise_upscale=True)
-    kps, desc = detector.detectAndCompute(gray, None)
+    n_min = min(int(params["min_num_features"]), n_max)
+    peak = float(params["peak_threshold"])
+    kps, desc = _detect_and_compute(gray, n_max, peak, float(params["edge_threshold"]))
+    if len(kps) < n_min:
+        kps, desc = _detect_and_compute(gray, n_min, peak * MIN_PEAK_THRESHOLD_FACTOR,
+                                        float(params["edge_threshold"]))
     if not kps or desc is None:
         return np.zeros((0, 5)), np.zeros((0, 128), np.float32)
     raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps],
@@ -87,6 +100,16 @@ def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, n
     # strongest first, ties broken by position so that the order never depends on threads
     order = np.lexsort((raw[:, 3], raw[:, 2], raw[:, 1], raw[:, 0], -raw[:, 4]))[:n_max]
     return raw[order], desc[order]
+
+
+def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
+                        edge_threshold: float) -> tuple[Any, Any]:
+    detector = cv2.SIFT_create(
+        nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
+        contrastThreshold=peak_threshold * N_OCTAVE_LAYERS,
+        edgeThreshold=edge_threshold, sigma=1.6, enable_precise_upscale=True)
+    kps, desc = detector.detectAndCompute(gray, None)
+    return kps or (), desc
 
 
 def colmap_keypoints(raw: np.ndarray, sx: float, sy: float) -> np.ndarray:

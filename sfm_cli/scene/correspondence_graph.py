@@ -13,15 +13,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import SfmError
+from ..geometry import camera_models
 from ..io.features import read_features
 from ..io.matches import read_matches
 from ..workspace import Workspace
 from .reconstruction import Camera
 from .tracks import Tracks, build_tracks
+from .view_graph import find_inconsistent_pairs, normalized_inliers
 
 
 @dataclass
@@ -35,6 +38,21 @@ class VerifiedPair:
     t: np.ndarray
 
 
+@dataclass(frozen=True)
+class ViewGraphReport:
+    """What the view graph filter did (see ``scene.view_graph``), for the reports."""
+
+    max_rotation_error: float
+    verified: int                   # the verified pairs of matches.h5, before the filter
+    focal_scale: float              # the prior focal scale under which the loops close best
+    rejected: list[dict[str, Any]]  # per dropped pair: images, inliers, residual_deg
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"max_rotation_error_deg": self.max_rotation_error,
+                "verified_pairs": self.verified, "rejected_pairs": len(self.rejected),
+                "prior_focal_scale": self.focal_scale, "rejected": self.rejected}
+
+
 @dataclass
 class CorrespondenceGraph:
     names: list[str]
@@ -45,6 +63,8 @@ class CorrespondenceGraph:
     known_intrinsics: dict[int, bool]  # camera id -> K was given by the user
     pairs: list[VerifiedPair]
     tracks: Tracks
+    view_graph: ViewGraphReport  # the pairs dropped as wrong two-view geometries
+
 
     @property
     def num_images(self) -> int:
@@ -67,23 +87,28 @@ class GraphCache:
     def __init__(self) -> None:
         self._last: tuple[tuple, CorrespondenceGraph] | None = None
 
-    def load(self, ws: Workspace, key: tuple) -> CorrespondenceGraph:
+    def load(self, ws: Workspace, key: tuple, max_rotation_error: float) -> CorrespondenceGraph:
         if self._last is None or self._last[0] != key:
             self._last = None  # the old graph's memory is free before the new one is read
-            self._last = key, _read_correspondence_graph(ws)
+            self._last = key, _read_correspondence_graph(ws, max_rotation_error)
         return self._last[1]
 
 
-def load_correspondence_graph(ws: Workspace, cache: GraphCache | None = None
-                              ) -> CorrespondenceGraph:
-    """The graph of the workspace's features.h5 and matches.h5; with a cache, the same object
-    again while neither file changed."""
+def load_correspondence_graph(ws: Workspace, cache: GraphCache | None = None,
+                              max_rotation_error: float = 0.0) -> CorrespondenceGraph:
+    """The graph of the workspace's features.h5 and matches.h5, without the pairs whose
+    relative rotation disagrees with the view graph's loops by more than
+    ``max_rotation_error`` deg (0: every verified pair); with a cache, the same object again
+    while neither file nor the threshold changed."""
     key = (_file_identity(ws.require(ws.features_path, "detect")),
-           _file_identity(ws.require(ws.matches_path, "match")))
-    return _read_correspondence_graph(ws) if cache is None else cache.load(ws, key)
+           _file_identity(ws.require(ws.matches_path, "match")), max_rotation_error)
+    if cache is None:
+        return _read_correspondence_graph(ws, max_rotation_error)
+    return cache.load(ws, key, max_rotation_error)
 
 
-def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
+def _read_correspondence_graph(ws: Workspace, max_rotation_error: float
+                               ) -> CorrespondenceGraph:
     features = read_features(ws.features_path)
     matches = read_matches(ws.matches_path)
     names = sorted(features.images)
@@ -106,13 +131,41 @@ def _read_correspondence_graph(ws: Workspace) -> CorrespondenceGraph:
                                   m.config, int(m.num_h_inliers),
                                   float(m.median_tri_angle_deg),
                                   np.asarray(m.R, np.float64), np.asarray(m.t, np.float64)))
+    pairs, view_graph = _drop_inconsistent_pairs(pairs, names, keypoints, cameras, known,
+                                                 image_camera, max_rotation_error)
     tracks = build_tracks(np.array([len(k) for k in keypoints], np.int64),
                           np.array([p.images for p in pairs], np.int64).reshape(-1, 2),
                           [p.inliers for p in pairs])
     graph = CorrespondenceGraph(names, image_camera, keypoints, colors, cameras, known,
-                                pairs, tracks)
+                                pairs, tracks, view_graph)
     _freeze(graph)
     return graph
+
+
+def _drop_inconsistent_pairs(pairs: list[VerifiedPair], names: list[str],
+                             keypoints: list[np.ndarray], cameras: dict[int, Camera],
+                             known: dict[int, bool], image_camera: np.ndarray,
+                             max_rotation_error: float
+                             ) -> tuple[list[VerifiedPair], ViewGraphReport]:
+    """The pairs the view graph keeps (see ``scene.view_graph``), and what it dropped."""
+    images = np.array([p.images for p in pairs], np.int64).reshape(-1, 2)
+    prior = np.array([not known[int(c)] for c in image_camera], bool)
+    points = (normalized_inliers(keypoints, cameras, image_camera, images,
+                                 [p.inliers for p in pairs])
+              if max_rotation_error > 0 and prior.any() else [])
+    verdict = find_inconsistent_pairs(
+        images, np.array([p.R for p in pairs]).reshape(-1, 3, 3),
+        np.array([len(p.inliers) for p in pairs], np.float64), points, prior, len(names),
+        max_rotation_error)
+    rejected = [{"images": [names[p.images[0]], names[p.images[1]]],
+                 "inliers": len(p.inliers), "residual_deg": float(r)}
+                for p, keep, r in zip(pairs, verdict.kept, verdict.residual_deg) if not keep]
+    kept = [p for p, keep in zip(pairs, verdict.kept) if keep]
+    # The focal lengths under which the loops close are a better start than the priors.
+    for cid, camera in cameras.items():
+        if not known[cid]:
+            camera.params[list(camera_models.focal_indices(camera.model))] *= verdict.focal_scale
+    return kept, ViewGraphReport(max_rotation_error, len(pairs), verdict.focal_scale, rejected)
 
 
 def _freeze(value: object) -> None:

@@ -15,18 +15,27 @@ Between the stages a model goes through its COLMAP files, read back with ``load_
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from ..options import BundleAdjustOptions, Options
+from ..options import BundleAdjustOptions, MapperOptions, Options
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Reconstruction
 from ..scene.tracks import connected_components
 from .incremental_mapper import IncrementalMapper, PointFilter
 
 MAX_INITIAL_PAIR_TRIALS = 20  # candidate pairs tried, best first, before giving up
+
+# When no pair passes the initial pair's thresholds, COLMAP relaxes them in turn: the inliers
+# halved, then the triangulation angle halved, twice over (kNumInitRelaxations = 2). A weakly
+# textured set (few features, so few inliers per pair) then still starts.
+INIT_RELAXATIONS = 2
+
+# The relaxation stops here: fewer inliers would not give a two-view model the points that
+# PnP needs to register a third image (abs_pose_min_inliers' default).
+MIN_INITIAL_INLIERS = 30
 
 # An image that failed PnP is tried again once it sees this much more of the model.
 RETRY_GROWTH = 1.2
@@ -39,6 +48,8 @@ class InitialModel:
     mapper: IncrementalMapper
     candidate_pairs: int               # initial pairs the graph offers
     pair: tuple[int, int] | None       # the one registered; None if every candidate failed
+    attempts: list[dict[str, Any]]     # per set of thresholds tried: the thresholds, the
+                                       # candidates and the pair registered (or None)
 
 
 @dataclass(frozen=True)
@@ -67,11 +78,32 @@ def initialize(mapper: IncrementalMapper) -> tuple[int, int] | None:
     return None
 
 
+def relaxed_thresholds(options: MapperOptions) -> list[MapperOptions]:
+    """The mapper options to start a model with, in order: as given, then relaxed."""
+    steps = [options]
+    for _ in range(INIT_RELAXATIONS):
+        last = steps[-1]
+        floor = min(MIN_INITIAL_INLIERS, last.init_min_inliers)
+        steps.append(replace(last, init_min_inliers=max(last.init_min_inliers // 2, floor)))
+        steps.append(replace(steps[-1], init_min_tri_angle=last.init_min_tri_angle / 2))
+    return steps
+
+
 def initialize_model(graph: CorrespondenceGraph, opts: Options) -> InitialModel:
-    """A new model of the graph, started from its best initial pair."""
-    mapper = IncrementalMapper(graph, opts.mapper, opts.bundle_adjust)
-    candidates = len(mapper.find_initial_pairs())
-    return InitialModel(mapper, candidates, initialize(mapper))
+    """A new model of the graph, started from its best initial pair; when no pair passes
+    the thresholds, they are relaxed step by step (``relaxed_thresholds``)."""
+    attempts = []
+    for options in relaxed_thresholds(opts.mapper):
+        mapper = IncrementalMapper(graph, options, opts.bundle_adjust)
+        candidates = len(mapper.find_initial_pairs())
+        pair = initialize(mapper) if candidates else None
+        attempts.append({"init_min_inliers": options.init_min_inliers,
+                         "init_min_tri_angle": options.init_min_tri_angle,
+                         "candidate_pairs": candidates,
+                         "pair": [graph.names[k] for k in pair] if pair else None})
+        if pair is not None:
+            break
+    return InitialModel(mapper, candidates, pair, attempts)
 
 
 def load_model(graph: CorrespondenceGraph, opts: Options, rec: Reconstruction,

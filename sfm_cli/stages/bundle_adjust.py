@@ -33,7 +33,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     if not inputs:
         raise SfmError(f"{model_root}: holds no model folders 0/, 1/, ...: run `sfm register`")
     with timer("load"):
-        graph = load_correspondence_graph(ws, ctx.graphs)
+        graph = load_correspondence_graph(ws, ctx.graphs, opts.mapper.max_rotation_error)
     point_filter = final_point_filter(opts.bundle_adjust)
     models = []
     recs = []

@@ -27,7 +27,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     task = progress_task(ctx.progress, "registering images", None)
     with timer("load"):
         rec_in = read_model(ws.require(model, "triangulate"))
-        graph = load_correspondence_graph(ws, ctx.graphs)
+        graph = load_correspondence_graph(ws, ctx.graphs, opts.mapper.max_rotation_error)
         mapper = load_model(graph, opts, rec_in)
     with timer("register"):
         result = reconstruct_all(mapper, opts, lambda _: task.advance())

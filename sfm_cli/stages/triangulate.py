@@ -23,7 +23,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     output = ctx.output or ws.triangulated_dir
     with timer("load"):
         rec_in = read_model(ws.require(model, "bootstrap"))
-        mapper = load_model(load_correspondence_graph(ws, ctx.graphs), opts, rec_in)
+        graph = load_correspondence_graph(ws, ctx.graphs, opts.mapper.max_rotation_error)
+        mapper = load_model(graph, opts, rec_in)
     with timer("triangulate"):
         added = triangulate_all(mapper)
     rec = mapper.to_reconstruction()
