@@ -129,12 +129,14 @@ def pose_errors(pm: PairMatches, v0: View, v1: View) -> tuple[float, float]:
     return float(rotation_angle_deg(pm.R, R)), angle_deg(pm.t, t)
 
 
-def write_workspace(root: Path, views: list[View], cam: CameraPrior,
+def write_workspace(root: Path, views: list[View], cam: CameraPrior | list[CameraPrior],
                     pairs: dict[tuple[int, int], np.ndarray] | None = None) -> Workspace:
     """features.h5 and matches.h5 of the views, the matches verified by ``verify_pair``.
 
-    ``pairs`` maps (i, j) to putative matches; by default every pair with its true matches.
+    ``cam`` is the camera of every view, or one per view; ``pairs`` maps (i, j) to putative
+    matches; by default every pair with its true matches.
     """
+    cams = cam if isinstance(cam, list) else [cam] * len(views)
     ws = Workspace(root)
     ws.root.mkdir(parents=True, exist_ok=True)
     if pairs is None:
@@ -144,11 +146,14 @@ def write_workspace(root: Path, views: list[View], cam: CameraPrior,
     for k, v in enumerate(views):
         n = len(v.keypoints)
         kp = np.column_stack([v.keypoints, np.ones(n), np.zeros(n)]).astype(np.float32)
-        images.append(ImageFeatures(v.name, W, H, f"hash{k}", 1, float("nan"), kp,
-                                    np.zeros((n, 128), np.uint8), np.full((n, 3), 128, np.uint8)))
+        images.append(ImageFeatures(v.name, W, H, f"hash{k}", cams[k].camera_id, float("nan"),
+                                    kp, np.zeros((n, 128), np.uint8),
+                                    np.full((n, 3), 128, np.uint8)))
     with atomic_path(ws.features_path) as tmp:
-        features_hash = write_features(tmp, images, {1: cam}, {"synthetic": True})
-    verdicts = [verify(views[i], views[j], putative, cam, seed=7 + 31 * i + j)
+        features_hash = write_features(tmp, images, {c.camera_id: c for c in cams},
+                                       {"synthetic": True})
+    verdicts = [verify_pair(views[i].keypoints, views[j].keypoints, putative, cams[i], cams[j],
+                            VERIFY, 7 + 31 * i + j, views[i].name, views[j].name)
                 for (i, j), putative in sorted(pairs.items())]
     with atomic_path(ws.matches_path) as tmp:
         write_matches(tmp, verdicts, {"synthetic": True}, features_hash)
@@ -702,3 +707,116 @@ def test_principal_point_of_a_known_camera_is_never_refined(wide_field):
     assert result["cameras"] == {}
     np.testing.assert_array_equal(mapper.cameras[1].params, params)
     assert mapper.principal_point_cameras == set()
+
+
+# --- (h) look-alike walls around a courtyard ------------------------------------------------
+def courtyard(seed: int = 0, n_views: int = 24, n_wall: int = 1000, n_alike: int = 300):
+    """Four walls 7-10.5 m from the centre of a courtyard, each with ``n_wall`` relief points
+    of which ``n_alike`` are the same on every wall (the windows of strecha-castle-P19's four
+    look-alike facades, turned by 90 deg). Twenty-four cameras on a ring off the centre look
+    outward, all around. Returns the views and ``lookalike``: point index -> the same point
+    on the other walls (empty for a wall's own points)."""
+    rng = np.random.default_rng(seed)
+
+    def relief(n: int) -> np.ndarray:
+        return np.c_[rng.uniform(-7.5, 7.5, n), rng.uniform(-3, 3, n), rng.uniform(0, 0.8, n)]
+
+    def turn(X: np.ndarray, k: int) -> np.ndarray:
+        a = np.radians(90.0 * k)
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        return X @ R.T
+
+    # Not a symmetry of the whole scene (under which wrong pairs would agree with each other
+    # as well as the true ones do): the walls stand at other distances and the windows sit
+    # at other places along them.
+    distance, shift = [8.0, 9.5, 7.0, 10.5], [0.0, 1.5, -2.0, 0.8]
+    windows = relief(n_alike)
+    X = np.concatenate([turn(np.concatenate([windows, relief(n_wall - n_alike)])
+                             + [shift[k], 0.0, distance[k]], k) for k in range(4)])
+    centre = np.array([0.9, 0.0, -0.6])
+    poses = []
+    for k in range(n_views):
+        heading = np.radians(360.0 * k / n_views + rng.uniform(-4, 4))
+        C = centre + 1.5 * np.array([np.sin(heading), 0.05 * rng.normal(), np.cos(heading)])
+        poses.append(look_at(C, C + [np.sin(heading), 0.0, np.cos(heading)]))
+    views = make_views(X, poses, rng)
+    wall, index = np.divmod(np.arange(len(X)), n_wall)
+    lookalike = {p: [int(w * n_wall + index[p]) for w in range(4) if w != wall[p]]
+                 if index[p] < n_alike else [] for p in range(len(X))}
+    return views, lookalike
+
+
+def lookalike_matches(v0: View, v1: View, lookalike: dict[int, list[int]]) -> np.ndarray:
+    """What a descriptor matcher with a ratio test finds: a keypoint of v0 whose point v1
+    sees matches it; one whose point v1 does not see matches the keypoint of v1 on the same
+    spot of another wall, if there is one (only one: two would fail the ratio test)."""
+    index1 = {int(p): k for k, p in enumerate(v1.point)}
+    matches = []
+    for a, p in enumerate(v0.point):
+        if int(p) in index1:
+            matches.append((a, index1[int(p)]))
+        else:
+            q = next((q for q in lookalike[int(p)] if q in index1), None)
+            if q is not None:
+                matches.append((a, index1[q]))
+    return np.array(matches, np.int32).reshape(-1, 2)
+
+
+def test_lookalike_walls_wrong_pairs_are_rejected_and_the_ring_closes(tmp_path):
+    """Every two views get their true matches and their look-alike matches, as SIFT gives
+    them on castle-P19. Pairs facing different walls verify a wrong pose from the look-alike
+    matches alone; the view graph drops no true pair and nearly every wrong one, and the
+    model holds all twenty-four views with the true poses. (A wrong pair of few inliers on a
+    near-planar wall can fit the true rotation through a free baseline and stay: 1 of the
+    203 here, where castle-P19's wrong pairs fit it with at most 56 % of their inliers.)"""
+    views, lookalike = courtyard()
+    pairs = {}
+    for i in range(len(views)):
+        for j in range(i + 1, len(views)):
+            putative = lookalike_matches(views[i], views[j], lookalike)
+            if len(putative):
+                pairs[(i, j)] = putative
+    ws = write_workspace(tmp_path / "ws", views, camera(), pairs)
+    unfiltered = load_correspondence_graph(ws)
+    errors = {p.images: rotation_angle_deg(p.R, relative_pose(views[p.images[0]],
+                                                              views[p.images[1]])[0])
+              for p in unfiltered.pairs if np.isfinite(p.R).all()}
+    wrong = {ij for ij, e in errors.items() if e > 10.0}
+    right = {ij for ij, e in errors.items() if e < 2.0}
+    assert len(wrong) >= 10 and len(right) >= len(views)  # the failure it is about
+    boot, rec = reconstruct(ws)
+    index = {v.name: k for k, v in enumerate(views)}
+    rejected = {(index[a], index[b]) for a, b in
+                (r["images"] for r in boot["view_graph"]["rejected"])}
+    assert len(wrong - rejected) <= 0.02 * len(wrong)
+    assert not rejected & right
+    assert len(rec.images) == len(views)
+    rot, centre = model_errors(rec, views)
+    assert rot < 0.5 and centre < 0.03
+
+
+# --- (i) cameras of different focal lengths -------------------------------------------------
+def test_three_focal_lengths_each_camera_its_own_prior(tmp_path):
+    """Twelve views from three cameras (focal 420, 560 and 760 px), each image its own
+    camera with the 1.2 x width prior (768 px): every view registers, every focal length is
+    found within 2 %, and the poses are the true ones."""
+    rng = np.random.default_rng(8)
+    X = box_scene(rng, 1500)
+    focals = [420.0, 560.0, 760.0]
+    views = []
+    for k in range(12):
+        C = [-3.0 + 0.55 * k, 0.3 * np.sin(k), 0.4 * np.cos(k)]
+        R, t = look_at(C, [0.2 * k - 1.0, 0, 9])
+        views += make_views(X, [(R, t)], rng, focal=focals[k % 3])
+        views[-1].name = f"im{k:02d}.png"
+    priors = [CameraPrior(k + 1, "SIMPLE_RADIAL", W, H, [1.2 * W, W / 2, H / 2, 0.0],
+                          "default", False) for k in range(len(views))]
+    ws = write_workspace(tmp_path / "ws", views, priors)
+    _, rec = reconstruct(ws)
+    assert len(rec.images) == len(views)
+    rot, centre = model_errors(rec, views)
+    assert rot < 0.5 and centre < 0.03
+    for im in rec.images.values():
+        k = int(im.name[2:4])
+        focal = rec.cameras[im.camera_id].params[0]
+        assert focal == pytest.approx(focals[k % 3], rel=0.02), im.name

@@ -604,3 +604,34 @@ def test_assign_cameras(tmp_path):
     _, cams = assign_cameras(nothing, CameraOptions(intrinsics=str(k)))
     assert cams[1].known and cams[1].model == "PINHOLE" and cams[1].prior_source == \
         "intrinsics_file"
+
+
+def weak_texture_image(seed: int = 0) -> np.ndarray:
+    """A dark, smooth object: faint blobs on a flat grey, as the dino's images."""
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (480, 640)), (0, 0), 6)
+    return np.clip(60 + 12 * noise / noise.std(), 0, 255).astype(np.uint8)
+
+
+def test_weakly_textured_image_is_detected_again_down_to_the_floor():
+    """Below min_num_features the image is detected again at a lower threshold: it gets more
+    keypoints, up to the floor (as many as a tenth of the threshold finds), and the first
+    pass's keypoints are among them (a lower threshold only adds weaker extrema)."""
+    from sfm_cli.features.sift import detection_options, extract
+    from sfm_cli.options import DetectOptions
+
+    img = weak_texture_image()
+    once = extract(img, detection_options(DetectOptions(min_num_features=0)))[0]
+    floor = 1024
+    again = extract(img, detection_options(DetectOptions(min_num_features=floor)))[0]
+    assert 20 < len(once) < floor  # the weak image the floor is about
+    assert 1.3 * len(once) < len(again) <= floor
+    first = {tuple(np.round(k[:2], 2)) for k in once}
+    second = {tuple(np.round(k[:2], 2)) for k in again}
+    assert len(first & second) >= 0.95 * len(first)
+    # A textured image is above the floor: detected once, unchanged.
+    textured = np.random.default_rng(1).integers(0, 255, (480, 640)).astype(np.uint8)
+    textured = cv2.GaussianBlur(textured, (0, 0), 1.5)
+    a = extract(textured, detection_options(DetectOptions(min_num_features=0)))[0]
+    b = extract(textured, detection_options(DetectOptions(min_num_features=floor)))[0]
+    assert len(a) > floor and np.array_equal(a, b)

@@ -78,9 +78,14 @@ def triangulated_ws(tmp_path_factory) -> Path:
 def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, reference,
                                                                triangulated_ws, sig):
     ws = copy_workspace(triangulated_ws, tmp_path / "ws")
-    # Interrupt register half-way (it takes a few seconds on sample_data).
-    start = time.time()
-    code = interrupt(["register", "-q"], ws, sig, lambda: time.time() - start > 1.0)
+    # Interrupt register once it is under way (the command saves the config just before the
+    # stage starts; the stage takes seconds on sample_data). A fixed delay instead raced
+    # with the start: on a loaded machine SIGINT came during the imports (exit by the
+    # signal), on a fast one after the stage had finished (exit 0).
+    config = ws / "config.yaml"
+    saved = config.stat().st_mtime_ns
+    code = interrupt(["register", "-q"], ws, sig,
+                     lambda: config.stat().st_mtime_ns != saved)
     assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL)
     assert not (ws / "stages" / "registered" / "0" / "images.bin").exists()
     if sig == signal.SIGINT:

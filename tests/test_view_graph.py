@@ -124,13 +124,24 @@ def test_filter_finds_the_prior_focal_scale_and_drops_the_wrong_pairs(true_over_
         from sfm_cli.geometry.two_view import pose_from_essential
         from sfm_cli.scene.view_graph import fundamental_8point
         R_rel = np.array([pose_from_essential(fundamental_8point(*p), *p)[0] for p in points])
-    prior = np.full(n, true_over_prior != 1.0)
-    verdict = find_inconsistent_pairs(edges, R_rel, np.full(len(edges), 100.0), points,
-                                      prior, n, max_rotation_error=5.0)
+    prior_camera = np.full(n, 1 if true_over_prior != 1.0 else -1)
+    focals = np.full(len(edges), 500.0)  # px: the epipolar threshold's scale
+    verdict = find_inconsistent_pairs(edges, R_rel, np.full(len(edges), 100.0), points, focals,
+                                      prior_camera, n, max_rotation_error=5.0)
     is_wrong = np.isin(np.arange(len(edges)), wrong)
     assert not verdict.kept[is_wrong].any()
     assert verdict.kept[~is_wrong].all()
     assert verdict.focal_scale == pytest.approx(true_over_prior, rel=0.03)
+    if true_over_prior != 1.0:
+        # Two cameras of unknown focal length: one scale would not fit both, so their pairs
+        # are not judged; those of the known cameras still are.
+        prior_camera[: n // 2] = 2
+        prior_camera[-2:] = -1
+        verdict = find_inconsistent_pairs(edges, R_rel, np.full(len(edges), 100.0), points, focals,
+                                          prior_camera, n, max_rotation_error=5.0)
+        unjudged = (prior_camera[edges] >= 0).any(axis=1)
+        assert verdict.kept[unjudged].all() and np.isnan(verdict.residual_deg[unjudged]).all()
+        assert verdict.focal_scale == 1.0
 
 
 def test_fundamental_of_exact_correspondences_is_the_essential_matrix():
@@ -143,3 +154,30 @@ def test_fundamental_of_exact_correspondences_is_the_essential_matrix():
     E = essential_from_pose(R, t)
     F, E = F / np.linalg.norm(F), E / np.linalg.norm(E)
     assert min(np.abs(F - E).max(), np.abs(F + E).max()) < 1e-6
+
+
+def test_a_true_pair_with_a_poor_pose_of_its_own_is_kept():
+    """A pair whose stored rotation is 20 deg off (a plane's other pose) but whose matches are
+    right fits the averaged rotation and stays; the same pair with look-alike matches (points
+    of another pose) goes."""
+    rng = np.random.default_rng(6)
+    n = 12
+    R = random_rotations(rng, n, spread=0.4)
+    centers = rng.normal(0, 1, (n, 3))
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n) if j - i <= 3])
+    R_rel, points = [], []
+    for i, j in edges:
+        Rij = R[j] @ R[i].T
+        points.append(pair_points(rng, Rij, R[j] @ (centers[i] - centers[j]), 1.0))
+        R_rel.append(Rij)
+    R_rel = np.array(R_rel)
+    poor, lookalike = 4, 9
+    R_rel[poor] = angle_axis_to_rotmat(np.radians([0.0, 20.0, 0.0])) @ R_rel[poor]
+    off = angle_axis_to_rotmat(np.radians([0.0, 20.0, 0.0])) @ R_rel[lookalike]
+    R_rel[lookalike] = off
+    points[lookalike] = pair_points(rng, off, np.array([1.0, 0.0, 0.0]), 1.0)
+    verdict = find_inconsistent_pairs(edges, R_rel, np.full(len(edges), 100.0), points,
+                                      np.full(len(edges), 500.0), np.full(n, -1), n, 5.0)
+    assert verdict.residual_deg[poor] > 15 and verdict.residual_deg[lookalike] > 15
+    assert verdict.kept[poor] and not verdict.kept[lookalike]
+    assert verdict.kept.sum() == len(edges) - 1

@@ -24,10 +24,14 @@ from .rotation import angle_axis_to_rotmat, rotmat_to_angle_axis
 # Scale of the Cauchy weight of a residual (deg): residuals well above it (a wrong pair,
 # tens of degrees off) barely pull on the average, while noise (a fraction of it) counts fully.
 ROBUST_SCALE_DEG = 2.0
-# The scale starts wide and halves every iteration down to ROBUST_SCALE_DEG (graduated
-# non-convexity): a wrong pair in the spanning tree rotates a whole branch, and a narrow loss
-# from the start would take that branch's true pairs, not the wrong one, for the outliers.
+# A graduated start (the scale halving every iteration down to ROBUST_SCALE_DEG): a wrong
+# pair in the spanning tree rotates a whole branch, and a narrow loss from the start would
+# take that branch's true pairs, not the wrong one, for the outliers.
 INITIAL_SCALE_DEG = 64.0
+# A wrong pair in the tree makes a whole branch disagree with every true pair across it:
+# a loss far above what a few look-alike pairs that happen to agree with each other (walls
+# seen from two groups of views) can tip either way. Only a gain that large is taken.
+GRADUATED_MIN_GAIN = 2.0
 MAX_ITERATIONS = 60
 # The iteration stops when no rotation moves by more than this (radians).
 CONVERGED_RAD = 1e-7
@@ -97,32 +101,53 @@ def average_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray,
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Global rotations (N, 3, 3) that best agree with the edges' relative rotations under a
     Cauchy loss, and per node whether an edge reaches it (the others keep the identity).
-    Each tree of the graph has its own gauge: its smallest node keeps the identity."""
+    Each tree of the graph has its own gauge: its smallest node keeps the identity.
+
+    Two iterations start from the maximum spanning tree: one with the final, narrow loss
+    (it keeps the tree's strong pairs, right when the strongest pairs are the true ones) and
+    one that narrows it from INITIAL_SCALE_DEG (it recovers from a wrong pair in the tree).
+    The second replaces the first only when it costs GRADUATED_MIN_GAIN times less."""
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     weights = np.asarray(weights, np.float64)
     R, root_of = tree_rotations(num_nodes, edges, R_rel,
                                 maximum_spanning_tree(num_nodes, edges, weights))
     reached = root_of >= 0
-    if not len(edges):
+    free = reached & (root_of != np.arange(num_nodes))
+    if not free.any():
         return R, reached
+    scale = np.radians(robust_scale_deg)
+
+    def cost(R: np.ndarray) -> float:
+        r = np.linalg.norm(_edge_errors(R, edges, R_rel), axis=1)
+        return float(np.sum(weights * np.log1p((r / scale) ** 2)))
+
+    narrow = _refine(R.copy(), free, edges, R_rel, weights, robust_scale_deg, robust_scale_deg)
+    graduated = _refine(R.copy(), free, edges, R_rel, weights, INITIAL_SCALE_DEG,
+                        robust_scale_deg)
+    return (graduated if GRADUATED_MIN_GAIN * cost(graduated) < cost(narrow) else narrow), reached
+
+
+def _refine(R: np.ndarray, free: np.ndarray, edges: np.ndarray, R_rel: np.ndarray,
+            weights: np.ndarray, initial_scale_deg: float, final_scale_deg: float
+            ) -> np.ndarray:
+    """IRLS on the free nodes' rotations from ``R``, the Cauchy scale halving from the
+    initial to the final one."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import spsolve
 
-    # Unknowns: a correction w_n of every reached node that is not a root (R_n <- R_n Exp(w_n));
-    # an edge (i, j) asks for w_j - w_i = log(R_j^T R_rel R_i).
-    free = reached & (root_of != np.arange(num_nodes))
+    # Unknowns: a correction w_n of every free node (R_n <- R_n Exp(w_n)); an edge (i, j)
+    # asks for w_j - w_i = log(R_j^T R_rel R_i).
     unknown = np.cumsum(free) - 1
-    if not free.any():
-        return R, reached
+    n = int(free.sum())
     i, j = edges[:, 0], edges[:, 1]
     for iteration in range(MAX_ITERATIONS):
-        scale = np.radians(max(robust_scale_deg, INITIAL_SCALE_DEG / 2**iteration))
+        scale_deg = max(final_scale_deg, initial_scale_deg / 2**iteration)
         err = _edge_errors(R, edges, R_rel)
-        w = weights / (1.0 + (np.linalg.norm(err, axis=1) / scale) ** 2)
+        w = weights / (1.0 + (np.linalg.norm(err, axis=1) / np.radians(scale_deg)) ** 2)
         # Normal equations: the weighted graph Laplacian over the free nodes, the same for
         # the three coordinates (the Jacobian's blocks are +-identity).
         rows, cols, vals = [], [], []
-        rhs = np.zeros((int(free.sum()), 3))
+        rhs = np.zeros((n, 3))
         for a, sign in ((i, -1.0), (j, 1.0)):
             sel = free[a]
             np.add.at(rhs, unknown[a[sel]], sign * w[sel, None] * err[sel])
@@ -134,11 +159,10 @@ def average_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray,
             rows.append(unknown[a[both]])
             cols.append(unknown[b[both]])
             vals.append(-w[both])
-        n = len(rhs)
         laplacian = coo_matrix((np.concatenate(vals), (np.concatenate(rows),
                                                        np.concatenate(cols))), shape=(n, n))
         step = spsolve(laplacian.tocsc(), rhs).reshape(n, 3)
         R[free] = R[free] @ angle_axis_to_rotmat(step)
-        if np.abs(step).max() < CONVERGED_RAD and scale <= np.radians(robust_scale_deg):
+        if np.abs(step).max() < CONVERGED_RAD and scale_deg <= final_scale_deg:
             break
-    return R, reached
+    return R

@@ -149,22 +149,20 @@ def _drop_inconsistent_pairs(pairs: list[VerifiedPair], names: list[str],
                              ) -> tuple[list[VerifiedPair], ViewGraphReport]:
     """The pairs the view graph keeps (see ``scene.view_graph``), and what it dropped."""
     images = np.array([p.images for p in pairs], np.int64).reshape(-1, 2)
-    prior = np.array([not known[int(c)] for c in image_camera], bool)
+    prior_camera = np.array([-1 if known[int(c)] else int(c) for c in image_camera], np.int64)
     points = (normalized_inliers(keypoints, cameras, image_camera, images,
-                                 [p.inliers for p in pairs])
-              if max_rotation_error > 0 and prior.any() else [])
+                                 [p.inliers for p in pairs]) if max_rotation_error > 0 else [])
+    focal = {cid: camera_models.focal_length(c.model, c.params) for cid, c in cameras.items()}
+    pair_focals = np.array([np.sqrt(focal[int(image_camera[i])] * focal[int(image_camera[j])])
+                            for i, j in images], np.float64)
     verdict = find_inconsistent_pairs(
         images, np.array([p.R for p in pairs]).reshape(-1, 3, 3),
-        np.array([len(p.inliers) for p in pairs], np.float64), points, prior, len(names),
-        max_rotation_error)
+        np.array([len(p.inliers) for p in pairs], np.float64), points, pair_focals,
+        prior_camera, len(names), max_rotation_error)
     rejected = [{"images": [names[p.images[0]], names[p.images[1]]],
                  "inliers": len(p.inliers), "residual_deg": float(r)}
                 for p, keep, r in zip(pairs, verdict.kept, verdict.residual_deg) if not keep]
     kept = [p for p, keep in zip(pairs, verdict.kept) if keep]
-    # The focal lengths under which the loops close are a better start than the priors.
-    for cid, camera in cameras.items():
-        if not known[cid]:
-            camera.params[list(camera_models.focal_indices(camera.model))] *= verdict.focal_scale
     return kept, ViewGraphReport(max_rotation_error, len(pairs), verdict.focal_scale, rejected)
 
 

@@ -9,15 +9,23 @@ between the same two views. So the relative rotations are averaged robustly (GLO
 rotation averaging and relative-pose filter take the same view) and a pair whose rotation
 the average does not reproduce within ``max_rotation_error`` is dropped.
 
-A relative rotation needs the focal lengths. For cameras whose intrinsics are known the
-verified pairs' rotations are used as they are. For cameras with only a prior (1.2 x the
-image size, or EXIF) the rotations are wrong by an amount that grows with the prior's error,
-and the true pairs' loops do not close either; so the rotations are recomputed under a range
-of scales of the priors' focal lengths and the scale under which most of the graph agrees is
-kept (a narrow field of view, insensitive to the focal, agrees under all of them).
+A pair whose rotation disagrees may still have the right matches and only a poor pose of
+its own (a plane allows two, a short baseline fixes it badly): it is kept when most of its
+inliers fit an epipolar geometry with the averaged rotation. Look-alike matches fit none.
 
-    result = find_inconsistent_pairs(graph_inputs..., max_rotation_error=5.0)
-    pairs = [p for p, keep in zip(pairs, result.kept) if keep]
+A relative rotation needs the focal lengths. For cameras whose intrinsics are known the
+verified pairs' rotations are used as they are. For a camera with only a prior (1.2 x the
+image size, or EXIF) they are off by an amount that grows with the prior's error, and the
+true pairs' loops do not close either: with one such camera (one camera for all images, the
+usual case) the rotations are recomputed under a range of scales of its focal length and the
+pairs are judged under the scale whose loops close best (castle-P19: 0.738, the truth 0.749;
+the scale is reported, not used further: on a narrow field of view the loops hardly depend on
+it). With several such cameras one scale does not fit them all (three focal lengths of 420,
+560 and 760 px under one 768 px prior: the best common scale dropped 14 of 66 true pairs),
+so the pairs of those cameras are not judged.
+
+    verdict = find_inconsistent_pairs(images, R, weights, points, focals, prior_camera, n, 5.0)
+    pairs = [p for p, keep in zip(pairs, verdict.kept) if keep]
 """
 
 from __future__ import annotations
@@ -28,14 +36,18 @@ import numpy as np
 
 from ..geometry import camera_models
 from ..geometry.rotation_averaging import average_rotations, rotation_residuals_deg
-from ..geometry.two_view import decompose_essential
+from ..geometry.two_view import decompose_essential, essential_from_pose, sampson_error
 
 # Scales of the prior focal lengths tried: 2^(k/8) for k in -8..8, from half to twice the
 # prior in steps of 9 %, then halfway to the best one's neighbours.
 FOCAL_SCALES = 2.0 ** (np.arange(-8, 9) / 8.0)
 FINE_STEP = 2.0 ** (1 / 16)
-# Scales whose cost is within this factor of the least fit as well as the best.
-ALMOST_BEST = 1.05
+
+# A pair whose rotation disagrees is kept when this fraction of its inliers fit the averaged
+# rotation within the match stage's default epipolar threshold: then its matches are right
+# and only its own pose estimate was off.
+RECHECK_MAX_ERROR_PX = 4.0
+RECHECK_MIN_FRACTION = 0.8
 
 
 @dataclass(frozen=True)
@@ -90,24 +102,35 @@ def rotation_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np
 def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
                             pair_weights: np.ndarray, pair_points: list[tuple[np.ndarray,
                                                                               np.ndarray]],
-                            prior_image: np.ndarray, num_images: int,
+                            pair_focals: np.ndarray, prior_camera: np.ndarray, num_images: int,
                             max_rotation_error: float) -> PairVerdict:
     """Which pairs to keep. ``pair_images`` (P, 2), ``pair_R`` (P, 3, 3) the verified relative
     rotations (NaN where none), ``pair_weights`` their inlier counts, ``pair_points`` the
-    inliers' normalised coordinates under the current intrinsics in both images, and
-    ``prior_image`` (I,) whether an image's camera has a prior, not known, intrinsics."""
+    inliers' normalised coordinates under the current intrinsics in both images,
+    ``pair_focals`` the geometric mean of the two focal lengths (px), and ``prior_camera``
+    (I,) an image's camera id when it has a prior, not known, intrinsics (-1 when known)."""
     P = len(pair_images)
     judged = np.isfinite(pair_R).reshape(P, -1).all(axis=1) if P else np.zeros(0, bool)
     edges = np.asarray(pair_images, np.int64).reshape(-1, 2)
+    keep_all = PairVerdict(np.ones(P, bool), np.full(P, np.nan), 1.0)
     if max_rotation_error <= 0 or not judged.any():
-        return PairVerdict(np.ones(P, bool), np.full(P, np.nan), 1.0)
+        return keep_all
+    prior_image = prior_camera >= 0
     prior_pair = prior_image[edges].any(axis=1) & judged
+    if len(np.unique(prior_camera[prior_image])) > 1:
+        judged &= ~prior_pair
+        prior_pair[:] = False
+        if not judged.any():
+            return keep_all
     F = [fundamental_8point(*pair_points[k]) if prior_pair[k] else None for k in range(P)]
 
-    def judge(scale: float) -> tuple[float, float, np.ndarray]:
-        """The cost of the graph's disagreement with the prior focal lengths times ``scale``
-        (a truncated quadratic of the residuals, weighted by inliers), its part from the
-        pairs that agree, and the residuals."""
+    def scales_of(k: int, scale: float) -> np.ndarray:
+        return np.where(prior_image[edges[k]], scale, 1.0)
+
+    def judge(scale: float) -> tuple[float, np.ndarray, np.ndarray]:
+        """With the prior focal lengths times ``scale``: the cost of the graph's
+        disagreement (a truncated quadratic of the residuals, weighted by inliers), the
+        residuals and the averaged rotations."""
         R = np.array(pair_R, np.float64)
         ok = judged.copy()
         for k in np.flatnonzero(prior_pair):
@@ -116,7 +139,7 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
                 continue
             # Coordinates normalised by the prior are scale times the true ones: the
             # essential matrix under the scaled focal is D1 F D0, D = diag(s, s, 1).
-            d0, d1 = np.where(prior_image[edges[k]], scale, 1.0)
+            d0, d1 = scales_of(k, scale)
             E = np.diag([d1, d1, 1.0]) @ F[k] @ np.diag([d0, d0, 1.0])
             y0, y1 = pair_points[k]
             R[k] = rotation_from_essential(E, y0 / d0, y1 / d1)
@@ -125,8 +148,7 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
         residual[ok] = rotation_residuals_deg(global_R, edges[ok], R[ok])
         truncated = np.minimum(np.nan_to_num(residual, nan=max_rotation_error),
                                max_rotation_error)
-        cost = pair_weights * truncated**2
-        return float(cost.sum()), float(cost[truncated < max_rotation_error].sum()), residual
+        return float(np.sum(pair_weights * truncated**2)), residual, global_R
 
     results = {1.0: judge(1.0)}
     if prior_pair.any():
@@ -135,16 +157,35 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
         best = min(results, key=lambda s: results[s][0])
         for s in (best / FINE_STEP, best * FINE_STEP):
             results[s] = judge(s)
-    # The scale nearest the prior among those that fit about as well as the best (their
-    # agreeing pairs' cost within ALMOST_BEST of the best's): where the graph cannot tell the
-    # focal (a narrow field of view), the prior stays.
-    best = min(results, key=lambda s: results[s][0])
-    least, least_agreeing, _ = results[best]
-    margin = (ALMOST_BEST - 1.0) * least_agreeing + 1e-12
-    scale = min((s for s, (cost, _, _) in results.items() if cost <= least + margin),
-                key=lambda s: abs(np.log(s)))
-    residual = results[scale][2]
-    return PairVerdict(~(residual > max_rotation_error), residual, scale)
+    scale = min(results, key=lambda s: results[s][0])
+    _, residual, global_R = results[scale]
+    kept = ~(residual > max_rotation_error)
+    # A pair may disagree for its pose alone, its matches being right (a plane that allows
+    # two poses, a short baseline): it stays when its matches fit the averaged rotation.
+    for k in np.flatnonzero(~kept):
+        i, j = edges[k]
+        d0, d1 = scales_of(k, scale)
+        y0, y1 = pair_points[k]
+        threshold = RECHECK_MAX_ERROR_PX / (pair_focals[k] * np.sqrt(d0 * d1))
+        kept[k] = fraction_fitting_rotation(global_R[j] @ global_R[i].T, y0 / d0, y1 / d1,
+                                            threshold) >= RECHECK_MIN_FRACTION
+    return PairVerdict(kept, residual, float(scale))
+
+
+def fraction_fitting_rotation(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                              threshold: float) -> float:
+    """The fraction of correspondences within ``threshold`` (Sampson error, normalised
+    units) of the best epipolar geometry with rotation R: E = [t]x R, t the least-squares
+    null vector of the constraints (R y0 x y1) . t = 0, refitted once on those that fit."""
+    h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
+    A = np.cross(h0 @ R.T, h1)
+    fit = np.ones(len(A), bool)
+    for _ in range(2):
+        if fit.sum() < 3:
+            return 0.0
+        t = np.linalg.eigh(A[fit].T @ A[fit])[1][:, 0]
+        fit = sampson_error(essential_from_pose(R, t), y0, y1) <= threshold
+    return float(fit.mean())
 
 
 def normalized_inliers(keypoints: list[np.ndarray], cameras: dict, image_camera: np.ndarray,

@@ -86,27 +86,6 @@ MERGE_MIN_COMMON_POINTS = 10
 MERGE_MIN_INLIER_RATIO = 0.5
 
 
-def element_matches(graph: CorrespondenceGraph) -> np.ndarray:
-    """(M, 2) pairs of track elements matched directly by a verified pair (of one track)."""
-    tr = graph.tracks
-    key = tr.elem_image * (1 << 32) + tr.elem_kp
-    order = np.argsort(key)
-    sorted_key = key[order]
-
-    def element(image: int, kps: np.ndarray) -> np.ndarray:
-        k = image * (1 << 32) + kps
-        pos = np.clip(np.searchsorted(sorted_key, k), 0, max(len(key) - 1, 0))
-        return np.where(sorted_key[pos] == k, order[pos], -1) if len(key) else -np.ones_like(k)
-
-    out = [np.zeros((0, 2), np.int64)]
-    for p in graph.pairs:
-        a, b = element(p.images[0], p.inliers[:, 0]), element(p.images[1], p.inliers[:, 1])
-        ok = (a >= 0) & (b >= 0)
-        ok[ok] = tr.elem_track[a[ok]] == tr.elem_track[b[ok]]
-        out.append(np.c_[a[ok], b[ok]])
-    return np.concatenate(out)
-
-
 @dataclass(frozen=True)
 class PointFilter:
     """What an observation and a point need to stay in the model."""
@@ -169,7 +148,6 @@ class IncrementalMapper:
             self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
         self.elem_camera = graph.image_camera[tr.elem_image]
         self.elem_valid = np.ones(len(tr.elem_kp), dtype=bool)
-        self.elem_matches = element_matches(graph)
         self.xyz = np.zeros((tr.num_tracks, 3))
         self.triangulated = np.zeros(tr.num_tracks, dtype=bool)
         self.gauge: tuple[int, int] | None = None
@@ -225,25 +203,10 @@ class IncrementalMapper:
         return int(self.registered.sum())
 
     def num_visible_points(self) -> np.ndarray:
-        """Per image, how many triangulated points it sees (registered or not)."""
+        """Per image, how many triangulated points it observes (registered or not)."""
         tr = self.graph.tracks
-        return np.bincount(tr.elem_image[self.sees_point()], minlength=self.graph.num_images)
-
-    def sees_point(self) -> np.ndarray:
-        """Per element, whether it is matched directly, in a verified pair, to an observation
-        of its triangulated point: the 2D-3D correspondences of an image (COLMAP's).
-
-        An element linked to the point only through a chain of other images' matches is not
-        one: in repeated structure (the windows of a facade) a chain drifts to a look-alike
-        keypoint, and the tracks of a long ring collect such elements."""
-        tr = self.graph.tracks
-        is_obs = np.zeros(len(tr.elem_kp), bool)
-        is_obs[self.observations()] = True
-        a, b = self.elem_matches[:, 0], self.elem_matches[:, 1]
-        sees = np.zeros(len(tr.elem_kp), bool)
-        sees[a[is_obs[b]]] = True
-        sees[b[is_obs[a]]] = True
-        return sees & self.elem_valid & self.triangulated[tr.elem_track]
+        seen = self.triangulated[tr.elem_track] & self.elem_valid
+        return np.bincount(tr.elem_image[seen], minlength=self.graph.num_images)
 
     # --- initial pair ---------------------------------------------------------------------
     def find_initial_pairs(self) -> list[tuple[int, int]]:
@@ -404,7 +367,8 @@ class IncrementalMapper:
         """Unregistered images by a score of how many triangulated points they see and how
         well these spread over the image (COLMAP's visibility pyramid), best first."""
         tr = self.graph.tracks
-        sel = ~self.registered[tr.elem_image] & self.allowed[tr.elem_image] & self.sees_point()
+        sel = (~self.registered[tr.elem_image] & self.allowed[tr.elem_image]
+               & self.triangulated[tr.elem_track] & self.elem_valid)
         img = tr.elem_image[sel]
         xy = self.elem_xy[sel]
         cams = self.graph.cameras
@@ -427,7 +391,8 @@ class IncrementalMapper:
         """PnP-RANSAC on the image's 2D-3D correspondences, then pose refinement."""
         tr = self.graph.tracks
         o = self.options
-        elems = np.flatnonzero((tr.elem_image == image) & self.sees_point())
+        elems = np.flatnonzero((tr.elem_image == image) & self.elem_valid
+                               & self.triangulated[tr.elem_track])
         X = self.xyz[tr.elem_track[elems]]
         y = self.elem_y[elems]
         f = self.focal(image)
