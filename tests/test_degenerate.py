@@ -820,3 +820,22 @@ def test_three_focal_lengths_each_camera_its_own_prior(tmp_path):
         k = int(im.name[2:4])
         focal = rec.cameras[im.camera_id].params[0]
         assert focal == pytest.approx(focals[k % 3], rel=0.02), im.name
+
+
+# --- (j) no pair passes the initial pair's thresholds ---------------------------------------
+def test_initial_pair_thresholds_are_relaxed_when_no_pair_passes(tmp_path):
+    """A sparse scene: every pair shares its 85 points, under init_min_inliers = 100. As in
+    COLMAP the inliers are halved and the model starts; the report lists both attempts."""
+    rng = np.random.default_rng(9)
+    X = box_scene(rng, 85)
+    views = make_views(X, [look_at([-2.0 + 0.8 * k, 0.2 * np.sin(k), 0.3 * np.cos(k)],
+                                   [0.1 * k, 0, 9]) for k in range(6)], rng)
+    ws = write_workspace(tmp_path / "ws", views, camera())
+    assert max(len(p.inliers) for p in load_correspondence_graph(ws).pairs) < 100
+    boot, rec = reconstruct(ws)
+    first, second = boot["initialization"][:2]
+    assert (first["init_min_inliers"], first["candidate_pairs"], first["pair"]) == (100, 0, None)
+    assert second["init_min_inliers"] == 50 and second["pair"] == boot["initial_pair"]
+    assert len(rec.images) == len(views)
+    rot, centre = model_errors(rec, views)
+    assert rot < 0.5 and centre < 0.02

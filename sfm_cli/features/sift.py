@@ -104,6 +104,7 @@ def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, n
 
 def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
                         edge_threshold: float) -> tuple[Any, Any]:
+    """OpenCV's keypoints (a tuple) and descriptors (None without keypoints)."""
     detector = cv2.SIFT_create(
         nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
         contrastThreshold=peak_threshold * N_OCTAVE_LAYERS,

@@ -65,7 +65,6 @@ class CorrespondenceGraph:
     tracks: Tracks
     view_graph: ViewGraphReport  # the pairs dropped as wrong two-view geometries
 
-
     @property
     def num_images(self) -> int:
         return len(self.names)
