@@ -14,8 +14,11 @@ definitions:
   octave_resolution). OpenCV's own default of 0.04 finds far fewer keypoints than COLMAP's.
 - ``edge_threshold`` is the same ratio r of principal curvatures in both (default 10).
 
-``max_num_features`` keeps the keypoints of the strongest response (OpenCV's ``nfeatures``, so
-descriptors are computed for those only); COLMAP keeps the largest scales instead.
+``max_num_features`` keeps the keypoints of the largest scales, as COLMAP does (descriptors are
+computed for those only). OpenCV's own ``nfeatures`` keeps the strongest responses instead,
+which in a busy image (foliage, gravel) are its finest grain: on sceaux-castle's 100_7110,
+88013 keypoints of which the 8192 strongest matched 100_7109 with 31 inliers of E, the 8192
+largest with 1008 (pycolmap: 1300).
 
 An image of weak texture (a dark, smooth object) yields few keypoints at the peak threshold:
 as OpenSfM does (``feature_min_frames``), an image with fewer than ``min_num_features`` is
@@ -39,7 +42,7 @@ N_OCTAVE_LAYERS = 3
 # peak_threshold: a tenth still finds extrema well above the noise of 8-bit images after the
 # first octave's blur, where lower ones start to pick grain.
 MIN_PEAK_THRESHOLD_FACTOR = 0.1
-DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale"
+DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale largest-scales"
 
 
 def detection_options(opts: DetectOptions) -> dict[str, Any]:
@@ -89,10 +92,12 @@ def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, n
     n_max = int(params["max_num_features"])
     n_min = min(int(params["min_num_features"]), n_max)
     peak = float(params["peak_threshold"])
-    kps, desc = _detect_and_compute(gray, n_max, peak, float(params["edge_threshold"]))
+    edge = float(params["edge_threshold"])
+    kps, desc = _detect_and_compute(gray, n_max, peak, edge, largest=True)
     if len(kps) < n_min:
-        kps, desc = _detect_and_compute(gray, n_min, peak * MIN_PEAK_THRESHOLD_FACTOR,
-                                        float(params["edge_threshold"]))
+        # Fewer than the floor: all of the first pass are among the strongest n_min here.
+        kps, desc = _detect_and_compute(gray, n_min, peak * MIN_PEAK_THRESHOLD_FACTOR, edge,
+                                        largest=False)
     if not kps or desc is None:
         return np.zeros((0, 5)), np.zeros((0, 128), np.float32)
     raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps],
@@ -103,13 +108,25 @@ def opencv_sift(gray: np.ndarray, params: dict[str, Any]) -> tuple[np.ndarray, n
 
 
 def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
-                        edge_threshold: float) -> tuple[Any, Any]:
-    """OpenCV's keypoints (a tuple) and descriptors (None without keypoints)."""
+                        edge_threshold: float, largest: bool) -> tuple[Any, Any]:
+    """OpenCV's keypoints (a tuple) and descriptors (None without keypoints): at most
+    ``n_max``, those of the largest scales (``largest``) or of the strongest responses."""
     detector = cv2.SIFT_create(
-        nfeatures=n_max, nOctaveLayers=N_OCTAVE_LAYERS,
+        nfeatures=0 if largest else n_max, nOctaveLayers=N_OCTAVE_LAYERS,
         contrastThreshold=peak_threshold * N_OCTAVE_LAYERS,
         edgeThreshold=edge_threshold, sigma=1.6, enable_precise_upscale=True)
-    kps, desc = detector.detectAndCompute(gray, None)
+    if not largest:
+        kps, desc = detector.detectAndCompute(gray, None)
+        return kps or (), desc
+    kps = detector.detect(gray, None)
+    if len(kps) > n_max:
+        rows = np.array([(k.size, k.response, k.pt[0], k.pt[1]) for k in kps])
+        # ties broken by response and position, so that the choice never depends on threads
+        keep = np.lexsort((rows[:, 3], rows[:, 2], -rows[:, 1], -rows[:, 0]))[:n_max]
+        kps = [kps[i] for i in keep]
+    if not kps:
+        return (), None
+    kps, desc = detector.compute(gray, kps)
     return kps or (), desc
 
 
