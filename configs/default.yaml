@@ -10,7 +10,7 @@ camera:
 
 detect:
   max_image_size: 3200  # images are resized so their larger side is at most this
-  max_num_features: 8192  # keep at most this many keypoints per image (the strongest)
+  max_num_features: 8192  # keep at most this many keypoints per image (the largest)
   min_num_features: 1024  # images with fewer keypoints are detected again with a lower peak threshold
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold

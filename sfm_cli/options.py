@@ -72,7 +72,7 @@ def parse_camera_params(text: str) -> list[float]:
 @dataclass
 class DetectOptions:
     max_image_size: int = opt(3200, "images are resized so their larger side is at most this")
-    max_num_features: int = opt(8192, "keep at most this many keypoints per image (the strongest)")
+    max_num_features: int = opt(8192, "keep at most this many keypoints per image (the largest)")
     min_num_features: int = opt(
         1024, "images with fewer keypoints are detected again with a lower peak threshold")
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
