@@ -33,8 +33,11 @@ INITIAL_SCALE_DEG = 64.0
 # seen from two groups of views) can tip either way. Only a gain that large is taken.
 GRADUATED_MIN_GAIN = 2.0
 MAX_ITERATIONS = 60
+# Up to this many unknown rotations the normal equations are solved dense: faster than a
+# sparse factorisation's setup for the small graphs the view graph filter solves 40 times.
+DENSE_MAX_NODES = 400
 # The iteration stops when no rotation moves by more than this (radians).
-CONVERGED_RAD = 1e-7
+CONVERGED_RAD = 1e-6
 
 
 def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -132,14 +135,14 @@ def _refine(R: np.ndarray, free: np.ndarray, edges: np.ndarray, R_rel: np.ndarra
             ) -> np.ndarray:
     """IRLS on the free nodes' rotations from ``R``, the Cauchy scale halving from the
     initial to the final one."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.linalg import spsolve
-
     # Unknowns: a correction w_n of every free node (R_n <- R_n Exp(w_n)); an edge (i, j)
     # asks for w_j - w_i = log(R_j^T R_rel R_i).
     unknown = np.cumsum(free) - 1
     n = int(free.sum())
     i, j = edges[:, 0], edges[:, 1]
+    if n > DENSE_MAX_NODES:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.linalg import spsolve
     for iteration in range(MAX_ITERATIONS):
         scale_deg = max(final_scale_deg, initial_scale_deg / 2**iteration)
         err = _edge_errors(R, edges, R_rel)
@@ -159,9 +162,14 @@ def _refine(R: np.ndarray, free: np.ndarray, edges: np.ndarray, R_rel: np.ndarra
             rows.append(unknown[a[both]])
             cols.append(unknown[b[both]])
             vals.append(-w[both])
-        laplacian = coo_matrix((np.concatenate(vals), (np.concatenate(rows),
-                                                       np.concatenate(cols))), shape=(n, n))
-        step = spsolve(laplacian.tocsc(), rhs).reshape(n, 3)
+        rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
+        if n <= DENSE_MAX_NODES:
+            laplacian = np.zeros((n, n))
+            np.add.at(laplacian, (rows, cols), vals)
+            step = np.linalg.solve(laplacian, rhs)
+        else:
+            laplacian = coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsc()
+            step = spsolve(laplacian, rhs).reshape(n, 3)
         R[free] = R[free] @ angle_axis_to_rotmat(step)
         if np.abs(step).max() < CONVERGED_RAD and scale_deg <= final_scale_deg:
             break

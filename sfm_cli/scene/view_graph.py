@@ -47,6 +47,8 @@ FINE_STEP = 2.0 ** (1 / 16)
 # rotation within the match stage's default epipolar threshold: then its matches are right
 # and only its own pose estimate was off.
 RECHECK_MAX_ERROR_PX = 4.0
+# Of a pair's inliers, about this many (evenly spaced) choose among the four poses of E.
+CHEIRALITY_POINTS = 100
 RECHECK_MIN_FRACTION = 0.8
 
 
@@ -82,8 +84,10 @@ def fundamental_8point(y0: np.ndarray, y1: np.ndarray) -> np.ndarray | None:
 
 def rotation_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
     """The rotation of the pose of E that puts most correspondences in front of both
-    cameras. Depths from the two rays' least-squares intersection: the same choice as
-    ``pose_from_essential`` at a fraction of the cost (no refined triangulation)."""
+    cameras (of CHEIRALITY_POINTS of them). Depths from the two rays' least-squares
+    intersection: the same choice as ``pose_from_essential`` at a fraction of the cost."""
+    step = max(1, len(y0) // CHEIRALITY_POINTS)
+    y0, y1 = y0[::step], y1[::step]
     h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
     best, best_count = None, -1
     for R, t in decompose_essential(E):
