@@ -17,12 +17,16 @@ A relative rotation needs the focal lengths. For cameras whose intrinsics are kn
 verified pairs' rotations are used as they are. For a camera with only a prior (1.2 x the
 image size, or EXIF) they are off by an amount that grows with the prior's error, and the
 true pairs' loops do not close either: with one such camera (one camera for all images, the
-usual case) the rotations are recomputed under a range of scales of its focal length and the
-pairs are judged under the scale whose loops close best (castle-P19: 0.738, the truth 0.749;
-the scale is reported, not used further: on a narrow field of view the loops hardly depend on
-it). With several such cameras one scale does not fit them all (three focal lengths of 420,
-560 and 760 px under one 768 px prior: the best common scale dropped 14 of 66 true pairs),
-so the pairs of those cameras are not judged.
+usual case) the rotations are recomputed under focal lengths from 0.5 to 2.8 times the prior,
+and the pairs are judged under the one whose averaged rotations explain the most matches in
+pixels (sample_data: 0.805, the truth 0.781; templeSparseRing 2.0, the truth 1.98; castle-P19
+0.738, the truth 0.749). The rotations' own residuals would not do: they shrink towards small
+focal lengths wherever the motion leaves the focal free, and picked 0.48 for all three of
+sample_data, the temple and the dino. A best at the end of the range (the dino's truth, 4.3,
+is beyond it) keeps the prior. The scale is reported, not used further. With several such
+cameras one scale does not fit them all (three focal lengths of 420, 560 and 760 px under one
+768 px prior: the best common scale dropped 14 of 66 true pairs), so the pairs of those
+cameras are not judged.
 
     verdict = find_inconsistent_pairs(images, R, weights, points, focals, prior_camera, n, 5.0)
     pairs = [p for p, keep in zip(pairs, verdict.kept) if keep]
@@ -38,10 +42,10 @@ from ..geometry import camera_models
 from ..geometry.rotation_averaging import average_rotations, rotation_residuals_deg
 from ..geometry.two_view import decompose_essential, essential_from_pose, sampson_error
 
-# Scales of the prior focal lengths tried: 2^(k/8) for k in -8..8, from half to twice the
-# prior in steps of 9 %, then halfway to the best one's neighbours.
-FOCAL_SCALES = 2.0 ** (np.arange(-8, 9) / 8.0)
-FINE_STEP = 2.0 ** (1 / 16)
+# Scales of the prior focal lengths tried: 2^(k/4) for k in -4..6, from half to 2.8 times
+# the prior in steps of 19 %, then around the best at steps of 9 % and 4 %.
+FOCAL_SCALES = 2.0 ** (np.arange(-4, 7) / 4.0)
+FINE_STEPS = (2.0 ** (1 / 8), 2.0 ** (1 / 16))
 
 # A pair whose rotation disagrees is kept when this fraction of its inliers fit the averaged
 # rotation within the match stage's default epipolar threshold: then its matches are right
@@ -49,6 +53,8 @@ FINE_STEP = 2.0 ** (1 / 16)
 RECHECK_MAX_ERROR_PX = 4.0
 # Of a pair's inliers, about this many (evenly spaced) choose among the four poses of E.
 CHEIRALITY_POINTS = 100
+# ... and about this many tell how many of them fit a rotation.
+FIT_POINTS = 200
 RECHECK_MIN_FRACTION = 0.8
 
 
@@ -131,10 +137,11 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
     def scales_of(k: int, scale: float) -> np.ndarray:
         return np.where(prior_image[edges[k]], scale, 1.0)
 
-    def judge(scale: float) -> tuple[float, np.ndarray, np.ndarray]:
-        """With the prior focal lengths times ``scale``: the cost of the graph's
-        disagreement (a truncated quadratic of the residuals, weighted by inliers), the
-        residuals and the averaged rotations."""
+    def judge(scale: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """With the prior focal lengths times ``scale``: how much of the graph the averaged
+        rotations explain (the inlier-weighted fraction of every pair's matches that fit an
+        epipolar geometry with its averaged rotation, within RECHECK_MAX_ERROR_PX), the
+        rotations' residuals, those fractions and the averaged rotations."""
         R = np.array(pair_R, np.float64)
         ok = judged.copy()
         for k in np.flatnonzero(prior_pair):
@@ -150,29 +157,37 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
         residual = np.full(P, np.nan)
         global_R, _ = average_rotations(num_images, edges[ok], R[ok], pair_weights[ok])
         residual[ok] = rotation_residuals_deg(global_R, edges[ok], R[ok])
-        truncated = np.minimum(np.nan_to_num(residual, nan=max_rotation_error),
-                               max_rotation_error)
-        return float(np.sum(pair_weights * truncated**2)), residual, global_R
+        fits = np.zeros(P)
+        for k in np.flatnonzero(ok):
+            i, j = edges[k]
+            d0, d1 = scales_of(k, scale)
+            y0, y1 = pair_points[k]
+            threshold = RECHECK_MAX_ERROR_PX / (pair_focals[k] * np.sqrt(d0 * d1))
+            fits[k] = fraction_fitting_rotation(global_R[j] @ global_R[i].T, y0 / d0,
+                                                y1 / d1, threshold)
+        return float(np.sum(pair_weights * fits)), residual, fits, global_R
 
+    # The scale under which the averaged rotations explain the most matches, measured in
+    # pixels (not in the rotations' own residuals, which shrink towards small focal lengths
+    # wherever the motion leaves the focal length free). A best scale at the end of the
+    # range is no measurement (the truth is beyond it, or the graph cannot tell): the prior.
     results = {1.0: judge(1.0)}
     if prior_pair.any():
         for s in FOCAL_SCALES:
             results.setdefault(float(s), judge(float(s)))
-        best = min(results, key=lambda s: results[s][0])
-        for s in (best / FINE_STEP, best * FINE_STEP):
-            results[s] = judge(s)
-    scale = min(results, key=lambda s: results[s][0])
-    _, residual, global_R = results[scale]
-    kept = ~(residual > max_rotation_error)
+        for step in FINE_STEPS:
+            best = max(results, key=lambda s: results[s][0])
+            if best in (FOCAL_SCALES[0], FOCAL_SCALES[-1]):
+                break
+            for s in (best / step, best * step):
+                results.setdefault(s, judge(s))
+    scale = max(results, key=lambda s: results[s][0])
+    if scale in (FOCAL_SCALES[0], FOCAL_SCALES[-1]):
+        scale = 1.0
+    _, residual, fits, _ = results[scale]
     # A pair may disagree for its pose alone, its matches being right (a plane that allows
     # two poses, a short baseline): it stays when its matches fit the averaged rotation.
-    for k in np.flatnonzero(~kept):
-        i, j = edges[k]
-        d0, d1 = scales_of(k, scale)
-        y0, y1 = pair_points[k]
-        threshold = RECHECK_MAX_ERROR_PX / (pair_focals[k] * np.sqrt(d0 * d1))
-        kept[k] = fraction_fitting_rotation(global_R[j] @ global_R[i].T, y0 / d0, y1 / d1,
-                                            threshold) >= RECHECK_MIN_FRACTION
+    kept = ~(residual > max_rotation_error) | (fits >= RECHECK_MIN_FRACTION)
     return PairVerdict(kept, residual, float(scale))
 
 
@@ -181,6 +196,8 @@ def fraction_fitting_rotation(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
     """The fraction of correspondences within ``threshold`` (Sampson error, normalised
     units) of the best epipolar geometry with rotation R: E = [t]x R, t the least-squares
     null vector of the constraints (R y0 x y1) . t = 0, refitted once on those that fit."""
+    step = max(1, len(y0) // FIT_POINTS)
+    y0, y1 = y0[::step], y1[::step]
     h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
     A = np.cross(h0 @ R.T, h1)
     fit = np.ones(len(A), bool)
