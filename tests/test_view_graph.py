@@ -10,7 +10,7 @@ from sfm_cli.geometry.rotation_averaging import (
     maximum_spanning_tree,
     rotation_residuals_deg,
 )
-from sfm_cli.geometry.two_view import essential_from_pose
+from sfm_cli.geometry.two_view import essential_from_pose, fundamental_8point, pose_from_essential
 from sfm_cli.scene.view_graph import find_inconsistent_pairs
 
 
@@ -121,8 +121,6 @@ def test_filter_finds_the_prior_focal_scale_and_drops_the_wrong_pairs(true_over_
     R_rel = np.array(R_rel)
     if true_over_prior != 1.0:
         # What the match stage would store: the pose under the prior.
-        from sfm_cli.geometry.two_view import pose_from_essential
-        from sfm_cli.scene.view_graph import fundamental_8point
         R_rel = np.array([pose_from_essential(fundamental_8point(*p), *p)[0] for p in points])
     prior_camera = np.full(n, 1 if true_over_prior != 1.0 else -1)
     focals = np.full(len(edges), 500.0)  # px: the epipolar threshold's scale
@@ -149,7 +147,6 @@ def test_fundamental_of_exact_correspondences_is_the_essential_matrix():
     R = angle_axis_to_rotmat(np.array([0.05, 0.2, -0.03]))
     t = np.array([1.0, 0.1, 0.2]) / np.linalg.norm([1.0, 0.1, 0.2])
     y0, y1 = pair_points(rng, R, t, 1.0)
-    from sfm_cli.scene.view_graph import fundamental_8point
     F = fundamental_8point(y0, y1)
     E = essential_from_pose(R, t)
     F, E = F / np.linalg.norm(F), E / np.linalg.norm(E)

@@ -8,6 +8,9 @@ image points y (z = 1).
     E, inliers = estimate_essential(y0, y1, threshold=2.0 / focal, seed=0)
     R, t, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
     R, t = refine_relative_pose(R, t, y0[inliers][in_front], y1[inliers][in_front])
+    F = fundamental_8point(y0, y1)                  # rank 2, algebraic fit
+    R = rotation_from_essential(E, y0, y1)          # the cheirality choice, cheaply
+    fraction_fitting_rotation(R, y0, y1, threshold) # how many fit E = [t]x R, some t
 """
 
 from __future__ import annotations
@@ -186,3 +189,71 @@ def prefer_homography_pose(R: np.ndarray, t: np.ndarray, in_front: np.ndarray, y
         if mask.sum() > best[2].sum():
             best = (R_h, t_h, mask)
     return best
+
+
+def fundamental_8point(y0: np.ndarray, y1: np.ndarray) -> np.ndarray | None:
+    """The rank-2 matrix F with y1^T F y0 = 0 that fits the correspondences best in the
+    algebraic sense (Hartley's normalised 8-point algorithm); None with fewer than 8."""
+    if len(y0) < 8:
+        return None
+
+    def normalizer(y: np.ndarray) -> np.ndarray:
+        c = y.mean(axis=0)
+        s = np.sqrt(2) / max(np.mean(np.linalg.norm(y - c, axis=1)), 1e-12)
+        return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
+
+    T0, T1 = normalizer(y0), normalizer(y1)
+    h0 = np.c_[y0, np.ones(len(y0))] @ T0.T
+    h1 = np.c_[y1, np.ones(len(y1))] @ T1.T
+    A = (h1[:, :, None] * h0[:, None, :]).reshape(-1, 9)
+    F = np.linalg.eigh(A.T @ A)[1][:, 0].reshape(3, 3)
+    U, S, Vt = np.linalg.svd(F)
+    F = U @ np.diag([S[0], S[1], 0.0]) @ Vt
+    return T1.T @ F @ T0
+
+
+def rotation_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                            max_points: int = 100) -> np.ndarray:
+    """The rotation of the pose of E that puts most correspondences (about ``max_points``
+    of them, evenly spaced) in front of both cameras. Depths from the two rays'
+    least-squares intersection: the same choice as ``pose_from_essential`` at a fraction of
+    the cost, for callers that need the rotation of many essential matrices."""
+    y0, y1 = _evenly_spaced(y0, y1, max_points)
+    h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
+    best, best_count = None, -1
+    for R, t in decompose_essential(E):
+        # z0 R h0 - z1 h1 = -t for the depths z0, z1, in the least-squares sense.
+        a, b = h0 @ R.T, -h1
+        aa, ab, bb = (a * a).sum(1), (a * b).sum(1), (b * b).sum(1)
+        ra, rb = -a @ t, -b @ t
+        det = aa * bb - ab * ab
+        z0, z1 = (bb * ra - ab * rb) / det, (aa * rb - ab * ra) / det
+        count = int(((z0 > 0) & (z1 > 0)).sum())
+        if count > best_count:
+            best, best_count = R, count
+    return best
+
+
+def fraction_fitting_rotation(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                              threshold: float, max_points: int = 200) -> float:
+    """The fraction of correspondences (about ``max_points`` of them, evenly spaced) within
+    ``threshold`` (Sampson error, normalised units) of the best epipolar geometry with
+    rotation R: E = [t]x R, t the least-squares null vector of the constraints
+    (R y0 x y1) . t = 0, refitted once on those that fit."""
+    y0, y1 = _evenly_spaced(y0, y1, max_points)
+    h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
+    A = np.cross(h0 @ R.T, h1)
+    fit = np.ones(len(A), bool)
+    for _ in range(2):
+        if fit.sum() < 3:
+            return 0.0
+        t = np.linalg.eigh(A[fit].T @ A[fit])[1][:, 0]
+        fit = sampson_error(essential_from_pose(R, t), y0, y1) <= threshold
+    return float(fit.mean())
+
+
+def _evenly_spaced(y0: np.ndarray, y1: np.ndarray, count: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """About ``count`` of the correspondences, evenly spaced through them."""
+    step = max(1, len(y0) // count)
+    return y0[::step], y1[::step]

@@ -44,7 +44,7 @@ class ViewGraphReport:
 
     max_rotation_error: float
     verified: int                   # the verified pairs of matches.h5, before the filter
-    focal_scale: float              # the prior focal scale under which the loops close best
+    focal_scale: float              # the prior's focal scale that explains the most matches
     rejected: list[dict[str, Any]]  # per dropped pair: images, inliers, residual_deg
 
     def as_dict(self) -> dict[str, Any]:

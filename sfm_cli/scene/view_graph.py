@@ -40,7 +40,11 @@ import numpy as np
 
 from ..geometry import camera_models
 from ..geometry.rotation_averaging import average_rotations, rotation_residuals_deg
-from ..geometry.two_view import decompose_essential, essential_from_pose, sampson_error
+from ..geometry.two_view import (
+    fraction_fitting_rotation,
+    fundamental_8point,
+    rotation_from_essential,
+)
 
 # Scales of the prior focal lengths tried: 2^(k/4) for k in -4..6, from half to 2.8 times
 # the prior in steps of 19 %, then around the best at steps of 9 % and 4 %.
@@ -51,11 +55,11 @@ FINE_STEPS = (2.0 ** (1 / 8), 2.0 ** (1 / 16))
 # rotation within the match stage's default epipolar threshold: then its matches are right
 # and only its own pose estimate was off.
 RECHECK_MAX_ERROR_PX = 4.0
-# Of a pair's inliers, about this many (evenly spaced) choose among the four poses of E.
+RECHECK_MIN_FRACTION = 0.8
+# Of a pair's inliers, about this many (evenly spaced) choose among the four poses of E ...
 CHEIRALITY_POINTS = 100
 # ... and about this many tell how many of them fit a rotation.
 FIT_POINTS = 200
-RECHECK_MIN_FRACTION = 0.8
 
 
 @dataclass(frozen=True)
@@ -64,49 +68,7 @@ class PairVerdict:
 
     kept: np.ndarray          # (P,) bool
     residual_deg: np.ndarray  # (P,) the rotation's disagreement with the average; NaN: unjudged
-    focal_scale: float        # the prior cameras' focal scale under which the loops close best
-
-
-def fundamental_8point(y0: np.ndarray, y1: np.ndarray) -> np.ndarray | None:
-    """The rank-2 matrix F with y1^T F y0 = 0 that fits the correspondences best in the
-    algebraic sense (Hartley's normalised 8-point algorithm); None with fewer than 8."""
-    if len(y0) < 8:
-        return None
-
-    def normalizer(y: np.ndarray) -> np.ndarray:
-        c = y.mean(axis=0)
-        s = np.sqrt(2) / max(np.mean(np.linalg.norm(y - c, axis=1)), 1e-12)
-        return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
-
-    T0, T1 = normalizer(y0), normalizer(y1)
-    h0 = np.c_[y0, np.ones(len(y0))] @ T0.T
-    h1 = np.c_[y1, np.ones(len(y1))] @ T1.T
-    A = (h1[:, :, None] * h0[:, None, :]).reshape(-1, 9)
-    F = np.linalg.eigh(A.T @ A)[1][:, 0].reshape(3, 3)
-    U, S, Vt = np.linalg.svd(F)
-    F = U @ np.diag([S[0], S[1], 0.0]) @ Vt
-    return T1.T @ F @ T0
-
-
-def rotation_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
-    """The rotation of the pose of E that puts most correspondences in front of both
-    cameras (of CHEIRALITY_POINTS of them). Depths from the two rays' least-squares
-    intersection: the same choice as ``pose_from_essential`` at a fraction of the cost."""
-    step = max(1, len(y0) // CHEIRALITY_POINTS)
-    y0, y1 = y0[::step], y1[::step]
-    h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
-    best, best_count = None, -1
-    for R, t in decompose_essential(E):
-        # z0 R h0 - z1 h1 = -t for the depths z0, z1, in the least-squares sense.
-        a, b = h0 @ R.T, -h1
-        aa, ab, bb = (a * a).sum(1), (a * b).sum(1), (b * b).sum(1)
-        ra, rb = -a @ t, -b @ t
-        det = aa * bb - ab * ab
-        z0, z1 = (bb * ra - ab * rb) / det, (aa * rb - ab * ra) / det
-        count = int(((z0 > 0) & (z1 > 0)).sum())
-        if count > best_count:
-            best, best_count = R, count
-    return best
+    focal_scale: float        # the prior's focal scale that explains the most matches
 
 
 def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
@@ -153,7 +115,7 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
             d0, d1 = scales_of(k, scale)
             E = np.diag([d1, d1, 1.0]) @ F[k] @ np.diag([d0, d0, 1.0])
             y0, y1 = pair_points[k]
-            R[k] = rotation_from_essential(E, y0 / d0, y1 / d1)
+            R[k] = rotation_from_essential(E, y0 / d0, y1 / d1, CHEIRALITY_POINTS)
         residual = np.full(P, np.nan)
         global_R, _ = average_rotations(num_images, edges[ok], R[ok], pair_weights[ok])
         residual[ok] = rotation_residuals_deg(global_R, edges[ok], R[ok])
@@ -164,7 +126,7 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
             y0, y1 = pair_points[k]
             threshold = RECHECK_MAX_ERROR_PX / (pair_focals[k] * np.sqrt(d0 * d1))
             fits[k] = fraction_fitting_rotation(global_R[j] @ global_R[i].T, y0 / d0,
-                                                y1 / d1, threshold)
+                                                y1 / d1, threshold, FIT_POINTS)
         return float(np.sum(pair_weights * fits)), residual, fits, global_R
 
     # The scale under which the averaged rotations explain the most matches, measured in
@@ -189,24 +151,6 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
     # two poses, a short baseline): it stays when its matches fit the averaged rotation.
     kept = ~(residual > max_rotation_error) | (fits >= RECHECK_MIN_FRACTION)
     return PairVerdict(kept, residual, float(scale))
-
-
-def fraction_fitting_rotation(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
-                              threshold: float) -> float:
-    """The fraction of correspondences within ``threshold`` (Sampson error, normalised
-    units) of the best epipolar geometry with rotation R: E = [t]x R, t the least-squares
-    null vector of the constraints (R y0 x y1) . t = 0, refitted once on those that fit."""
-    step = max(1, len(y0) // FIT_POINTS)
-    y0, y1 = y0[::step], y1[::step]
-    h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
-    A = np.cross(h0 @ R.T, h1)
-    fit = np.ones(len(A), bool)
-    for _ in range(2):
-        if fit.sum() < 3:
-            return 0.0
-        t = np.linalg.eigh(A[fit].T @ A[fit])[1][:, 0]
-        fit = sampson_error(essential_from_pose(R, t), y0, y1) <= threshold
-    return float(fit.mean())
 
 
 def normalized_inliers(keypoints: list[np.ndarray], cameras: dict, image_camera: np.ndarray,
