@@ -10,6 +10,7 @@ options are saved to ``WS/config.yaml``. The other commands live in ``commands/`
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import logging
@@ -47,12 +48,14 @@ log = logging.getLogger("sfm_cli")
 
 
 # --- parameters -------------------------------------------------------------------------------
-def _flag_parameters(sections: Sequence[str]) -> list[inspect.Parameter]:
-    """One keyword parameter per option field of the sections (merged by name)."""
+def _flag_parameters(sections: Sequence[str], exclude: Sequence[str] = ()
+                     ) -> list[inspect.Parameter]:
+    """One keyword parameter per option field of the sections (merged by name), but those
+    named in ``exclude``."""
     params: dict[str, inspect.Parameter] = {}
     for section in sections:
         for f in dataclasses.fields(SECTIONS[section]):
-            if f.name in params:
+            if f.name in params or f.name in exclude:
                 continue
             default = f.default
             kind = type(default) if default is not None else bool
@@ -89,6 +92,14 @@ _IMAGES = _path_param("images", "the image folder (searched recursively)", argum
 _TEXT = _flag("text", "--text", "write COLMAP's text format")
 _JSON = _flag("as_json", "--json", "print the result as JSON on stdout")
 _MODEL = _path_param("model", "model folder (default WS/sparse/0)")
+_EXECUTOR = [
+    _option("executor", str, "local", "--executor",
+            help="where the images and pairs are worked on: local (this machine's threads or "
+                 "processes) or dask (the workers of a Dask cluster)"),
+    _option("scheduler", str | None, None, "--scheduler",
+            help="with --executor dask: the scheduler's address, tcp://HOST:8786 (default: a "
+                 "cluster on this machine of --jobs workers)"),
+]
 _COMMON = [
     _option("workspace", Path, ..., "-w", "--workspace", help="the workspace folder"),
     _option("config", Path | None, None, "--config",
@@ -124,16 +135,19 @@ def make_progress(quiet: bool) -> Progress:
 
 
 def _command(name: str, body: Callable[..., dict[str, Any] | None],
-             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = ()) -> None:
-    """Register a command whose signature is ``extra`` + common flags + option flags. ``body``
-    gets the workspace, the options (None without sections) and every parameter by name."""
+             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = (),
+             common: Sequence[inspect.Parameter] = _COMMON, exclude: Sequence[str] = ()
+             ) -> None:
+    """Register a command whose signature is ``extra`` + common flags + option flags (but
+    ``exclude``). ``body`` gets the workspace (None without a -w flag in ``common``), the
+    options (None without sections) and every parameter by name."""
 
     def wrapper(**kwargs: Any) -> None:
         _setup_logging(kwargs["quiet"], kwargs["verbose"])
-        ws = Workspace(kwargs["workspace"])
+        ws = Workspace(kwargs["workspace"]) if "workspace" in kwargs else None
         try:
             opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
-            if opts is not None:
+            if opts is not None and ws is not None:
                 ws.root.mkdir(parents=True, exist_ok=True)
                 save_config(opts, ws.config_path)
             start = time.perf_counter()
@@ -149,7 +163,7 @@ def _command(name: str, body: Callable[..., dict[str, Any] | None],
                           "not written; run the command again to resume")
             raise typer.Exit(130) from None
 
-    params = extra + _COMMON + _flag_parameters(sections)
+    params = extra + list(common) + _flag_parameters(sections, exclude)
     wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     wrapper.__doc__ = help
     app.command(name, help=help)(wrapper)
@@ -183,17 +197,31 @@ def _stage_parameters(stage: Stage) -> list[inspect.Parameter]:
         params.append(_path_param("output", stage.output_help))
     if stage.models:
         params.append(_TEXT)
+    if stage.distributed:
+        params += _EXECUTOR
     return params
+
+
+def _executor(opts: Options, sections: Sequence[str], executor: str = "local",
+              scheduler: str | None = None, **_: Any) -> Any:
+    """The executor of the flags, a LocalCluster sized by the sections' ``jobs``."""
+    from .stages.executor import open_executor
+
+    jobs = [getattr(opts.section(s), "jobs", 0) for s in sections]
+    return open_executor(executor, scheduler, max(jobs, default=0))
 
 
 def _stage_body(stage: Stage) -> Callable[..., dict[str, Any]]:
     def body(ws: Workspace, opts: Options, quiet: bool, **kwargs: Any) -> dict[str, Any]:
         ctx = StageContext(images=kwargs.get("images"), input=kwargs.get(stage.input_flag),
                            output=kwargs.get("output"), text=kwargs.get("text", False))
-        if stage.shows_progress:
-            with make_progress(quiet) as progress:
-                report = stage.run(ws, opts, dataclasses.replace(ctx, progress=progress))
-        else:
+        with contextlib.ExitStack() as stack:
+            if stage.distributed:
+                ctx = dataclasses.replace(
+                    ctx, executor=stack.enter_context(_executor(opts, stage.sections, **kwargs)))
+            if stage.shows_progress:
+                progress = stack.enter_context(make_progress(quiet))
+                ctx = dataclasses.replace(ctx, progress=progress)
             report = stage.run(ws, opts, ctx)
         message = stage.notice(ws, report)
         if message:
@@ -209,18 +237,58 @@ for _stage in STAGES:
 
 
 def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, quiet: bool,
-         **_: Any) -> dict[str, Any]:
+         **kwargs: Any) -> dict[str, Any]:
     from .stages import pipeline
 
-    with make_progress(quiet) as progress:
-        return pipeline.run(ws, opts, StageContext(images=images, text=text, progress=progress),
-                            force=force)
+    with _executor(opts, SECTIONS, **kwargs) as executor, make_progress(quiet) as progress:
+        return pipeline.run(ws, opts, StageContext(images=images, text=text, progress=progress,
+                                                   executor=executor), force=force)
 
 
-_command("run", _run,
-         [_IMAGES, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
+_FORCE = _flag("force", "--force", "redo stages that are up to date")
+_command("run", _run, [_IMAGES, _FORCE, _TEXT, *_EXECUTOR],
          "Run every stage in order, skipping those whose outputs are up to date.",
          list(SECTIONS))
+
+
+def _batch(opts: Options, folders: list[Path], output: Path, batch_jobs: int,
+           retry_failed: bool, force: bool, text: bool, executor: str, scheduler: str | None,
+           quiet: bool, **_: Any) -> None:
+    from .commands import batch
+
+    settings = batch.BatchSettings(jobs=batch_jobs, retry_failed=retry_failed, force=force,
+                                   text=text, executor=executor, scheduler=scheduler)
+    with make_progress(quiet) as progress:
+        result = batch.run(folders, output, opts, settings, progress)
+    if not quiet:
+        batch.print_summary(result, Console())
+    if result["exit_code"]:
+        raise typer.Exit(result["exit_code"])
+
+
+_command("batch", _batch,
+         [inspect.Parameter("folders", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                            annotation=list[Path],
+                            default=typer.Argument(..., help="image folders, one job each",
+                                                   show_default=False)),
+          _option("output", Path, ..., "-o", "--output",
+                  help="the batch's folder: a workspace OUT/<folder name>/ per folder, the "
+                       "job table OUT/batch.json and OUT/batch.csv"),
+          _option("batch_jobs", int, 1, "--jobs",
+                  help="jobs at once, each a process (with --executor dask and no "
+                       "--scheduler: the workers of the local cluster); each job's stages "
+                       "use detect.jobs and match.jobs of --config"),
+          _flag("retry_failed", "--retry-failed", "run the jobs that failed before again "
+                                                  "(else they are left failed)"),
+          _flag("force", "--force", "run every job and every stage again"), _TEXT,
+          _option("executor", str, "local", "--executor",
+                  help="where the jobs run: local (processes of this machine) or dask (tasks "
+                       "of a Dask cluster, each starting the job's process)"),
+          _EXECUTOR[1]],
+         "Run `sfm run` on each image folder in its own workspace OUT/<folder name>/, with "
+         "a job table OUT/batch.json and OUT/batch.csv; complete jobs are skipped on a "
+         "rerun. Exit code 0 only when every job succeeded.",
+         list(SECTIONS), common=_COMMON[1:], exclude=("jobs",))
 
 
 # --- inspection -------------------------------------------------------------------------------

@@ -35,6 +35,8 @@ class StageContext:
     text: bool = False           # write COLMAP's text format instead of binary
     progress: Any = None         # a rich Progress to add tasks to, or None
     graphs: GraphCache | None = None  # one graph for the stages of a run; None: each reads
+    executor: Any = None         # a stages.executor.DaskExecutor for detect's images and
+                                 # match's pairs; None: the stage's own threads or processes
 
 
 DEFAULT_CONTEXT = StageContext()  # the workspace's own paths, binary models, no progress

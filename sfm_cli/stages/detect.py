@@ -32,7 +32,9 @@ The SIFT itself is :func:`sfm_cli.features.sift.extract`. Images are detected in
 (:func:`sfm_cli.stages.common.worker_pool`): by threads when every image is small (SIFT
 releases the GIL, and a process would cost more to start than the image to detect), else by
 spawned worker processes. Each worker process keeps its freed memory mapped (see
-:func:`keep_heap`), which makes its second and later images faster.
+:func:`keep_heap`), which makes its second and later images faster. With ``--executor dask``
+(``ctx.executor``) the images go to the Dask workers in chunks instead; their results come
+back to this process, which writes features.h5 and the checkpoints as above.
 """
 
 from __future__ import annotations
@@ -199,7 +201,7 @@ class _Detection:
     """How the detect phase ran, and what it could not detect."""
 
     jobs: int
-    workers: str  # "in-process", "threads" or "processes"
+    workers: str  # "in-process", "threads", "processes" or "dask"
     skipped: list[dict[str, str]] = field(default_factory=list)
     reductions: dict[str, int] = field(default_factory=dict)
     worker_seconds: dict[str, float] = field(default_factory=lambda: {"decode": 0.0,
@@ -339,17 +341,25 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
             sink: _FeatureSink, checkpoints: Path) -> _Detection:
     """Detect the images of ``keys`` (name -> checkpoint key), adding each to features.h5 and
     to its checkpoint as it comes."""
-    jobs = resolve_jobs(det.jobs, len(keys))
     headers = {n: image_header(images_dir / n) for n in keys}
-    in_threads = jobs > 1 and max(detected_pixels(h, det.max_image_size)
-                                  for h in headers.values()) <= THREADS_MAX_PIXELS
-    detection = _Detection(jobs, "threads" if in_threads else "processes" if jobs > 1
-                           else "in-process")
-    # OpenCV threads per worker process; 0: a thread of this process (or this process)
-    threads = 0 if in_threads or jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
-    tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in keys]
+    if ctx.executor is not None:
+        # Dask workers: one thread each, so one OpenCV thread per image; paths absolute, as
+        # the workers may run elsewhere on the shared file system
+        detection = _Detection(ctx.executor.workers, "dask")
+        tasks = [(str((images_dir / n).resolve()), n, params, 1, headers[n]) for n in keys]
+        detected = ctx.executor.map(_detect_task, tasks, ordered=False, largest_chunk=8)
+    else:
+        jobs = resolve_jobs(det.jobs, len(keys))
+        in_threads = jobs > 1 and max(detected_pixels(h, det.max_image_size)
+                                      for h in headers.values()) <= THREADS_MAX_PIXELS
+        detection = _Detection(jobs, "threads" if in_threads else "processes" if jobs > 1
+                               else "in-process")
+        # OpenCV threads per worker process; 0: a thread of this process (or this process)
+        threads = 0 if in_threads or jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
+        tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in keys]
+        detected = _detected(tasks, jobs, in_threads)
     bar = progress_task(ctx.progress, "detect", len(keys))
-    with contextlib.closing(_detected(tasks, jobs, in_threads)) as results:
+    with contextlib.closing(detected) as results:
         for r in results:
             bar.advance()
             name = r["name"]

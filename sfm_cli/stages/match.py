@@ -20,11 +20,15 @@ result does not depend on the other pairs, the pair list or the number of jobs.
 
 Threads, not processes: the matrix products and OpenCV's estimators release the GIL, and a
 thread costs nothing to start where a spawned process costs a fraction of a second of imports.
+With ``--executor dask`` (``ctx.executor``) the pairs go to the Dask workers in chunks, each
+worker reading features.h5 from the shared workspace; the results come back in pair order to
+this process, which writes matches.h5 as above.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -259,11 +263,25 @@ class _ThreadWorkers:
             worker.close()
 
 
-def _computed(features_path: Path, tasks: list[_PairTask], jobs: int
+def _match_chunk(features_path: str, tasks: list[_PairTask]
+                 ) -> list[tuple[PairMatches, float, float]]:
+    """The results of a chunk of pairs, on a Dask worker (one feature cache per chunk)."""
+    worker = _PairWorker(Path(features_path))
+    try:
+        return [worker.run(task) for task in tasks]
+    finally:
+        worker.close()
+
+
+def _computed(features_path: Path, tasks: list[_PairTask], jobs: int, executor: Any = None
               ) -> Iterator[tuple[PairMatches, float, float]]:
-    """The results of ``tasks`` in their order, computed by ``jobs`` threads; closing the
-    iterator early cancels the queued tasks."""
+    """The results of ``tasks`` in their order, computed by ``jobs`` threads or by the
+    workers of ``executor``; closing the iterator early cancels the queued tasks."""
     if not tasks:
+        return
+    if executor is not None:
+        chunk = functools.partial(_match_chunk, str(features_path.resolve()))
+        yield from executor.map_chunks(chunk, tasks)
         return
     workers = _ThreadWorkers(features_path)
     pool = worker_pool(jobs, threads=True)
@@ -341,11 +359,13 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     with timer("reuse"):
         plan = _plan(ws, features, pairs, mopts, match_opts)
     num_computed, num_reused = len(plan.tasks), len(plan.reused)
-    jobs = resolve_jobs(mopts.jobs, num_computed)
+    jobs = resolve_jobs(mopts.jobs, num_computed) if ctx.executor is None else \
+        ctx.executor.workers
     tally = _Tally()
     bar = progress_task(ctx.progress, "match", len(pairs))
     with timer("write"), atomic_path(ws.matches_path) as tmp, \
-            contextlib.closing(_computed(ws.features_path, plan.tasks, jobs)) as computed:
+            contextlib.closing(_computed(ws.features_path, plan.tasks, jobs, ctx.executor)
+                               ) as computed:
         written = write_matches(tmp, _in_pair_order(pairs, plan, computed, tally, timer, bar),
                                 match_opts, features.features_hash,
                                 attrs={"pairs_mode": mopts.pairs})
@@ -353,6 +373,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         "matches_path": str(ws.matches_path),
         "features_hash": features.features_hash,
         "jobs": jobs,
+        "executor": "local" if ctx.executor is None else "dask",
         "options": opts.as_dict(("match",)),
         "verification": {**ESTIMATORS, "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
                          "max_ransac_iterations": MAX_RANSAC_ITERATIONS,

@@ -46,6 +46,20 @@ def is_up_to_date(ws: Workspace, stage: Stage, inputs: list[Path], opts: Options
     return newest_mtime(output) >= newest_input
 
 
+def stage_inputs(ws: Workspace, stage: Stage, images: Path, image_files: list[Path]
+                 ) -> list[Path]:
+    """What ``stage``'s output must be newer than: its inputs, and the images for detect."""
+    return stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
+
+
+def stages_to_run(ws: Workspace, opts: Options, images: Path) -> list[str]:
+    """The stages `sfm run` would run now on ``images`` (none: the workspace is up to date).
+    Reads only reports and modification times, so it costs next to nothing."""
+    image_files = [images / name for name in list_images(images)]
+    return [stage.name for stage in STAGES
+            if not is_up_to_date(ws, stage, stage_inputs(ws, stage, images, image_files), opts)]
+
+
 def _process_age() -> float | None:
     """Seconds since this process started (Linux), so that start-up and imports count. The
     start is in clock ticks since boot; /proc/stat's boot time is whole seconds, too coarse."""
@@ -97,15 +111,15 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     ran, skipped = [], []
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
     for stage in STAGES:
-        inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
-        if not force and is_up_to_date(ws, stage, inputs, opts):
+        if not force and is_up_to_date(ws, stage, stage_inputs(ws, stage, images, image_files),
+                                       opts):
             log.info("%s is up to date: skipped", stage.name)
             skipped.append(stage.report)
         else:
             log.info("running %s", stage.name)
             progress = ctx.progress if stage.shows_progress else None
             stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
-                                             graphs=graphs))
+                                             graphs=graphs, executor=ctx.executor))
             ran.append(stage.report)
         reports[stage.report] = ws.read_report(stage.report) or {}
     timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}

@@ -48,6 +48,7 @@ class Stage:
     input_help: str = ""
     output_help: str = ""
     shows_progress: bool = False  # the CLI opens a progress display for it
+    distributed: bool = False    # its images or pairs may run on Dask workers (--executor)
 
     @property
     def report(self) -> str:
@@ -81,10 +82,12 @@ _MAPPER = ("mapper", "bundle_adjust")
 STAGES: tuple[Stage, ...] = (
     Stage("detect", "detect", "features",
           "Detect SIFT features (RootSIFT) in every image: WS/features.h5.",
-          ("camera", "detect"), "features_path", (), reads_images=True, shows_progress=True),
+          ("camera", "detect"), "features_path", (), reads_images=True, shows_progress=True,
+          distributed=True),
     Stage("match", "match", "matching",
           "Match features between image pairs and verify them geometrically: WS/matches.h5.",
-          ("match",), "matches_path", ("features_path",), shows_progress=True),
+          ("match",), "matches_path", ("features_path",), shows_progress=True,
+          distributed=True),
     Stage("bootstrap", "bootstrap", "mapping",
           "Choose the initial pair and reconstruct it: WS/stages/bootstrap/.",
           _MAPPER, "bootstrap_dir", ("features_path", "matches_path"), models="one",
