@@ -123,11 +123,31 @@ def _job_command(spec: dict[str, Any]) -> list[str]:
                                                              else [])
 
 
-def _job_env(spec: dict[str, Any]) -> dict[str, str]:
+def _in_dask_worker() -> bool:
+    if "distributed" not in sys.modules:  # never imported: not a Dask worker
+        return False
+    from distributed import get_worker
+
+    try:
+        get_worker()
+        return True
+    except ValueError:
+        return False
+
+
+def _job_env() -> dict[str, str]:
     env = dict(os.environ)
-    # the job runs the sfm_cli that started it, installed or not (a checkout, a worktree)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (spec["python_path"],
-                                                    env.get("PYTHONPATH")) if p)
+    if _in_dask_worker():
+        # Dask's nanny sets MALLOC_TRIM_THRESHOLD_ for its workers, to give memory back to
+        # the OS; a job inherits it, and the buffers of SIFT and RANSAC are then unmapped and
+        # faulted in again at every image and pair: 12 times the system time of a local job,
+        # 20% more wall time (sample_data).
+        env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    # the job runs the sfm_cli of the process that starts it (this one, or a Dask worker),
+    # installed or not (a checkout, a worktree)
+    package_parent = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH"))
+                                        if p)
     env["COLUMNS"] = "160"  # rich wraps the log's lines at this width
     return env
 
@@ -171,7 +191,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
             offset = out.tell()
             preexec = functools.partial(_die_with_parent, os.getpid()) if _PRCTL else None
             code = subprocess.run(_job_command(spec), stdout=out, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, env=_job_env(spec),
+                                  stdin=subprocess.DEVNULL, env=_job_env(),
                                   preexec_fn=preexec, check=False).returncode
         with open(log_path, encoding="utf-8", errors="replace") as f:
             f.seek(offset)
@@ -265,7 +285,6 @@ def run(folders: list[Path], out: Path, opts: Options, settings: BatchSettings,
     old = _read_table(out)
     rows: dict[str, dict[str, Any]] = {}
     specs: list[dict[str, Any]] = []
-    python_path = str(Path(__file__).resolve().parents[2])
     for name, folder in names.items():
         ws = Workspace(out / name)
         row = _decide(name, folder, ws, old.get(name), opts, settings)
@@ -273,7 +292,7 @@ def run(folders: list[Path], out: Path, opts: Options, settings: BatchSettings,
             row = {"name": name, "folder": str(folder), "status": PENDING, "action": "ran"}
             specs.append({"name": name, "folder": str(folder), "workspace": str(ws.root),
                           "config": str(config), "text": settings.text,
-                          "force": settings.force, "python_path": python_path})
+                          "force": settings.force})
         rows[name] = row
     kept = [row for name, row in old.items() if name not in rows]
 
