@@ -76,9 +76,22 @@ def make_folders(base: Path) -> list[Path]:
     return folders
 
 
+# Run a command as a child and print the CPU seconds of its whole process tree (the batch, the
+# Dask scheduler and workers, the jobs: each waits for its children): on a machine that others
+# share, wall time measures their load as much as ours.
+TREE_CPU = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[1:]); "
+            "u = resource.getrusage(resource.RUSAGE_CHILDREN); "
+            "print(f'tree cpu {u.ru_utime + u.ru_stime}', file=sys.stderr); sys.exit(rc)")
+
+
 def batch_command(folders: list[Path], out: Path, executor: str) -> list[str]:
     return [sys.executable, "-m", "sfm_cli", "batch", *map(str, folders), "-o", str(out),
             "--jobs", "2", "--executor", executor, "-q"]
+
+
+def _tree_cpu(stderr: str) -> float | None:
+    lines = [line for line in stderr.splitlines() if line.startswith("tree cpu ")]
+    return float(lines[-1].split()[-1]) if lines else None
 
 
 def run_batch(folders: list[Path], out: Path, executor: str, fresh: bool = True
@@ -87,11 +100,12 @@ def run_batch(folders: list[Path], out: Path, executor: str, fresh: bool = True
     if fresh and out.exists():
         shutil.rmtree(out)
     t0 = time.perf_counter()
-    proc = subprocess.run(batch_command(folders, out, executor), cwd=ROOT,
-                          capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", TREE_CPU, *batch_command(folders, out,
+                                                                          executor)],
+                          cwd=ROOT, capture_output=True, text=True)
     seconds = time.perf_counter() - t0
-    return {"code": proc.returncode, "seconds": seconds, "rows": read_rows(out),
-            "stderr": proc.stderr[-2000:]}
+    return {"code": proc.returncode, "seconds": seconds, "cpu_seconds": _tree_cpu(proc.stderr),
+            "rows": read_rows(out), "stderr": proc.stderr[-2000:]}
 
 
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:
@@ -202,13 +216,16 @@ def main() -> int:
 def _measure(base: Path, args: argparse.Namespace) -> int:
     folders = make_folders(base / "folders")
     times: dict[str, list[float]] = {"local": [], "dask": []}
+    cpu: dict[str, list[float]] = {"local": [], "dask": []}
     reference: dict[str, Any] = {}
     for i in range(args.repeat):
         for executor in ("local", "dask"):
             result = run_batch(folders, base / f"{executor}-{i}", executor)
             times[executor].append(result["seconds"])
+            cpu[executor].append(result["cpu_seconds"] or float("nan"))
             problems = check_table(result, folders)
-            print(f"batch {executor} #{i}: {result['seconds']:.1f} s, exit {result['code']}"
+            print(f"batch {executor} #{i}: {result['seconds']:.1f} s, "
+                  f"{result['cpu_seconds']:.1f} s CPU, exit {result['code']}"
                   + (f", PROBLEMS: {problems}" if problems else ", table as expected"),
                   flush=True)
             if executor == "dask" and i == 0:
@@ -226,6 +243,7 @@ def _measure(base: Path, args: argparse.Namespace) -> int:
         models = compare_models(first_dask, base / "killed", folders)
     local_models = compare_models(first_dask, base / "local-0", folders)
     ratio = statistics.median(times["dask"]) / statistics.median(times["local"])
+    cpu_ratio = statistics.median(cpu["dask"]) / statistics.median(cpu["local"])
     results = {
         "folders": [f.name for f in folders],
         "cores": os.cpu_count(),
@@ -235,7 +253,10 @@ def _measure(base: Path, args: argparse.Namespace) -> int:
                           "problems_after_rerun": check_table(killed["rerun"], folders)},
         "local_vs_dask_models": local_models,
         "seconds": times,
+        "cpu_seconds": cpu,
         "overhead_ratio_dask_over_local": ratio,
+        "cpu_ratio_dask_over_local": cpu_ratio,
+        "load_average_after": os.getloadavg(),
     }
     print("\nfolder            status  registered  points  error")
     for name, row in reference["rows"].items():
@@ -250,6 +271,10 @@ def _measure(base: Path, args: argparse.Namespace) -> int:
     shown = {k: ", ".join(f"{s:.1f}" for s in v) for k, v in times.items()}
     print(f"wall seconds local [{shown['local']}], dask [{shown['dask']}]: dask / local = "
           f"{ratio:.3f} (medians)")
+    shown = {k: ", ".join(f"{s:.1f}" for s in v) for k, v in cpu.items()}
+    print(f"CPU seconds of the process tree local [{shown['local']}], dask [{shown['dask']}]: "
+          f"dask / local = {cpu_ratio:.3f} (medians); load average now "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(json.dumps(results, indent=2, default=str) + "\n")

@@ -80,12 +80,12 @@ class DaskExecutor:
         self.cluster = None
         try:
             if scheduler:
-                self.client = Client(scheduler, timeout="30s")
+                self.client = Client(scheduler, timeout="10s")
             else:
                 # processes: SIFT and RANSAC hold the GIL part of the time, and a crash takes
-                # one worker down, not the client; no dashboard (no port to collide with)
+                # one worker down, not the client; the HTTP server on a free port, not 8787
                 self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
-                                            processes=True, dashboard_address=None,
+                                            processes=True, dashboard_address=":0",
                                             silence_logs=logging.WARNING)
                 self.client = Client(self.cluster)
         except (OSError, TimeoutError) as err:
