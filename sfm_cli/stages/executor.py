@@ -31,6 +31,7 @@ from ..errors import SfmError
 log = logging.getLogger("sfm_cli")
 
 EXECUTORS = ("local", "dask")
+NANNY_MALLOC_TRIM = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 RETRIES = 2  # re-runs of a task that raised (a worker's death is retried by the scheduler)
 CHUNKS_PER_WORKER = 4  # chunks per worker in map(): few enough for little overhead, enough
                        # that a slow chunk or a lost worker does not leave the others idle
@@ -83,10 +84,16 @@ class DaskExecutor:
                 self.client = Client(scheduler, timeout="10s")
             else:
                 # processes: SIFT and RANSAC hold the GIL part of the time, and a crash takes
-                # one worker down, not the client; the HTTP server on a free port, not 8787
-                self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
-                                            processes=True, dashboard_address=":0",
-                                            silence_logs=logging.WARNING)
+                # one worker down, not the client; the HTTP server on a free port, not 8787.
+                # Without the MALLOC_TRIM_THRESHOLD_ that Dask's nannies give their workers:
+                # the buffers of SIFT and of the matching would be unmapped and faulted in
+                # again at every image and pair (see commands/batch.py's _job_env).
+                import dask
+
+                with dask.config.set({NANNY_MALLOC_TRIM: None}):
+                    self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                                                processes=True, dashboard_address=":0",
+                                                silence_logs=logging.WARNING)
                 self.client = Client(self.cluster)
         except (OSError, TimeoutError) as err:
             self.close()
