@@ -117,8 +117,10 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _job_command(spec: dict[str, Any]) -> list[str]:
+    # --wait: a job run again while another process still holds its workspace (the job of a
+    # worker that was given up for dead, another batch) waits for it, then resumes
     command = [sys.executable, "-m", "sfm_cli", "run", spec["folder"], "-w", spec["workspace"],
-               "--config", spec["config"]]
+               "--config", spec["config"], "--wait"]
     return command + (["--text"] if spec["text"] else []) + (["--force"] if spec["force"]
                                                              else [])
 

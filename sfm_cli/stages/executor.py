@@ -31,7 +31,18 @@ from ..errors import SfmError
 log = logging.getLogger("sfm_cli")
 
 EXECUTORS = ("local", "dask")
-NANNY_MALLOC_TRIM = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+# The LocalCluster's settings. Without the MALLOC_TRIM_THRESHOLD_ that Dask's nannies give their
+# workers: the buffers of SIFT and of the matching would be unmapped and faulted in again at
+# every image and pair (see commands/batch.py's _job_env). Without the statistical profiler
+# (a stack sample every 10 ms) and with slower health checks: a task here runs for seconds to
+# minutes, and an idle 2-worker cluster then costs 0.36 s of CPU in 20 s instead of 2.0 s.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 RETRIES = 2  # re-runs of a task that raised (a worker's death is retried by the scheduler)
 CHUNKS_PER_WORKER = 4  # chunks per worker in map(): few enough for little overhead, enough
                        # that a slow chunk or a lost worker does not leave the others idle
@@ -84,17 +95,14 @@ class DaskExecutor:
                 self.client = Client(scheduler, timeout="10s")
             else:
                 # processes: SIFT and RANSAC hold the GIL part of the time, and a crash takes
-                # one worker down, not the client; the HTTP server on a free port, not 8787.
-                # Without the MALLOC_TRIM_THRESHOLD_ that Dask's nannies give their workers:
-                # the buffers of SIFT and of the matching would be unmapped and faulted in
-                # again at every image and pair (see commands/batch.py's _job_env).
+                # one worker down, not the client; the HTTP server on a free port, not 8787
                 import dask
 
-                with dask.config.set({NANNY_MALLOC_TRIM: None}):
+                with dask.config.set(LOCAL_CLUSTER_CONFIG):
                     self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
                                                 processes=True, dashboard_address=":0",
                                                 silence_logs=logging.WARNING)
-                self.client = Client(self.cluster)
+                    self.client = Client(self.cluster)
         except (OSError, TimeoutError) as err:
             self.close()
             where = scheduler or "a local cluster"
