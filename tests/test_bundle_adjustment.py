@@ -306,16 +306,20 @@ def numeric_normal_equations(problem: BAProblem, options: BAOptions):
     return J.T @ J, J.T @ (r * weight).T.ravel(), lay, state
 
 
-@pytest.mark.parametrize("dense", [True, False])
+@pytest.mark.parametrize("path", ["dense", "sparse", "chunked"])
 @pytest.mark.parametrize("loss", ["trivial", "cauchy", "soft_l1"])
-def test_schur_step_solves_the_damped_normal_equations(monkeypatch, dense: bool,
+def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
                                                       loss: str) -> None:
-    if not dense:  # the path of large problems: sparse B, B^T B and SuperLU
-        monkeypatch.setattr(ba, "_DENSE_COUPLING_MAX_ENTRIES", 0)
+    dense = path != "sparse"
+    if not dense:  # the path of many unknowns: sparse S and SuperLU
+        monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
+    if path == "chunked":  # co-visible pairs gathered a few groups at a time
+        monkeypatch.setattr(ba, "_PAIRS_PER_CHUNK", 3)
     problem = small_mixed_problem()
     options = BAOptions(loss=loss, loss_scale=2.0)
     H, g, lay, state = numeric_normal_equations(problem, options)
-    assert lay.dense == dense and lay.repeated_views
+    views = np.unique(lay.obs_image * len(problem.points) + lay.obs_point)
+    assert lay.dense == dense and len(views) < len(lay.obs_image)  # repeated views
     lam = 1e-3
     expected = np.linalg.solve(H + lam * np.diag(np.clip(np.diag(H), 1e-6, None)), -g)
     lin = ba._linearize(state, lay, options)

@@ -32,9 +32,12 @@ block) and B = W blockdiag(L_p), the points are eliminated by
 
     (U - B B^T) dc = -(g_c - B L^T g_p),    dp = -L (L^T g_p + B^T dc).
 
-B has the sparsity of W (a 6 x 3 block per observation, a refined-intrinsics x 3 block per
-point and camera); B B^T is one BLAS product on a dense B and the reduced system is solved
-by dense Cholesky, or for large problems both are sparse (SuperLU). The trust region is
+B has the sparsity of W: an observation o of point p in image i contributes a block E_o
+(3 x (6 + refined intrinsics)) to the columns of image i and of its camera. B B^T is summed
+block by block, as Ceres' Schur complement does: per image pair (i, j) the products E_o^T E_o'
+over the points both see, one BLAS product each; its cost grows with the co-visible pairs of
+observations, not with images x points. The reduced system is solved by dense Cholesky, or
+for many unknowns by sparse SuperLU. The trust region is
 Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the diagonal of J^T J clamped to
 [1e-6, 1e32], the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and shrunk by
 a doubling factor on failure; termination by Ceres' function, gradient and parameter
@@ -71,11 +74,12 @@ _MIN_DIAGONAL = 1e-6
 _MAX_DIAGONAL = 1e32
 _MIN_RELATIVE_DECREASE = 1e-3
 
-# B (camera unknowns x 3 points) is held dense, B B^T one BLAS product and the reduced camera
-# system factored by dense Cholesky, up to this many unknowns and entries (8 bytes each).
-# Above, all three are sparse (the factorisation by SuperLU).
+# The reduced camera system is held dense and factored by Cholesky up to this many unknowns;
+# above, sparse and factored by SuperLU.
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
-_DENSE_COUPLING_MAX_ENTRIES = 25_000_000
+# B B^T's co-visible observation pairs are gathered this many at a time (18 doubles each
+# side per pair at most): the memory stays bounded when tracks are long.
+_PAIRS_PER_CHUNK = 200_000
 
 
 def _sparse():
@@ -183,22 +187,17 @@ class _Layout:
     free_point_ids: np.ndarray  # (Pf,) point index of each free point
     obs_free_point: np.ndarray  # (M,) free point of each observation, Pf for fixed ones
     fixed_point_obs: np.ndarray | None  # (M,) bool, None when every point is free
-    obs_pair: np.ndarray  # (M,) its (free point, camera) pair, n_pairs for fixed points
-    n_pairs: int
-    # B is held as B^T, (num_cols + 2, Pf + 1, 3): row num_cols is the dummy, the last
-    # holds L^T g_p so that one product B^T B also gives B^T (L^T g_p). Its entries are the
-    # 3-vectors B^T[c, p], numbered c (Pf + 1) + p, computed into ``entries``:
-    pose_entry: np.ndarray  # (6, M) the pose entries of each observation
-    intr_entry: np.ndarray  # (Kr, n_pairs) the intrinsic entries, one per (point, camera)
-    entry_index: np.ndarray  # pose, intrinsic and h (Pf + 1) entries, raveled
-    entries: np.ndarray  # (len(entry_index), 3) work space
-    repeated_views: bool  # some image observes a point twice: entries must be summed
-    dense: bool  # B and the reduced system dense
-    buffer: np.ndarray | None  # the dense B^T, reused: its zeros never change
-    # The sparse B^T: ``sparse_sum`` sums the entries into the CSR rows of
-    # ``sparse_structure`` (indices, indptr), dummies left out.
-    sparse_sum: scipy.sparse.csr_matrix | None
-    sparse_structure: tuple[np.ndarray, np.ndarray] | None
+    # B B^T's structure. Pairs (first, second) of observations of one free point, first
+    # before second, sorted by (first's image, second's image): a run of pairs with the same
+    # two images is a group, whose products sum into one block of B B^T.
+    pair_first: np.ndarray  # (Q,) observation
+    pair_second: np.ndarray  # (Q,)
+    group_start: np.ndarray  # (G + 1,) first pair of each group
+    # Where the blocks land in the (num_cols + 1)^2 matrix, raveled (the dummy row and
+    # column last): each observed image's own block, then every group's block, then its
+    # transpose.
+    block_index: np.ndarray  # ((I_obs + 2 G) W^2,)
+    dense: bool  # the reduced system dense
 
     # Large work arrays, reused from one iteration to the next: fresh ones of this size cost
     # page faults that slow the whole solver by half.
@@ -285,25 +284,31 @@ def _camera_columns(problem: BAProblem):
     return num_cols, pose_cols, intr_cols, refine_index
 
 
-def _sparse_coupling_structure(entry_index: np.ndarray, num_cols: int, n_free: int):
-    """The matrix summing B^T's entries into its CSR rows, and the CSR indices and indptr;
-    entries of the dummy column or dummy point are left out."""
-    sp = _sparse()
-    col, point = np.divmod(entry_index, n_free + 1)
-    used = np.flatnonzero((col != num_cols) & (point != n_free))
-    unique_entry, row = np.unique(entry_index[used], return_inverse=True)
-    summing = sp.csr_matrix((np.ones(len(used)), (row.reshape(-1), used)),
-                            shape=(len(unique_entry), len(entry_index)))
-    col, point = np.divmod(unique_entry, n_free + 1)  # sorted by column, then point
-    indptr = np.zeros(num_cols + 3, dtype=np.int64)
-    indptr[1:] = np.cumsum(3 * np.bincount(col, minlength=num_cols + 2))
-    return summing, ((3 * point[:, None] + np.arange(3)).ravel(), indptr)
+def _covisible_pairs(obs_image: np.ndarray, obs_free_point: np.ndarray, n_free: int,
+                     n_images: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair (first, second) of observations of one free point, first < second, sorted
+    by (image of first, image of second), and where each run of one image pair starts
+    (G + 1,). Observations are sorted by image, so first's image <= second's."""
+    free_obs = np.flatnonzero(obs_free_point < n_free)
+    by_point = free_obs[np.argsort(obs_free_point[free_obs], kind="stable")]
+    point = obs_free_point[by_point]
+    end = np.searchsorted(point, point, side="right")
+    later = end - np.arange(len(by_point)) - 1  # observations of the same point after it
+    position = np.repeat(np.arange(len(by_point)), later)
+    offset = np.arange(len(position)) - np.repeat(np.cumsum(later) - later, later)
+    first, second = by_point[position], by_point[position + 1 + offset]
+    key = obs_image[first] * n_images + obs_image[second]
+    order = np.argsort(key, kind="stable")
+    first, second, key = first[order], second[order], key[order]
+    group_start = np.append(np.flatnonzero(np.diff(key, prepend=-1)), len(key))
+    return first, second, group_start
 
 
 def _build_layout(problem: BAProblem) -> _Layout:
-    n_points, n_cameras = len(problem.points), len(problem.camera_models)
+    n_points, n_images = len(problem.points), len(problem.R)
     image_camera = np.asarray(problem.image_camera, dtype=np.int64)
-    order = np.argsort(np.asarray(problem.obs_image), kind="stable")
+    # By image, then point: the pairs of B B^T are then gathered in increasing order.
+    order = np.lexsort((np.asarray(problem.obs_point), np.asarray(problem.obs_image)))
     obs_image = np.asarray(problem.obs_image, dtype=np.int64)[order]
     obs_point = np.asarray(problem.obs_point, dtype=np.int64)[order]
     obs_camera = image_camera[obs_image]
@@ -319,39 +324,28 @@ def _build_layout(problem: BAProblem) -> _Layout:
     obs_free_point = point_index[obs_point]
     fixed_point_obs = obs_free_point == n_free
 
-    # B's entries: per observation its pose columns; per (point, camera) its intrinsics.
-    pair_key = np.where(fixed_point_obs, n_free * n_cameras,
-                        obs_free_point * n_cameras + obs_camera)
-    pair_keys, obs_pair = np.unique(pair_key, return_inverse=True)
-    obs_pair = obs_pair.reshape(-1)
-    has_fixed_pair = len(pair_keys) and pair_keys[-1] == n_free * n_cameras
-    n_pairs = len(pair_keys) - int(bool(has_fixed_pair))
-    pair_point, pair_camera = np.divmod(pair_keys[:n_pairs], max(n_cameras, 1))
-    # B^T's entry (column c, point p) is the 3-vector at B^T[c, p], record c (Pf + 1) + p.
-    pose_entry = pose_cols[obs_image].T * (n_free + 1) + obs_free_point
-    intr_entry = intr_cols[pair_camera].T * (n_free + 1) + pair_point
-    h_entry = (num_cols + 1) * (n_free + 1) + np.arange(n_free + 1)
-    entry_index = np.concatenate([pose_entry.ravel(), intr_entry.ravel(), h_entry])
-    views = np.unique(obs_image * (n_points + 1) + obs_point)
-    dense = (num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS
-             and (num_cols + 2) * 3 * (n_free + 1) <= _DENSE_COUPLING_MAX_ENTRIES)
-    sparse_sum, sparse_structure = (None, None) if dense else _sparse_coupling_structure(
-        entry_index, num_cols, n_free)
+    image_cols = np.concatenate([pose_cols, intr_cols[image_camera]], axis=1)
+    image_start = np.searchsorted(obs_image, np.arange(n_images + 1))
+    pair_first, pair_second, group_start = _covisible_pairs(obs_image, obs_free_point, n_free,
+                                                            n_images)
+    groups = group_start[:-1]
+    observed = np.flatnonzero(np.diff(image_start))
+    rows = np.concatenate([observed, obs_image[pair_first[groups]],
+                           obs_image[pair_second[groups]]])
+    cols = np.concatenate([observed, obs_image[pair_second[groups]],
+                           obs_image[pair_first[groups]]])
+    n = num_cols + 1
+    block_index = (image_cols[rows][:, :, None] * n + image_cols[cols][:, None, :]).ravel()
     return _Layout(
         obs_image=obs_image, obs_point=obs_point, obs_camera=obs_camera,
         obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
         model_groups=_model_groups(list(problem.camera_models), obs_camera),
-        image_start=np.searchsorted(obs_image, np.arange(len(problem.R) + 1)),
-        num_cols=num_cols, pose_cols=pose_cols, intr_cols=intr_cols,
-        refine_index=refine_index,
-        image_cols=np.concatenate([pose_cols, intr_cols[image_camera]], axis=1),
+        image_start=image_start, num_cols=num_cols, pose_cols=pose_cols, intr_cols=intr_cols,
+        refine_index=refine_index, image_cols=image_cols,
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
         fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
-        obs_pair=obs_pair, n_pairs=n_pairs, pose_entry=pose_entry, intr_entry=intr_entry,
-        entry_index=entry_index, entries=np.empty((len(entry_index), 3)),
-        repeated_views=len(views) < len(obs_image), dense=dense,
-        buffer=np.zeros((num_cols + 2, n_free + 1, 3)) if dense else None,
-        sparse_sum=sparse_sum, sparse_structure=sparse_structure)
+        pair_first=pair_first, pair_second=pair_second, group_start=group_start,
+        block_index=block_index, dense=num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS)
 
 
 # --- the parameters being optimised ------------------------------------------------------------
@@ -578,49 +572,55 @@ def _damped(diagonal: np.ndarray, lam: float) -> np.ndarray:
     return lam * np.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL)
 
 
-def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray, h: np.ndarray):
-    """B^T (num_cols + 2, 3 (Pf + 1)), B = J_c^T J_p L, with h = L^T g_p in its last row:
-    dense in the layout's buffer, or sparse CSR."""
-    # Row k of J_p L is (L^T (row k of J_p)^T)^T; kept (M, 3), the layout of B's entries.
-    l00, l01, l02, l11, l12, l22 = L[:, lay.obs_free_point]
-    m, n_pairs = len(lay.obs_image), lay.n_pairs
-    J_points_L = lay.work("J_points_L", (2, m, 3))
+def _coupling_blocks(lin: _Linearization, lay: _Layout, L: np.ndarray) -> np.ndarray:
+    """E (M, 3, W): per observation its block of B^T, rows the point's 3 coordinates (after
+    L), columns the image's unknowns (``image_cols``); zero for fixed points."""
+    m, width = len(lay.obs_image), lay.width
+    L_obs = L[:, lay.obs_free_point]
+    # Row k of J_p L is (L^T (row k of J_p)^T)^T: (3, M) per pixel coordinate k. The products
+    # run over contiguous (3, W, M) rows; one strided copy then makes each E_o contiguous.
+    E_t = lay.work("E_t", (3, width, m))
+    product = lay.work("E_product", (3, width, m))
     for k in range(2):
-        j0, j1, j2 = lin.J_points[k]
-        J_points_L[k, :, 0] = j0 * l00
-        J_points_L[k, :, 1] = j0 * l01 + j1 * l11
-        J_points_L[k, :, 2] = j0 * l02 + j1 * l12 + j2 * l22
-    entries = lay.entries  # pose (6 M), intrinsic (Kr n_pairs), h (Pf + 1); each (3,)
-    scratch, product = lay.work("entry", (m, 3)), lay.work("product", (m, 3))
-    for a in range(lay.width):  # one column of J_c at a time: row a of every block of B
-        entry = entries[a * m:(a + 1) * m] if a < 6 else scratch
-        np.multiply(lin.J_cams[0, a][:, None], J_points_L[0], out=entry)
-        np.multiply(lin.J_cams[1, a][:, None], J_points_L[1], out=product)
-        entry += product
-        if a >= 6:  # a camera's observations of a point share the intrinsic entries
-            start = 6 * m + (a - 6) * n_pairs
-            for b in range(3):
-                entries[start:start + n_pairs, b] = np.bincount(
-                    lay.obs_pair, entry[:, b], minlength=n_pairs + 1)[:n_pairs]
-    entries[-len(h.T):] = h.T
+        J_points_L = _times_upper(L_obs, lin.J_points[k], transpose=True)
+        np.multiply(lin.J_cams[k][None], J_points_L[:, None], out=E_t if k == 0 else product)
+    E_t += product
+    E = lay.work("E", (m, 3, width))
+    E[...] = E_t.transpose(2, 0, 1)
+    return E
 
-    n_buffer = lay.num_cols + 2
-    if lay.dense:
-        if lay.repeated_views:  # entries that share a place are summed
-            lay.buffer.reshape(-1, 3)[lay.entry_index] = 0.0
-            np.add.at(lay.buffer.reshape(-1, 3), lay.entry_index, entries)
-        else:  # each entry as one 24-byte record rather than 3 scalars: twice as fast
-            records = lay.buffer.reshape(-1).view(np.dtype((np.void, 24)))
-            records[lay.entry_index] = entries.view(records.dtype).ravel()
-        return lay.buffer.reshape(n_buffer, -1)
-    indices, indptr = lay.sparse_structure
-    return _sparse().csr_matrix(((lay.sparse_sum @ entries).ravel(), indices, indptr),
-                         shape=(n_buffer, 3 * len(h.T)))
+
+def _coupling_product(E: np.ndarray, lay: _Layout) -> np.ndarray:
+    """B B^T's blocks ((I_obs + 2 G), W, W) in the order of ``lay.block_index``: an image's
+    own observations, then per group of co-visible pairs sum E_first^T E_second (and its
+    transpose for the mirrored place)."""
+    width = lay.width
+    observed = np.flatnonzero(np.diff(lay.image_start))
+    n_groups = len(lay.group_start) - 1
+    blocks = lay.work("blocks", (len(observed) + 2 * n_groups, width, width))
+    for k, i in enumerate(observed):  # per image: its observations are contiguous
+        own = E[lay.image_start[i]:lay.image_start[i + 1]].reshape(-1, width)
+        np.dot(own.T, own, out=blocks[k])
+    pair_blocks = blocks[len(observed):len(observed) + n_groups]
+    starts = lay.group_start
+    g = 0
+    while g < n_groups:  # chunks of whole groups, so that memory stays bounded
+        last = max(int(np.searchsorted(starts, starts[g] + _PAIRS_PER_CHUNK, "right")) - 1,
+                   g + 1)
+        pairs = slice(starts[g], starts[last])
+        first = E.take(lay.pair_first[pairs], axis=0).reshape(-1, width)
+        second = E.take(lay.pair_second[pairs], axis=0).reshape(-1, width)
+        for k in range(g, last):  # per image pair: one product over its shared points
+            rows = slice(3 * (starts[k] - starts[g]), 3 * (starts[k + 1] - starts[g]))
+            np.dot(first[rows].T, second[rows], out=pair_blocks[k])
+        g = last
+    blocks[len(observed) + n_groups:] = pair_blocks.transpose(0, 2, 1)
+    return blocks
 
 
 def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     """The reduced camera system S dc = rhs for damping lambda, with what back-substitution
-    needs: (S, rhs, L, h, B^T); S and B^T are None when no camera unknown is free."""
+    needs: (S, rhs, L, h, E); S and E are None when no camera unknown is free."""
     n_cols = lay.num_cols
     V = lin.V.copy()
     for i in (0, 3, 5):  # the diagonal entries
@@ -629,20 +629,26 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     h = _times_upper(L, lin.g_points, transpose=True)  # L^T g_p
     if n_cols == 0:
         return None, np.zeros(0), L, h, None
-    B_T = _coupling(lin, lay, L, h)
-    # B^T [B | dummy | h] in one product: B^T h rides along in the last column.
-    G = B_T @ B_T.T
-    B_T_B, B_T_h = G[:n_cols, :n_cols], G[:n_cols, -1]
-    if not lay.dense:
-        B_T_h = B_T_h.toarray().ravel()
-    rhs = B_T_h - lin.g_cams
+    E = _coupling_blocks(lin, lay, L)
+    # B (L^T g_p): per observation E_o^T h_p, summed into the image's columns.
+    E_h = np.einsum("obw,bo->ow", E, h[:, lay.obs_free_point])
+    B_h = np.bincount(lay.image_cols[lay.obs_image].ravel(), E_h.ravel(),
+                      minlength=n_cols + 1)[:-1]
+    rhs = B_h - lin.g_cams
+    blocks = _coupling_product(E, lay).ravel()
     U = lin.U
-    if not lay.dense:
-        S = (U + _sparse().diags(_damped(U.diagonal(), lam)) - B_T_B).tocsc()
-    else:
-        S = U - B_T_B
+    if lay.dense:
+        n = n_cols + 1
+        B_B = np.bincount(lay.block_index, blocks, minlength=n * n).reshape(n, n)
+        S = U - B_B[:-1, :-1]
         S[np.diag_indices(n_cols)] += _damped(np.diagonal(U), lam)
-    return S, rhs, L, h, B_T
+    else:
+        row, col = np.divmod(lay.block_index, n_cols + 1)
+        inside = (row < n_cols) & (col < n_cols)
+        B_B = _sparse().csr_matrix((blocks[inside], (row[inside], col[inside])),
+                                   shape=(n_cols, n_cols))
+        S = (U + _sparse().diags(_damped(U.diagonal(), lam)) - B_B).tocsc()
+    return S, rhs, L, h, E
 
 
 def _solve_spd(S: np.ndarray | scipy.sparse.csc_matrix, rhs: np.ndarray) -> np.ndarray:
@@ -656,12 +662,15 @@ def _solve_spd(S: np.ndarray | scipy.sparse.csc_matrix, rhs: np.ndarray) -> np.n
 def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, np.ndarray]:
     """The LM step (dc (C,), dp (3, Pf + 1)) for damping lambda; LinAlgError if S is not
     SPD."""
-    S, rhs, L, h, B_T = _reduced_system(lin, lay, lam)
+    S, rhs, L, h, E = _reduced_system(lin, lay, lam)
     if S is None:
         return np.zeros(0), -_times_upper(L, h)
     delta_cams = _solve_spd(S, rhs)
-    B_dc = B_T.T @ np.concatenate([delta_cams, [0.0, 0.0]])  # B^T dc, per point
-    return delta_cams, -_times_upper(L, h + B_dc.reshape(-1, 3).T)
+    # B^T dc per point: its observations' E_o dc_(image), summed.
+    E_dc = np.einsum("obw,ow->bo", E, np.append(delta_cams, 0.0)[lay.image_cols[lay.obs_image]])
+    B_dc = np.stack([np.bincount(lay.obs_free_point, row, minlength=lay.num_free_points + 1)
+                     for row in E_dc])
+    return delta_cams, -_times_upper(L, h + B_dc)
 
 
 def _jacobi_scale(diagonal: np.ndarray) -> np.ndarray:
