@@ -796,13 +796,14 @@ def test_lookalike_walls_wrong_pairs_are_rejected_and_the_ring_closes(tmp_path):
 
 
 # --- (i) cameras of different focal lengths -------------------------------------------------
-def test_three_focal_lengths_each_camera_its_own_prior(tmp_path):
-    """Twelve views from three cameras (focal 420, 560 and 760 px), each image its own
-    camera with the 1.2 x width prior (768 px): every view registers, every focal length is
-    found within 2 %, and the poses are the true ones."""
+@pytest.mark.parametrize("focals", [(420.0, 560.0, 760.0), (400.0, 1000.0, 1800.0)])
+def test_three_focal_lengths_each_camera_its_own_prior(tmp_path, focals):
+    """Twelve views from three cameras, each image its own camera with the 1.2 x width prior
+    (768 px): every view registers, every focal length is found within 2 %, and the poses
+    are the true ones. At 1800 px the prior is 2.3 times off: PnP must search the focal
+    (with the prior alone that view registered 0.4 units off, its focal stuck at 768)."""
     rng = np.random.default_rng(8)
     X = box_scene(rng, 1500)
-    focals = [420.0, 560.0, 760.0]
     views = []
     for k in range(12):
         C = [-3.0 + 0.55 * k, 0.3 * np.sin(k), 0.4 * np.cos(k)]

@@ -3,7 +3,11 @@
 import numpy as np
 import pytest
 
-from sfm_cli.geometry.absolute_pose import estimate_pose_ransac, refine_pose
+from sfm_cli.geometry.absolute_pose import (
+    estimate_pose_and_focal_ransac,
+    estimate_pose_ransac,
+    refine_pose,
+)
 from sfm_cli.geometry.rotation import (
     angle_axis_to_rotmat,
     quaternion_to_rotmat,
@@ -180,6 +184,30 @@ def test_pnp_finds_the_true_inliers_at_a_large_focal_and_many_outliers(seed):
     found = result[2]
     assert (found & ~outliers).sum() >= 0.98 * (~outliers).sum()
     assert rotation_angle_deg(result[0], R) < 0.5
+
+
+@pytest.mark.parametrize("true_scale", [0.4, 1.0, 2.5])
+def test_pnp_finds_the_focal_of_a_wrong_prior(true_scale):
+    """Normalised by a prior focal of 800 px when the true one is 0.4, 1 or 2.5 times it
+    (40 % outliers): the scale is found within a sixteenth of an octave (the prior itself
+    when it is right) and the pose, for points normalised by the found focal, is the true
+    one."""
+    rng = np.random.default_rng(7)
+    prior = 800.0
+    n = 400
+    X = rng.uniform([-3, -3, 5], [3, 3, 15], size=(n, 3))
+    R = angle_axis_to_rotmat(rng.normal(0, 0.2, 3))
+    t = rng.normal(size=3)
+    y = (project(R, t, X) + rng.normal(0, 1.0 / (true_scale * prior), (n, 2))) * true_scale
+    outliers = rng.random(n) < 0.4
+    y[outliers] = rng.uniform(-0.5, 0.5, (outliers.sum(), 2)) * true_scale
+    R_found, _, inliers, scale = estimate_pose_and_focal_ransac(X, y, 8.0 / prior, seed=0)
+    if true_scale == 1.0:
+        assert scale == 1.0
+    assert abs(np.log2(scale / true_scale)) <= 1 / 16
+    # A focal 4 % off moves the edge of the image by tens of pixels: most inliers, not all.
+    assert (inliers & ~outliers).sum() >= 0.9 * (~outliers).sum()
+    assert rotation_angle_deg(R_found, R) < 1.0
 
 
 def test_pnp_gives_up_on_too_few_points():

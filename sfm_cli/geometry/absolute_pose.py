@@ -5,6 +5,8 @@ the pose is world-to-camera (R, t). Thresholds are in normalised units (pixels /
 
     R, t, inliers = estimate_pose_ransac(X, y, threshold=8.0 / focal, seed=0)
     R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / focal)
+    # focal unknown: y normalised by a prior focal, the best scale of it found too
+    R, t, inliers, scale = estimate_pose_and_focal_ransac(X, y, 8.0 / focal, seed=0)
 """
 
 from __future__ import annotations
@@ -40,6 +42,39 @@ def estimate_pose_ransac(X: np.ndarray, y: np.ndarray, threshold: float, seed: i
     mask[inliers.ravel()] = True
     R = cv2.Rodrigues(rvec)[0]
     return R, tvec.ravel(), mask
+
+
+# Focal scales of the prior tried when a camera's focal length is unknown: 1/4 to 4 times it
+# in quarter octaves, then the best refined by eighth and sixteenth octaves (as COLMAP samples
+# focal lengths for a camera without a prior, in a narrower range of 0.1 to 10).
+FOCAL_SCALES = 2.0 ** (np.arange(-8, 9) / 4)
+FOCAL_REFINEMENTS = (2.0 ** (1 / 8), 2.0 ** (1 / 16))
+# The prior is kept unless another scale has this many times its inliers: counts of nearby
+# scales differ by noise, and a prior from EXIF is usually right.
+FOCAL_MIN_GAIN = 1.05
+
+
+def estimate_pose_and_focal_ransac(X: np.ndarray, y: np.ndarray, threshold: float, seed: int
+                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """PnP-RANSAC when the focal length is only a prior f: ``y`` normalised by f, the pose
+    and the scale s of f (focal s f) with the most inliers at ``threshold`` (normalised by
+    f, so a fixed number of pixels). The pose is for points normalised by s f: ``y / s``."""
+    def attempt(scale: float):
+        result = estimate_pose_ransac(X, y / scale, threshold / scale, seed)
+        return (0, scale, None) if result is None else (int(result[2].sum()), scale, result)
+
+    tried = {float(s): attempt(float(s)) for s in FOCAL_SCALES}
+    best = max(tried.values(), key=lambda a: (a[0], -abs(np.log(a[1]))))
+    for step in FOCAL_REFINEMENTS:
+        for scale in (best[1] / step, best[1] * step):
+            tried[scale] = attempt(scale)
+        best = max(tried.values(), key=lambda a: (a[0], -abs(np.log(a[1]))))
+    if tried[1.0][0] * FOCAL_MIN_GAIN >= best[0]:
+        best = tried[1.0]
+    if best[2] is None:
+        return None
+    R, t, inliers = best[2]
+    return R, t, inliers, best[1]
 
 
 def refine_pose(R: np.ndarray, t: np.ndarray, X: np.ndarray, y: np.ndarray, huber: float,

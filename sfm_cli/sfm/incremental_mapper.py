@@ -25,7 +25,11 @@ from typing import Any
 import numpy as np
 
 from ..geometry import camera_models
-from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
+from ..geometry.absolute_pose import (
+    estimate_pose_and_focal_ransac,
+    estimate_pose_ransac,
+    refine_pose,
+)
 from ..geometry.bundle_adjustment import (
     BAOptions,
     BAProblem,
@@ -121,6 +125,8 @@ class MapperStats:
     initial_pair: tuple[str, str] | None = None
     pnp_failures: dict[str, int] = field(default_factory=dict)
     confirmed_registrations: list[str] = field(default_factory=list)
+    # image -> the scale of its own camera's prior focal that PnP chose (when not 1)
+    focal_scales: dict[str, float] = field(default_factory=dict)
     merged_models: int = 0
     local_ba: int = 0
     global_ba: list[dict[str, Any]] = field(default_factory=list)
@@ -166,6 +172,15 @@ class IncrementalMapper:
             if sel.any():
                 self.elem_y[sel] = camera_models.pixel_to_normalized(
                     cam.model, cam.params, self.elem_xy[sel])
+
+    def _scale_focal(self, camera: int, scale: float) -> None:
+        """Multiply a camera's focal length(s) by ``scale`` and renormalise its elements."""
+        cam = self.cameras[camera]
+        cam.params = np.asarray(cam.params, np.float64).copy()
+        cam.params[list(camera_models.focal_indices(cam.model))] *= scale
+        sel = self.elem_camera == camera
+        self.elem_y[sel] = camera_models.pixel_to_normalized(cam.model, cam.params,
+                                                             self.elem_xy[sel])
 
     def observations(self) -> np.ndarray:
         """Indices of the elements that are observations of triangulated points."""
@@ -394,10 +409,22 @@ class IncrementalMapper:
         elems = np.flatnonzero((tr.elem_image == image) & self.elem_valid
                                & self.triangulated[tr.elem_track])
         X = self.xyz[tr.elem_track[elems]]
-        y = self.elem_y[elems]
         f = self.focal(image)
-        result = estimate_pose_ransac(X, y, o.abs_pose_max_error / f,
-                                      seed=o.seed + 7919 * (image + 1))
+        seed = o.seed + 7919 * (image + 1)
+        cam = int(self.graph.image_camera[image])
+        # The image's own camera, with only a prior focal: its focal length is searched with
+        # the pose (a prior several times off makes PnP fail or register the view wrongly).
+        own_prior = not self.graph.known_intrinsics[cam] and \
+            not self.registered[self.graph.image_camera == cam].any()
+        scale = 1.0  # of the focal length, for the camera if the image registers
+        if own_prior:
+            result = estimate_pose_and_focal_ransac(X, self.elem_y[elems],
+                                                    o.abs_pose_max_error / f, seed)
+            if result is not None:
+                result, scale = result[:3], result[3]
+        else:
+            result = estimate_pose_ransac(X, self.elem_y[elems], o.abs_pose_max_error / f, seed)
+        y, f = self.elem_y[elems] / scale, f * scale
         name = self.graph.names[image]
         if result is None:
             self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
@@ -414,10 +441,10 @@ class IncrementalMapper:
             return False
         R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
         self.R[image], self.t[image] = R, t
-        cam = int(self.graph.image_camera[image])
-        if not self.graph.known_intrinsics[cam] and \
-                not self.registered[self.graph.image_camera == cam].any():
-            # The image's own camera, with only a prior focal: refine it with the pose.
+        if own_prior:  # refine the focal with the pose
+            if scale != 1.0:
+                self._scale_focal(cam, scale)
+                self.stats.focal_scales[name] = scale
             free = np.zeros(self.graph.num_images, bool)
             free[image] = True
             self._bundle_adjust(elems[inliers], AdjustmentConfig(

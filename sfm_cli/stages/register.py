@@ -55,6 +55,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         "pnp_failures": result.pnp_failures,
         "confirmed_by_two_view": [n for m in result.mappers
                                   for n in m.stats.confirmed_registrations],
+        "pnp_focal_scales": {k: v for m in result.mappers for k, v in m.stats.focal_scales.items()},
         "input": str(model), "output": str(output_root),
         "options": opts.as_dict(),
     }
