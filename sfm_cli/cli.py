@@ -338,7 +338,7 @@ _command("compare", _compare,
 _command("evaluate", _evaluate,
          [_path_param("gt", "ground truth: a file or folder", required=True),
           _option("gt_format", str, "auto", "--gt-format",
-                  help="auto, colmap, strecha, middlebury or bundler"),
+                  help="auto, colmap, strecha, middlebury, bundler or kitti"),
           _path_param("model", "model folder to evaluate (default WS/sparse/0), e.g. "
                                "WS/reference/sparse/0"),
           _path_param("output", "JSON file to write (default WS/evaluation.json)"), _JSON],

@@ -191,6 +191,20 @@ def write_bundler(poses: dict, folder: Path) -> Path:
     return folder
 
 
+def write_kitti(poses: dict, folder: Path) -> Path:
+    """poses.txt (camera-to-world rows, frames in name order), calib.txt, images/."""
+    (folder / "images").mkdir(parents=True)
+    lines = []
+    for n in sorted(poses):
+        Image.new("RGB", (W, H)).save(folder / "images" / n)
+        R, t = poses[n]
+        lines.append(fmt(np.column_stack([R.T, -R.T @ t])))
+    (folder / "poses.txt").write_text("\n".join(lines) + "\n")
+    P0 = np.column_stack([K, np.zeros(3)])
+    (folder / "calib.txt").write_text(f"P0: {fmt(P0)}\nP1: {fmt(P0)}\n")
+    return folder
+
+
 def write_colmap_text(poses: dict, folder: Path) -> Path:
     folder.mkdir()
     (folder / "cameras.txt").write_text(
@@ -210,7 +224,8 @@ def write_colmap_binary(poses: dict, folder: Path) -> Path:
 
 @pytest.mark.parametrize("name,writer", [
     ("strecha", write_strecha), ("middlebury", write_middlebury),
-    ("bundler", write_bundler), ("colmap", write_colmap_text), ("colmap", write_colmap_binary),
+    ("bundler", write_bundler), ("kitti", write_kitti), ("colmap", write_colmap_text),
+    ("colmap", write_colmap_binary),
 ])
 def test_readers_agree(gt: dict, tmp_path: Path, name: str, writer) -> None:
     folder = writer(gt, tmp_path / name)
@@ -228,6 +243,20 @@ def test_unknown_format(tmp_path: Path) -> None:
         read_gt(tmp_path, "nope")
     with pytest.raises(SfmError):
         read_gt(tmp_path)  # an empty folder: undetectable
+
+
+def test_real_kitti_sequence() -> None:
+    poses = DATASETS / "kitti-vo-seq1" / "poses.txt"
+    if not poses.is_file():
+        pytest.skip(f"{poses} is absent")
+    gt = read_gt(poses)
+    assert len(gt) == 51 and "000000.png" in gt
+    K0, R0, t0 = gt["000000.png"]
+    assert K0[0, 0] == pytest.approx(707.0912) and K0[1, 2] == pytest.approx(183.1104)
+    assert np.allclose(R0, np.eye(3), atol=1e-6) and np.allclose(t0, 0, atol=1e-6)
+    # The car drives forward: the last frame's centre is ahead (+z) of the first.
+    _, R, t = gt["000050.png"]
+    assert (-R.T @ t)[2] > 5.0
 
 
 def test_real_strecha_fountain() -> None:

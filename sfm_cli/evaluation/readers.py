@@ -1,12 +1,13 @@
-"""Ground-truth cameras: Strecha, Middlebury, COLMAP and Bundler readers, and format detection.
+"""Ground-truth cameras: Strecha, Middlebury, COLMAP, Bundler and KITTI readers, and format
+detection.
 
     gt = read_gt(Path("../shared/datasets/strecha-fountain-P11/gt"))   # {name: (K, R, t)}
     fmt = detect_gt_format(Path("sample_data/gt"))                      # "colmap"
 
 Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package. Formats:
 ``colmap`` (model folder), ``strecha`` (``gt/*.camera``), ``middlebury`` (``*_par.txt``),
-``bundler`` (``bundle.out``). Pure numpy (pillow only to read the image sizes a Bundler file
-does not hold).
+``bundler`` (``bundle.out``), ``kitti`` (odometry ``poses.txt`` with ``calib.txt``). Pure
+numpy (pillow only to read the image sizes a Bundler file does not hold).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from ..io.colmap_model import read_model
 
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
-GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler")
+GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler", "kitti")
+
 
 def read_gt(path: Path | str, fmt: str = "auto") -> dict[str, GtPose]:
     """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses)."""
@@ -29,7 +31,8 @@ def read_gt(path: Path | str, fmt: str = "auto") -> dict[str, GtPose]:
     if fmt == "auto":
         fmt = detect_gt_format(path)
     readers = {"colmap": read_colmap_gt, "strecha": read_strecha_gt,
-               "middlebury": read_middlebury_gt, "bundler": read_bundler_gt}
+               "middlebury": read_middlebury_gt, "bundler": read_bundler_gt,
+               "kitti": read_kitti_gt}
     if fmt not in readers:
         raise SfmError(f"unknown ground-truth format {fmt!r}: use one of {', '.join(GT_FORMATS)}"
                        " or auto")
@@ -46,6 +49,8 @@ def detect_gt_format(path: Path) -> str:
             return "middlebury"
         if path.suffix == ".out":
             return "bundler"
+        if path.name == "poses.txt" and (path.parent / "calib.txt").is_file():
+            return "kitti"
     elif path.is_dir():
         names = {p.name for p in path.iterdir()}
         if {"images.txt", "cameras.txt"} <= names or {"images.bin", "cameras.bin"} <= names:
@@ -56,6 +61,8 @@ def detect_gt_format(path: Path) -> str:
             return "middlebury"
         if "bundle.out" in names:
             return "bundler"
+        if {"poses.txt", "calib.txt"} <= names:
+            return "kitti"
     raise SfmError(f"cannot tell the ground-truth format of {path}: pass one of "
                    f"{', '.join(GT_FORMATS)}")
 
@@ -138,6 +145,36 @@ def read_bundler_gt(path: Path) -> dict[str, GtPose]:
         cx, cy = (size[0] / 2, size[1] / 2) if size else (np.nan, np.nan)
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
         out[files[i].name] = (K, flip @ R_b, flip @ t_b)
+    return out
+
+
+def read_kitti_gt(path: Path) -> dict[str, GtPose]:
+    """KITTI odometry: ``poses.txt`` (per frame the row-major 3x4 camera-to-world ``[R_wc | C]``)
+    in the order of the sorted images of ``images/`` beside it (or ``image_0/``), K from the
+    first (``P0``) line of ``calib.txt``, with or without its ``P0:`` label."""
+    poses = path / "poses.txt" if path.is_dir() else path
+    folder = poses.parent
+    calib = folder / "calib.txt"
+    lines = [ln.split(":")[-1].split() for ln in calib.read_text().splitlines()
+             if ln.strip()] if calib.is_file() else []
+    if not lines or len(lines[0]) != 12:
+        raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
+    K = np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
+    from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for this reader
+
+    img_dir = next((folder / d for d in ("images", "image_0") if (folder / d).is_dir()), None)
+    if img_dir is None:
+        raise SfmError(f"no images/ or image_0/ beside {poses}: frames cannot be named")
+    files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+    rows = _rows(poses.read_text())
+    if len(rows) != len(files) or any(len(r) != 12 for r in rows):
+        raise SfmError(f"{poses} has {len(rows)} lines of 12 numbers expected for the "
+                       f"{len(files)} images of {img_dir}")
+    out = {}
+    for f, row in zip(files, rows):
+        pose = np.array(row).reshape(3, 4)
+        R = pose[:, :3].T
+        out[f.name] = (K.copy(), R, -R @ pose[:, 3])
     return out
 
 
