@@ -28,7 +28,7 @@ from sfm_cli.io.matches import PairMatches, write_matches
 from sfm_cli.options import Options
 from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.scene.correspondence_graph import GraphCache, load_correspondence_graph
-from sfm_cli.sfm import incremental_mapper
+from sfm_cli.sfm import incremental_mapper, incremental_pipeline
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper
 from sfm_cli.sfm.incremental_pipeline import initialize
 from sfm_cli.stages import bootstrap, bundle_adjust, register, triangulate
@@ -840,3 +840,37 @@ def test_initial_pair_thresholds_are_relaxed_when_no_pair_passes(tmp_path):
     assert len(rec.images) == len(views)
     rot, centre = model_errors(rec, views)
     assert rot < 0.5 and centre < 0.02
+
+
+# --- (k) re-triangulation that never settles -------------------------------------------------
+def test_refinement_rounds_are_bounded_when_retriangulation_keeps_adding_points():
+    """Tracks that adjustment filters out and re-triangulation brings back: once no image
+    registers, the rounds of re-triangulation and global adjustment stop after
+    MAX_GLOBAL_REFINEMENTS (they ran on and on for kitti-vo-seq1), and at once when they add
+    under MIN_REFINEMENT_CHANGE of the points."""
+
+    class Stuck:
+        """No image left to register; every re-triangulation adds ``adds`` tracks."""
+
+        def __init__(self, adds: int):
+            self.adds, self.global_ba, self.num_triangulated = adds, 0, 10_000
+            self.graph = type("Graph", (), {"num_images": 3})()
+
+        def num_visible_points(self):
+            return np.zeros(3)
+
+        def find_next_images(self):
+            return []
+
+        def retriangulate(self) -> int:
+            return self.adds
+
+        def adjust_global_bundle(self) -> None:
+            self.global_ba += 1
+            assert self.global_ba < 50, "the refinement rounds do not stop"
+
+    churning, settled = Stuck(adds=100), Stuck(adds=3)
+    incremental_pipeline.reconstruct(churning)
+    incremental_pipeline.reconstruct(settled)
+    assert churning.global_ba == incremental_pipeline.MAX_GLOBAL_REFINEMENTS
+    assert settled.global_ba == 1  # 3 of 10,000 points is under the change that counts

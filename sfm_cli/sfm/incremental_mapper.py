@@ -217,6 +217,10 @@ class IncrementalMapper:
     def num_registered(self) -> int:
         return int(self.registered.sum())
 
+    @property
+    def num_triangulated(self) -> int:
+        return int(self.triangulated.sum())
+
     def num_visible_points(self) -> np.ndarray:
         """Per image, how many triangulated points it observes (registered or not)."""
         tr = self.graph.tracks

@@ -40,6 +40,14 @@ MIN_INITIAL_INLIERS = 30
 # An image that failed PnP is tried again once it sees this much more of the model.
 RETRY_GROWTH = 1.2
 
+# When no image registers, re-triangulation and global adjustment are repeated at most this
+# many times, and only while they add at least this fraction of the model's points (COLMAP's
+# ba_global_max_refinements and ba_global_max_refinement_change). Without the bound, tracks
+# that adjustment filters out and re-triangulation brings back kept a 51-frame drive
+# (kitti-vo-seq1) in full global adjustments of 7-15 s each, round after round.
+MAX_GLOBAL_REFINEMENTS = 5
+MIN_REFINEMENT_CHANGE = 0.0005
+
 
 @dataclass(frozen=True)
 class InitialModel:
@@ -127,12 +135,15 @@ def reconstruct(mapper: IncrementalMapper, on_register: Callable[[int], None] | 
     """Register images one at a time, best first: PnP, triangulation, local bundle
     adjustment, and global adjustment with re-triangulation as the model grows. When no
     image registers, a re-triangulation and global adjustment may make more points visible:
-    the loop goes on until a round registers nothing and adds no point."""
+    the loop goes on until a round registers nothing and adds (almost) no point."""
+    refinements = 0  # rounds in a row that registered nothing
     while True:
         registered = _register_until_stuck(mapper, on_register)
         added = mapper.retriangulate()
         mapper.adjust_global_bundle()
-        if registered == 0 and added == 0:
+        refinements = 0 if registered else refinements + 1
+        if refinements and (added <= MIN_REFINEMENT_CHANGE * mapper.num_triangulated
+                            or refinements >= MAX_GLOBAL_REFINEMENTS):
             break
 
 
