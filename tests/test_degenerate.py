@@ -874,3 +874,51 @@ def test_refinement_rounds_are_bounded_when_retriangulation_keeps_adding_points(
     incremental_pipeline.reconstruct(settled)
     assert churning.global_ba == incremental_pipeline.MAX_GLOBAL_REFINEMENTS
     assert settled.global_ba == 1  # 3 of 10,000 points is under the change that counts
+
+
+# --- (l) two models that share images but no point -------------------------------------------
+def split_model(full: IncrementalMapper, s: float, R: np.ndarray, t: np.ndarray):
+    """Two copies of a model: views 0-4 with the even tracks, and views 3-7 with the odd ones
+    in another frame (X' = s R X + t); they share views 3 and 4 and no point."""
+    import copy
+
+    first, second = copy.deepcopy(full), copy.deepcopy(full)
+    tracks = np.arange(len(full.triangulated))
+    first.registered[5:] = False
+    first.triangulated &= tracks % 2 == 0
+    second.registered[:3] = False
+    second.triangulated &= tracks % 2 == 1
+    second.xyz = s * second.xyz @ R.T + t
+    second.R = second.R @ R.T  # x_cam = R_i R^T (X' - t) / s + t_i, times s
+    second.t = s * second.t - second.R @ t
+    return first, second
+
+
+def test_models_that_share_images_but_no_point_merge_through_the_images(tmp_path):
+    """COLMAP merges models through their common images: two models sharing two views and
+    no point merge into one of all eight views, in the first model's frame, with the true
+    poses; a second model whose shared views' rotations disagree by 20 deg does not merge."""
+    rng = np.random.default_rng(12)
+    X = box_scene(rng, 800)
+    views = make_views(X, [look_at([-2.0 + 0.6 * k, 0.2 * np.sin(k), 0.3 * np.cos(k)],
+                                   [0.1 * k, 0, 9]) for k in range(8)], rng)
+    ws = write_workspace(tmp_path / "ws", views, camera())
+    full = mapper_of(ws)
+    assert initialize(full) is not None
+    incremental_pipeline.triangulate_all(full)
+    incremental_pipeline.reconstruct(full)
+    assert full.registered.all()
+    R_frame = angle_axis_to_rotmat(np.array([0.3, -0.5, 0.2]))
+    first, second = split_model(full, 2.5, R_frame, np.array([1.0, -4.0, 2.0]))
+    assert not (first.triangulated & second.triangulated).any()
+    assert first.merge_model(second)
+    assert first.registered.all() and first.stats.merged_models == 1
+    for i in range(8):  # the first model's frame is the full model's
+        assert rotation_angle_deg(first.R[i], full.R[i]) < 0.05
+    extent = np.ptp(full.centers(), axis=0).max()
+    assert np.abs(first.centers() - full.centers()).max() < 0.01 * extent
+
+    first, second = split_model(full, 2.5, R_frame, np.array([1.0, -4.0, 2.0]))
+    second.R[4] = angle_axis_to_rotmat(np.radians([0.0, 20.0, 0.0])) @ second.R[4]
+    assert not first.merge_model(second)
+    assert not first.registered[5:].any()  # nothing taken

@@ -88,6 +88,11 @@ TWO_VIEW_MAX_DIRECTION_DEG = 10.0
 # fraction (and this many) fit the similarity: fewer could agree by coincidence.
 MERGE_MIN_COMMON_POINTS = 10
 MERGE_MIN_INLIER_RATIO = 0.5
+# Failing that, through the images both registered: at least two, each giving the same
+# rotation between the models within this many degrees, and their centres fitting the
+# similarity within this fraction of their spread.
+MERGE_MAX_IMAGE_ROTATION_DEG = 5.0
+MERGE_MAX_IMAGE_CENTER_ERROR = 0.05
 
 
 @dataclass(frozen=True)
@@ -662,16 +667,14 @@ class IncrementalMapper:
 
     # --- merging -------------------------------------------------------------------------
     def merge_model(self, other: IncrementalMapper) -> bool:
-        """Bring another model of the same graph into this one's frame, through the tracks
-        both triangulated (a robust similarity on their 3D points), and take its images and
-        points. Returns False, changing nothing, when too few common points agree."""
-        common = np.flatnonzero(self.triangulated & other.triangulated)
-        if len(common) < MERGE_MIN_COMMON_POINTS:
+        """Bring another model of the same graph into this one's frame and take its images
+        and points: through the tracks both triangulated (a robust similarity on their 3D
+        points), else through the images both registered (their poses). Returns False,
+        changing nothing, when neither agrees."""
+        aligned = self._align_through_points(other) or self._align_through_images(other)
+        if aligned is None:
             return False
-        s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
-                                        seed=self.options.seed)
-        if inliers.sum() < max(MERGE_MIN_COMMON_POINTS, MERGE_MIN_INLIER_RATIO * len(common)):
-            return False
+        s, R, t = aligned
         # X_self = s R X_other + t, so x_cam = s (R_o R^T) (X_self - t) / s + s t_o.
         new_images = other.registered & ~self.registered
         R_new = other.R[new_images] @ R.T
@@ -687,6 +690,44 @@ class IncrementalMapper:
         self.adjust_global_bundle()
         self.retriangulate()
         return True
+
+    def _align_through_points(self, other: IncrementalMapper
+                              ) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(s, R, t) with X_self = s R X_other + t from the tracks both models triangulated."""
+        common = np.flatnonzero(self.triangulated & other.triangulated)
+        if len(common) < MERGE_MIN_COMMON_POINTS:
+            return None
+        s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
+                                        seed=self.options.seed)
+        if inliers.sum() < max(MERGE_MIN_COMMON_POINTS, MERGE_MIN_INLIER_RATIO * len(common)):
+            return None
+        return s, R, t
+
+    def _align_through_images(self, other: IncrementalMapper
+                              ) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(s, R, t) with X_self = s R X_other + t from the images both models registered:
+        each gives R = R_self^T R_other, the centres give s and t (COLMAP merges models
+        through their common images)."""
+        common = np.flatnonzero(self.registered & other.registered)
+        if len(common) < 2:
+            return None
+        per_image = np.einsum("nji,njk->nik", self.R[common], other.R[common])
+        U, _, Vt = np.linalg.svd(per_image.sum(axis=0))  # the chordal mean of the rotations
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        if max(rotation_angle_deg(Ri, R) for Ri in per_image) > MERGE_MAX_IMAGE_ROTATION_DEG:
+            return None
+        C_self, C_other = self.centers()[common], other.centers()[common]
+        d_self = C_self - C_self.mean(axis=0)
+        d_other = (C_other - C_other.mean(axis=0)) @ R.T
+        spread = np.sqrt(np.mean(np.sum(d_self**2, axis=1)))
+        s = float(np.sum(d_self * d_other) / max(np.sum(d_other**2), 1e-300))
+        if not s > 0 or spread == 0:
+            return None
+        t = C_self.mean(axis=0) - s * R @ C_other.mean(axis=0)
+        error = np.linalg.norm(C_self - (s * C_other @ R.T + t), axis=1)
+        if error.max() > MERGE_MAX_IMAGE_CENTER_ERROR * spread:
+            return None
+        return s, R, t
 
     # --- models on disk -------------------------------------------------------------------
     def to_reconstruction(self) -> Reconstruction:
