@@ -87,6 +87,34 @@ def test_a_graph_cache_reads_the_graph_once_until_a_file_changes(sample_ws, tmp_
     assert reread is not graph and len(reread.pairs) == len(graph.pairs)
 
 
+def test_register_progress_counts_images_of_all_with_the_time_per_image(sample_ws, tmp_path):
+    """The register bar's total is the number of images, it ends at the registered count,
+    and its description gives the time per image."""
+    from sfm_cli.options import load_config
+    from sfm_cli.stages import register
+    from sfm_cli.stages.common import StageContext
+
+    class Progress:  # the part of rich's Progress that stages use
+        def __init__(self):
+            self.total, self.done, self.description = None, 0, ""
+
+        def add_task(self, description, total):
+            self.total, self.description = total, description
+            return 0
+
+        def update(self, task, description):
+            self.description = description
+
+        def advance(self, task, n=1):
+            self.done += n
+
+    ws = Workspace(copy_workspace(sample_ws, tmp_path / "ws"))
+    progress = Progress()
+    register.run(ws, load_config(ws.config_path), StageContext(progress=progress))
+    assert progress.total == 10 and progress.done == 10
+    assert progress.description.endswith(" s per image)")
+
+
 def test_info_and_export(sample_ws, tmp_path):
     proc = sfm("info", "-w", sample_ws, code=0)
     assert "10 / 10" in proc.stdout and "PINHOLE" in proc.stdout

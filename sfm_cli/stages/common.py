@@ -99,7 +99,7 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
 
 # --- progress -------------------------------------------------------------------------------
 class _NoProgress:
-    def advance(self, n: int = 1) -> None:
+    def advance(self, n: int = 1, description: str | None = None) -> None:
         pass
 
 
@@ -107,12 +107,14 @@ class _RichTask:
     def __init__(self, progress: Any, task: Any):
         self.progress, self.task = progress, task
 
-    def advance(self, n: int = 1) -> None:
+    def advance(self, n: int = 1, description: str | None = None) -> None:
+        if description is not None:
+            self.progress.update(self.task, description=description)
         self.progress.advance(self.task, n)
 
 
 def progress_task(progress: Any, description: str, total: int | None) -> Any:
-    """An object with ``.advance(n=1)``.
+    """An object with ``.advance(n=1, description=None)`` (a new description if given).
 
     ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable
     ``progress(description, total)`` returning such an object.

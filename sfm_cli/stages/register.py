@@ -9,6 +9,7 @@ model, further models ``1/``, ``2/``, ... seeded with the bootstrap and triangul
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +25,23 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     timer = Timer()
     model = ctx.input or ws.triangulated_dir
     output_root = ctx.output or ws.registered_root
-    task = progress_task(ctx.progress, "registering images", None)
     with timer("load"):
         rec_in = read_model(ws.require(model, "triangulate"))
         graph = load_correspondence_graph(ws, ctx.graphs, opts.mapper.max_rotation_error)
         mapper = load_model(graph, opts, rec_in)
+    # Images registered of all, with the mean time per image so far: at scale the rate tells
+    # whether a run will finish tonight.
+    task = progress_task(ctx.progress, "registering images", graph.num_images)
+    task.advance(mapper.num_registered)
+    start, count = time.perf_counter(), [0]
+
+    def registered(_: int) -> None:
+        count[0] += 1
+        rate = (time.perf_counter() - start) / count[0]
+        task.advance(description=f"registering images ({rate:.2f} s per image)")
+
     with timer("register"):
-        result = reconstruct_all(mapper, opts, lambda _: task.advance())
+        result = reconstruct_all(mapper, opts, registered)
     with timer("write"):
         if output_root.exists():
             shutil.rmtree(output_root)
