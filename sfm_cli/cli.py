@@ -10,6 +10,7 @@ options are saved to ``WS/config.yaml``. The other commands live in ``commands/`
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import logging
@@ -33,7 +34,15 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import __version__  # noqa: E402
-from .errors import SfmError  # noqa: E402
+from .errors import (  # noqa: E402
+    EXIT_ERROR,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    SfmError,
+    Terminated,
+    sigterm_raises,
+    user_message,
+)
 from .options import SECTIONS, Options, load_config, save_config  # noqa: E402
 from .stages.common import StageContext  # noqa: E402
 from .stages.registry import STAGES, Stage  # noqa: E402
@@ -89,6 +98,8 @@ _IMAGES = _path_param("images", "the image folder (searched recursively)", argum
 _TEXT = _flag("text", "--text", "write COLMAP's text format")
 _JSON = _flag("as_json", "--json", "print the result as JSON on stdout")
 _MODEL = _path_param("model", "model folder (default WS/sparse/0)")
+_WAIT = _flag("wait", "--wait", "if another process is writing the workspace, wait for it to "
+                                "finish instead of exiting")
 _COMMON = [
     _option("workspace", Path, ..., "-w", "--workspace", help="the workspace folder"),
     _option("config", Path | None, None, "--config",
@@ -124,35 +135,62 @@ def make_progress(quiet: bool) -> Progress:
 
 
 def _command(name: str, body: Callable[..., dict[str, Any] | None],
-             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = ()) -> None:
+             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = (),
+             locks: bool = False) -> None:
     """Register a command whose signature is ``extra`` + common flags + option flags. ``body``
-    gets the workspace, the options (None without sections) and every parameter by name."""
+    gets the workspace, the options (None without sections) and every parameter by name.
+    A command that ``locks`` writes the workspace: it holds the workspace's lock (``--wait``
+    waits for another holder) and, with sections, creates the workspace."""
 
     def wrapper(**kwargs: Any) -> None:
         _setup_logging(kwargs["quiet"], kwargs["verbose"])
         ws = Workspace(kwargs["workspace"])
-        try:
-            opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
-            if opts is not None:
-                ws.root.mkdir(parents=True, exist_ok=True)
-                save_config(opts, ws.config_path)
-            start = time.perf_counter()
-            report = body(ws=ws, opts=opts, **kwargs)
-            if report is not None and not kwargs["quiet"]:
-                _print_summary(name, report, time.perf_counter() - start)
-        except SfmError as err:
-            console.print(f"[bold red]error:[/] {escape(str(err))}", highlight=False,
-                          soft_wrap=True)
-            raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            console.print("[bold red]interrupted[/]: outputs of the unfinished stage were "
-                          "not written; run the command again to resume")
-            raise typer.Exit(130) from None
+        with sigterm_raises():
+            try:
+                opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
+                # A command that only writes beside existing files needs no lock (and creates
+                # no folder) where there is no workspace: it fails on its missing inputs.
+                locked = locks and (opts is not None or ws.root.is_dir())
+                with ws.lock(wait=kwargs["wait"]) if locked else contextlib.nullcontext():
+                    if opts is not None:
+                        save_config(opts, ws.config_path)
+                    start = time.perf_counter()
+                    report = body(ws=ws, opts=opts, **kwargs)
+                if report is not None and not kwargs["quiet"]:
+                    _print_summary(name, report, time.perf_counter() - start)
+            except (SfmError, OSError) as err:
+                log.debug("the error's traceback:", exc_info=True)
+                console.print(f"[bold red]error:[/] {escape(user_message(err) or str(err))}",
+                              highlight=False, soft_wrap=True)
+                if isinstance(err, OSError):
+                    _exit_if_hdf5_is_stuck(EXIT_ERROR)
+                raise typer.Exit(EXIT_ERROR) from None
+            except Terminated:
+                console.print("[bold red]terminated[/] (SIGTERM): outputs of the unfinished "
+                              "stage were not written, what it finished is kept in "
+                              "checkpoints; run the command again to resume", soft_wrap=True)
+                raise typer.Exit(EXIT_TERMINATED) from None
+            except KeyboardInterrupt:
+                console.print("[bold red]interrupted[/]: outputs of the unfinished stage were "
+                              "not written; run the command again to resume", soft_wrap=True)
+                raise typer.Exit(EXIT_INTERRUPTED) from None
 
-    params = extra + _COMMON + _flag_parameters(sections)
+    params = extra + _COMMON + ([_WAIT] if locks else []) + _flag_parameters(sections)
     wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     wrapper.__doc__ = help
     app.command(name, help=help)(wrapper)
+
+
+def _exit_if_hdf5_is_stuck(code: int) -> None:
+    """Leave at once when HDF5 files are still open after an OS error: the library could not
+    close a file whose write failed, and would crash the interpreter's exit (see
+    ``io.files.hdf5_files_open``). The temporary files and the lock are released by now."""
+    from .io.files import hdf5_files_open
+
+    if hdf5_files_open():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def _print_summary(name: str, report: dict[str, Any], seconds: float) -> None:
@@ -205,7 +243,7 @@ def _stage_body(stage: Stage) -> Callable[..., dict[str, Any]]:
 
 for _stage in STAGES:
     _command(_stage.name, _stage_body(_stage), _stage_parameters(_stage), _stage.help,
-             _stage.sections)
+             _stage.sections, locks=True)
 
 
 def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, quiet: bool,
@@ -220,7 +258,7 @@ def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, qu
 _command("run", _run,
          [_IMAGES, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
          "Run every stage in order, skipping those whose outputs are up to date.",
-         list(SECTIONS))
+         list(SECTIONS), locks=True)
 
 
 # --- inspection -------------------------------------------------------------------------------
@@ -237,11 +275,17 @@ def _export(ws: Workspace, model: Path | None, format: str, output: Path, **_: A
     console.print(f"wrote {output}")
 
 
-def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any) -> None:
+def _doctor(ws: Workspace, as_json: bool, quiet: bool, clean: bool, wait: bool, **_: Any
+            ) -> None:
     import json
 
+    from .commands import doctor
     from .commands.doctor import print_report, run
 
+    if clean:  # the one case doctor writes: it holds the lock, so no stage is writing
+        with ws.lock(wait=wait, create=False):
+            for path in doctor.clean(ws):
+                console.print(f"removed {path}", highlight=False, soft_wrap=True)
     report = run(ws)
     if as_json:
         print(json.dumps(report, indent=2))
@@ -253,9 +297,12 @@ def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any) -> None:
 
 _command("info", _info, [_MODEL], "Summary table of a model and of the stage times.")
 _command("doctor", _doctor,
-         [_flag("as_json", "--json", "print the findings as JSON on stdout")],
+         [_flag("as_json", "--json", "print the findings as JSON on stdout"),
+          _flag("clean", "--clean", "first remove the leftovers of interrupted writes "
+                                    "(.tmp-*, .old-*) and stale checkpoints"), _WAIT],
          "Check the workspace's files against each other (versions, corruption, counts, "
-         "stale outputs, leftovers) and say which stage to re-run. Writes nothing.")
+         "stale outputs, leftovers) and say which stage to re-run. Writes nothing, unless "
+         "--clean.")
 
 
 # --- report and viewer ------------------------------------------------------------------------
@@ -275,7 +322,8 @@ _command("report", _report,
          [_MODEL, _option("output", Path | None, None, "-o", "--output",
                           help="HTML file to write (default WS/report.html)")],
          "A self-contained HTML report (figures embedded): cameras and points, error and "
-         "track-length histograms, stage times, per-image errors: WS/report.html.")
+         "track-length histograms, stage times, per-image errors: WS/report.html.",
+         locks=True)
 _command("view", _view, [_MODEL],
          "Open an interactive open3d window with the points and camera frusta (needs a "
          "display and the `viewer` extra).")
@@ -329,12 +377,12 @@ _command("reference", _reference,
                            help="pycolmap's mapper: incremental or global (GLOMAP)")],
          "Run pycolmap's pipeline on the same images with the same camera settings, as the "
          "yardstick: WS/reference/ (cached while images and settings are unchanged).",
-         ["camera", "detect"])
+         ["camera", "detect"], locks=True)
 _command("compare", _compare,
          [_path_param("reference", "COLMAP model to compare with, text or binary (default "
                                    "WS/reference/sparse/0)")],
          "Our final model side by side with the reference, after a robust similarity "
-         "alignment: WS/compare.json.")
+         "alignment: WS/compare.json.", locks=True)
 _command("evaluate", _evaluate,
          [_path_param("gt", "ground truth: a file or folder", required=True),
           _option("gt_format", str, "auto", "--gt-format",
@@ -343,7 +391,7 @@ _command("evaluate", _evaluate,
                                "WS/reference/sparse/0"),
           _path_param("output", "JSON file to write (default WS/evaluation.json)"), _JSON],
          "Accuracy against ground truth: pose errors after similarity alignment and "
-         "relative-pose AUC@1/3/5/10: WS/evaluation.json.")
+         "relative-pose AUC@1/3/5/10: WS/evaluation.json.", locks=True)
 
 
 @app.command("version")

@@ -12,6 +12,7 @@ one place (and in the README's table of files).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 from . import WORKSPACE_FORMAT_VERSION, __version__
 from .errors import MissingInputError, SfmError
 from .io.files import write_json
+from .lock import LOCK_NAME, workspace_lock
 from .stages.registry import STAGES, command_for_report
 
 
@@ -36,7 +38,7 @@ class Workspace:
     def detect_checkpoint_dir(self) -> Path:
         """One file per image detected by an unfinished `sfm detect` (removed once
         features.h5 is complete), so that an interrupted run resumes."""
-        return self.root / "checkpoints" / "detect"
+        return self.checkpoints_root / "detect"
 
     @property
     def matches_path(self) -> Path:
@@ -78,6 +80,30 @@ class Workspace:
     @property
     def config_path(self) -> Path:
         return self.root / "config.yaml"
+
+    @property
+    def checkpoints_root(self) -> Path:
+        """Where unfinished stages keep what they finished (``checkpoints/<stage>/``)."""
+        return self.root / "checkpoints"
+
+    @property
+    def match_checkpoint_dir(self) -> Path:
+        """Batches of pairs matched by an unfinished `sfm match` (removed once matches.h5 is
+        complete), so that an interrupted run resumes."""
+        return self.checkpoints_root / "match"
+
+    @property
+    def lock_path(self) -> Path:
+        """The lock held by a command that writes the workspace (see ``lock.py``)."""
+        return self.root / LOCK_NAME
+
+    def lock(self, wait: bool = False, timeout: float | None = None,
+             command: str | None = None, create: bool = True
+             ) -> contextlib.AbstractContextManager:
+        """``with ws.lock():`` the workspace to this process while it writes (lock.py's
+        ``workspace_lock``): WorkspaceBusy names the holder, ``wait`` waits for it."""
+        return workspace_lock(self.root, wait=wait, timeout=timeout, command=command,
+                              create=create)
 
     # --- beside the pipeline: the yardstick, comparisons, evaluation, the report -------------
     @property

@@ -10,8 +10,11 @@ from this ``features.h5`` (its ``features_hash``), its pairs name images of ``fe
 and keypoints within their counts; every model's images are in ``features.h5`` with the
 same keypoints, and its track elements index existing keypoints; each model is newer than
 what it was made from (timestamps, as ``sfm run`` decides); the reports' counts agree with
-the files. Leftovers of interrupted writes (``.tmp-*``, ``.old-*``, see
-``io.files.atomic_path``) are listed as harmless. Nothing is written to the workspace.
+the files. Leftovers of interrupted runs (``.tmp-*``, ``.old-*``, see
+``io.files.atomic_path``, and checkpoints older than their stage's output) are harmless but
+take space: "clean" findings, which :func:`clean` (`sfm doctor --clean`, under the workspace's
+lock) removes; checkpoints that the next run resumes from are kept. Apart from ``clean``,
+nothing is written to the workspace.
 """
 
 from __future__ import annotations
@@ -33,10 +36,11 @@ from .. import WORKSPACE_FORMAT_VERSION
 from ..errors import SfmError
 from ..io.colmap_model import read_model
 from ..io.features import FeatureFile, features_fingerprint
-from ..io.files import LEFTOVER_PREFIXES, newest_mtime
+from ..io.files import LEFTOVER_PREFIXES, newest_mtime, remove
 from ..io.images import list_images
 from ..io.matches import MatchFile, check_matches_file
 from ..io.ply import read_ply
+from ..lock import holder_as_dict, read_holder
 from ..scene.reconstruction import Reconstruction
 from ..stages.registry import BY_NAME, STAGES, stages_after
 from ..workspace import Workspace
@@ -49,7 +53,8 @@ SHOWN = 3  # examples named in a message
 
 @dataclass
 class Finding:
-    """One check's outcome: ``status`` is "ok", "note" (harmless) or "problem"."""
+    """One check's outcome: ``status`` is "ok", "note" (harmless), "clean" (harmless, to
+    remove with `sfm doctor --clean`) or "problem"."""
 
     status: str
     file: str  # relative to the workspace
@@ -270,18 +275,85 @@ def _writer_alive(path: Path) -> int | None:
     return pid
 
 
-def check_leftovers(c: _Checker) -> None:
-    """A note per leftover of an interrupted write (they never make a problem)."""
-    found = sorted(_leftovers(c.ws.root))
-    for path in found:
-        pid = _writer_alive(path)
+@dataclass(frozen=True)
+class _Leftover:
+    """A thing an interrupted run left: a temporary name, or a folder of checkpoints."""
+
+    path: Path
+    what: str
+    writer: int | None = None  # the live process that may still be writing it
+    resumable: str = ""  # checkpoints: the stage that resumes from them
+    why_clean: str = "stages ignore it; `sfm doctor --clean` removes it"
+
+
+def _checkpoint_folders(ws: Workspace) -> list[tuple[Path, str, Path]]:
+    """(checkpoint folder, its stage, that stage's output) of the stages that resume."""
+    return [(ws.detect_checkpoint_dir, "detect", ws.features_path),
+            (ws.match_checkpoint_dir, "match", ws.matches_path)]
+
+
+def _found_leftovers(ws: Workspace) -> list[_Leftover]:
+    """Temporary names of interrupted writes, and checkpoint folders, resumable or stale: a
+    folder of checkpoints older than its stage's output was left by a run that ended between
+    writing the output and removing them (the next run of the stage removes them too)."""
+    found = []
+    for path in sorted(_leftovers(ws.root)):
         what = ("the previous version of an output, moved aside while it was replaced"
                 if path.name.startswith(".old-") else "temporary file of an interrupted write")
-        running = (f" (process {pid} is running: a stage may still be writing it)" if pid
-                   else "; delete it to free the space")
-        c.note(path, "leftover", f"{what}: harmless, stages ignore it{running}")
+        found.append(_Leftover(path, what, _writer_alive(path)))
+    for folder, stage, output in _checkpoint_folders(ws):
+        files = [p for p in folder.glob("*") if p.is_file()] if folder.is_dir() else []
+        if not files:
+            continue
+        newest = max(p.stat().st_mtime for p in files)
+        what = f"{len(files)} checkpoint file(s) of an interrupted `sfm {stage}`"
+        if output.exists() and newest_mtime(output) >= newest:
+            found.append(_Leftover(folder, f"{what}, older than {output.name}",
+                                   why_clean="no run needs them; `sfm doctor --clean` "
+                                             "removes them"))
+        else:
+            found.append(_Leftover(folder, what, resumable=stage))
+    return found
+
+
+def check_leftovers(c: _Checker) -> None:
+    """Leftovers of interrupted runs: "clean" findings (harmless, but taking space; `sfm
+    doctor --clean` removes them), notes for those still being written or resumable."""
+    holder = read_holder(c.ws.root)
+    if holder is not None:
+        c.note(c.ws.lock_path, "in use", f"locked by {holder.describe()}: it is writing the "
+                                         "workspace, so files may change while this runs")
+    found = _found_leftovers(c.ws)
+    for item in found:
+        if item.writer:
+            c.note(item.path, "leftover", f"{item.what} (process {item.writer} is running: "
+                                          "it may still be writing it)")
+        elif item.resumable:
+            c.note(item.path, "resumable", f"{item.what}: the next `sfm {item.resumable}` (or "
+                                           "`sfm run`) resumes from them, and removes them "
+                                           "once its output is written")
+        else:
+            c.findings.append(Finding("clean", c.rel(item.path), "leftover",
+                                      f"{item.what}: {item.why_clean}"))
     if not found:
-        c.ok(c.ws.root, "leftovers", "no temporary files of interrupted writes")
+        c.ok(c.ws.root, "leftovers", "no temporary files of interrupted writes, no "
+                                     "checkpoints")
+
+
+def clean(ws: Workspace) -> list[Path]:
+    """Remove the leftovers of interrupted runs that no live process is writing and no run
+    resumes from (`sfm doctor --clean`, which holds the workspace's lock); returns what was
+    removed."""
+    _require_workspace(ws)
+    removed = []
+    for item in _found_leftovers(ws):
+        if item.writer or item.resumable:
+            continue
+        remove(item.path)
+        removed.append(item.path)
+    if ws.checkpoints_root.is_dir() and not any(ws.checkpoints_root.iterdir()):
+        ws.checkpoints_root.rmdir()
+    return removed
 
 
 # --- detect: features.h5 ---------------------------------------------------------------------
@@ -629,13 +701,7 @@ def check_ply(c: _Checker, first: Reconstruction | None) -> None:
 # --- the entry points ------------------------------------------------------------------------
 def run(ws: Workspace) -> dict[str, Any]:
     """Check the workspace; the report lists findings and the earliest stage to re-run."""
-    if not ws.root.is_dir():
-        raise SfmError(f"{ws.root}: the workspace does not exist (or is not a folder)")
-    layout = (ws.features_path, ws.matches_path, ws.root / "stages", ws.sparse_root,
-              ws.reports_dir, ws.config_path)
-    if not any(p.exists() for p in layout):
-        raise SfmError(f"{ws.root} is not an sfm workspace (none of features.h5, matches.h5, "
-                       "stages/, sparse/, reports/, config.yaml)")
+    _require_workspace(ws)
     c = _Checker(ws)
     check_leftovers(c)
     feats = check_features(c)
@@ -643,11 +709,25 @@ def run(ws: Workspace) -> dict[str, Any]:
     for stage in (s.name for s in STAGES if s.models):
         check_model_stage(c, stage, feats, matches)
     problems = [f for f in c.findings if f.status == "problem"]
+    to_clean = [f.file for f in c.findings if f.status == "clean"]
     stage = min((f.stage for f in problems if f.stage), key=STAGE_NAMES.index, default=None)
     return {"workspace": str(ws.root), "format_version": WORKSPACE_FORMAT_VERSION,
             "consistent": not problems, "problems": len(problems), "rerun": stage,
-            "command": rerun_command(ws, stage),
+            "command": rerun_command(ws, stage), "clean": to_clean,
+            "clean_command": (f"sfm doctor --clean -w {shlex.quote(str(ws.root))}"
+                              if to_clean else None),
+            "in_use_by": holder_as_dict(read_holder(ws.root)),
             "findings": [f.as_dict() for f in c.findings]}
+
+
+def _require_workspace(ws: Workspace) -> None:
+    if not ws.root.is_dir():
+        raise SfmError(f"{ws.root}: the workspace does not exist (or is not a folder)")
+    layout = (ws.features_path, ws.matches_path, ws.root / "stages", ws.sparse_root,
+              ws.reports_dir, ws.config_path, ws.checkpoints_root)
+    if not any(p.exists() for p in layout):
+        raise SfmError(f"{ws.root} is not an sfm workspace (none of features.h5, matches.h5, "
+                       "stages/, sparse/, reports/, config.yaml, checkpoints/)")
 
 
 def rerun_command(ws: Workspace, stage: str | None) -> str | None:
@@ -668,14 +748,20 @@ def rerun_command(ws: Workspace, stage: str | None) -> str | None:
 
 def print_report(report: dict[str, Any], console: Console, quiet: bool = False) -> None:
     """One line per check (problems and notes only with ``quiet``), then the verdict."""
-    style = {"ok": "green", "note": "yellow", "problem": "bold red"}
+    style = {"ok": "green", "note": "yellow", "clean": "magenta", "problem": "bold red"}
     for f in report["findings"]:
         if quiet and f["status"] == "ok":
             continue
         fix = f"  -> {f['rerun']}" if f["rerun"] else ""
         console.print(f"[{style[f['status']]}]{f['status']:<8}[/] {escape(f['file'])}: "
                       f"{escape(f['check'])}: {escape(f['message'])}{escape(fix)}")
-    if report["consistent"]:
+    if report["clean"] and not report["consistent"]:
+        console.print(f"[magenta]to clean:[/] {len(report['clean'])} leftover(s): "
+                      f"{escape(report['clean_command'])}")
+    if report["consistent"] and report["clean"]:
+        console.print(f"[green]workspace is consistent[/], with {len(report['clean'])} "
+                      f"leftover(s) to clean: {escape(report['clean_command'])}")
+    elif report["consistent"]:
         console.print("[green]workspace is consistent[/]")
     else:
         console.print(f"[bold red]re-run:[/] {escape(report['command'])}")

@@ -288,6 +288,8 @@ def open_h5(path: Path, kind: str, producer: str) -> h5py.File:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
+        if err.errno is not None:  # permission, open files, I/O: the machine's, not the file's
+            raise
         raise SfmError(f"{path} is corrupted or not an HDF5 file ({err}): "
                        f"run `sfm {producer}`") from err
     try:

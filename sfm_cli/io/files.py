@@ -20,6 +20,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from ..errors import note_output
+
 LEFTOVER_PREFIXES = (".tmp-", ".old-")  # atomic_path's temporary and moved-aside names
 
 
@@ -28,25 +30,41 @@ def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary sibling path; rename it onto ``final`` only if the block succeeds.
 
     Works for files and for folders (a model directory): a reader never sees a half written
-    output, and an interrupted stage leaves only a ``.tmp-`` name behind.
+    output, and an interrupted stage leaves only a ``.tmp-`` name behind. An OSError (a full
+    disk, a read-only file system) leaves ``final`` as it was and records ``final`` on the
+    error (``errors.note_output``), so that the message names it rather than the temporary.
     """
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f"{LEFTOVER_PREFIXES[0]}{final.name}-{os.getpid()}")
-    remove(tmp)
     try:
-        yield tmp
-        if final.is_dir() and not final.is_symlink():
-            # os.replace cannot replace a non-empty folder: move the old one aside first.
-            old = final.with_name(f"{LEFTOVER_PREFIXES[1]}{final.name}-{os.getpid()}")
-            remove(old)
-            os.replace(final, old)
-            os.replace(tmp, final)
-            remove(old)
-        else:
-            os.replace(tmp, final)
-    finally:
+        final.parent.mkdir(parents=True, exist_ok=True)
         remove(tmp)
+        try:
+            yield tmp
+            if final.is_dir() and not final.is_symlink():
+                _replace_folder(tmp, final)
+            else:
+                os.replace(tmp, final)
+        finally:
+            remove(tmp)
+    except OSError as err:
+        note_output(err, final, tmp)
+        raise
+
+
+def _replace_folder(tmp: Path, final: Path) -> None:
+    """Put the folder ``tmp`` in place of the folder ``final``. os.replace cannot replace a
+    non-empty folder: the old one is moved aside first, and moved back if the second rename
+    fails, so that ``final`` is never missing after an error."""
+    old = final.with_name(f"{LEFTOVER_PREFIXES[1]}{final.name}-{os.getpid()}")
+    remove(old)
+    os.replace(final, old)
+    try:
+        os.replace(tmp, final)
+    except BaseException:
+        os.replace(old, final)
+        raise
+    remove(old)
 
 
 def remove(path: Path) -> None:
@@ -90,3 +108,17 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     """``data`` as strict, indented JSON at ``path``, written atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
+
+
+def hdf5_files_open() -> int:
+    """How many HDF5 files this process still has open (0 when h5py was never imported).
+
+    After a write of an HDF5 file failed (a full disk), the library keeps the file open, and
+    closing it, then or when the interpreter exits, crashes the process (SIGSEGV, HDF5 1.14).
+    A process that leaves on such an error checks this and exits with ``os._exit``, which
+    skips the library's own clean-up; nothing is lost, since it wrote only temporary files.
+    """
+    h5py = sys.modules.get("h5py")
+    if h5py is None:
+        return 0
+    return len(h5py.h5f.get_obj_ids(types=h5py.h5f.OBJ_FILE))

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import SfmError
+from ..errors import SfmError, raise_if_resource_error
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"})
 
@@ -79,6 +79,7 @@ def read_image(path: Path) -> np.ndarray:
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as err:
+        raise_if_resource_error(err)  # a machine short of files or memory: not this file's fault
         raise SfmError(f"{path}: cannot read the file: {err.strerror or err}") from err
     return decode_image(data, path)
 
@@ -237,6 +238,7 @@ def file_hash(path: Path) -> str:
             for block in iter(lambda: f.read(1 << 20), b""):
                 digest.update(block)
     except OSError as err:
+        raise_if_resource_error(err)  # a machine short of files or memory: not this file's fault
         raise SfmError(f"{path}: cannot read the file: {err.strerror or err}") from err
     return digest.hexdigest()
 

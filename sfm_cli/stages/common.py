@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import shutil
 import time
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -95,6 +96,15 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
     if threads:
         return ThreadPoolExecutor(max_workers=jobs)
     return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+def remove_checkpoints(folder: Path) -> None:
+    """Remove a stage's checkpoint folder once its output is in place, and the checkpoints
+    folder above it when nothing else is in it."""
+    shutil.rmtree(folder, ignore_errors=True)
+    with contextlib.suppress(OSError):  # not empty (another stage's) or already gone
+        folder.parent.rmdir()
 
 
 # --- progress -------------------------------------------------------------------------------

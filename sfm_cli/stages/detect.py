@@ -41,7 +41,6 @@ import contextlib
 import logging
 import math
 import os
-import shutil
 import time
 from collections.abc import Iterator
 from concurrent.futures import as_completed
@@ -52,7 +51,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import SfmError
+from ..errors import SfmError, raise_if_resource_error
 from ..features.sift import detection_options, detector_summary, extract
 from ..io.features import (
     CameraPrior,
@@ -81,6 +80,7 @@ from .common import (
     StageContext,
     Timer,
     progress_task,
+    remove_checkpoints,
     resolve_jobs,
     worker_pool,
 )
@@ -157,7 +157,10 @@ def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> d
         data = np.fromfile(path, dtype=np.uint8)
         # the header read from the file, not from data: no copy of a large file's bytes
         dec = decode_for_detection(data, path, int(params["max_image_size"]), header)
-    except (SfmError, OSError) as err:
+    except OSError as err:
+        raise_if_resource_error(err)  # too many open files is no reason to skip the image
+        return {"name": name, "error": f"{path}: cannot read the file: {err.strerror or err}"}
+    except SfmError as err:
         return {"name": name, "error": str(err)}
     del data  # the compressed bytes are not needed during SIFT
     w, h = dec.width, dec.height
@@ -384,14 +387,6 @@ def _require_two(images_dir: Path, usable: list[str], files: int,
             + (f" (skipped: {', '.join(s['file'] for s in skipped)})" if skipped else ""))
 
 
-def _remove_checkpoints(ws: Workspace) -> None:
-    """Remove the checkpoint folder, and its parent when nothing else is in it."""
-    folder = ws.detect_checkpoint_dir
-    shutil.rmtree(folder, ignore_errors=True)
-    with contextlib.suppress(OSError):  # not empty (another stage's) or already gone
-        folder.parent.rmdir()
-
-
 # --- the stage ----------------------------------------------------------------------------
 def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     """Detect features of the images in ``ctx.images`` (default: the folder of the previous
@@ -426,7 +421,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         with timer("write"):
             features_hash = writer.finish(cameras, camera_of)
     with timer("write"):  # features.h5 is in place: the checkpoints are not needed any more
-        _remove_checkpoints(ws)
+        remove_checkpoints(ws.detect_checkpoint_dir)
     _warn_orientation(sink.orientation)
     report = _report(ws, opts, params, images_dir, files=len(names), sink=sink,
                      detection=detection, reused=reused, resumed=resumed, skipped=skipped,

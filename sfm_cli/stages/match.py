@@ -9,11 +9,18 @@ The phases, in order (each a part of the report's ``timings``):
 - reuse: a pair already in matches.h5 is re-used when its key (content hashes of both images,
   detection options, both camera priors and the matching options) is unchanged; pairs that
   the pair selection no longer lists are dropped from the file.
+- resume: the pairs an interrupted run finished are in ``ws.match_checkpoint_dir``, in
+  batches (each a small file of matches.h5's format, written atomically, with its checksums);
+  a pair whose key is there is taken from it (``counts.pairs_resumed``) as a re-used pair is,
+  so matches.h5 has the content of an uninterrupted run. A damaged batch is ignored (its
+  pairs are matched again); the folder is removed once matches.h5 is in place.
 - matching, verification: the other pairs, over ``match.jobs`` threads, one pair per task:
   :func:`sfm_cli.features.matching.match_descriptors`, then
   :func:`sfm_cli.features.verification.verify_pair`. The wait for the workers' results is
   split between the two in proportion of the workers' times (``worker_seconds``).
-- write: the pairs, in pair order, written to matches.h5 as they come (bounded memory).
+- write, checkpoint: the pairs, in pair order, written to matches.h5 as they come (bounded
+  memory); each computed pair is also kept for the next batch of checkpoints, saved at least
+  every CHECKPOINT_SECONDS, at most 5% of the time so far and CHECKPOINT_PAIRS pairs apart.
 
 Every RANSAC of a pair is seeded from the pair's names (:func:`pair_seed`), so a pair's
 result does not depend on the other pairs, the pair list or the number of jobs.
@@ -65,6 +72,7 @@ from .common import (
     StageContext,
     Timer,
     progress_task,
+    remove_checkpoints,
     resolve_jobs,
     worker_pool,
 )
@@ -72,11 +80,18 @@ from .common import (
 log = logging.getLogger("sfm_cli")
 
 STAGE = "match"
-TIMINGS = ("read", "pairs", "matching", "verification", "reuse", "write")
+TIMINGS = ("read", "pairs", "matching", "verification", "reuse", "write", "checkpoint")
 CONFIGS = ("calibrated", "uncalibrated", "planar_or_panoramic", "degenerate")
 PAIR_SEED = 0  # mixed with the pair's names into the seed of its RANSACs
 # Part of every pair's key: a change of the verification's results invalidates re-use.
 VERIFIER_VERSION = 2
+# Finished pairs are saved in a batch of checkpoints when CHECKPOINT_PAIRS wait, or when
+# CHECKPOINT_SECONDS and CHECKPOINT_SHARE of the stage's time so far have passed since the
+# last batch: an interrupt loses at most that much work, a long run writes ~20 + 20 ln(T /
+# 20 s) files (a few hundred over days), each with the per-file cost of HDF5 (~5 ms).
+CHECKPOINT_PAIRS = 2000
+CHECKPOINT_SECONDS = 1.0
+CHECKPOINT_SHARE = 0.05
 
 
 # --- what a pair's result depends on --------------------------------------------------------
@@ -160,31 +175,67 @@ class _Plan:
 
     tasks: list[_PairTask]                      # the pairs to compute, in pair order
     reused: dict[Pair, PairMatches]             # the pairs read from the existing matches.h5
+                                                # or from the checkpoints
+    resumed: int = 0                            # how many of them from the checkpoints
 
 
 def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOptions,
           match_opts: dict[str, Any]) -> _Plan:
-    """Which pairs the existing matches.h5 holds with an unchanged key (read now: a damaged
-    pair is computed again rather than failing later), and the tasks of the others."""
+    """Which pairs the existing matches.h5 or the checkpoints hold with an unchanged key (read
+    now: a damaged pair is computed again rather than failing later), and the tasks of the
+    others."""
     verify = VerifyOptions(max_error=mopts.max_error, confidence=mopts.confidence,
                            min_inliers=mopts.min_inliers)
     plan = _Plan([], {})
+    keys = {(a, b): pair_key(a, b, features.images[a].content_hash,
+                             features.images[b].content_hash, features.camera(a),
+                             features.camera(b), features.detect_options, match_opts)
+            for a, b in pairs}
     with contextlib.ExitStack() as stack:
         old = _old_matches(ws, stack)
-        for a, b in pairs:
-            cam0, cam1 = features.camera(a), features.camera(b)
-            key = pair_key(a, b, features.images[a].content_hash,
-                           features.images[b].content_hash, cam0, cam1,
-                           features.detect_options, match_opts)
+        for (a, b), key in keys.items():
             if old is not None and old.pair_key(a, b) == key:
                 try:
                     plan.reused[a, b] = old.pair(a, b)
-                    continue
                 except SfmError as err:
                     log.warning("recomputing pair %s %s: %s", a, b, err)
-            plan.tasks.append(_PairTask(a, b, cam0, cam1, key, mopts.ratio, mopts.mutual, verify,
+    left = {key: pair for pair, key in keys.items() if pair not in plan.reused}
+    for key, pm in _resume(ws.match_checkpoint_dir, left).items():
+        plan.reused[left[key]] = pm
+        plan.resumed += 1
+    for (a, b), key in keys.items():
+        if (a, b) not in plan.reused:
+            plan.tasks.append(_PairTask(a, b, features.camera(a), features.camera(b), key,
+                                        mopts.ratio, mopts.mutual, verify,
                                         pair_seed(a, b, PAIR_SEED)))
     return plan
+
+
+def _resume(folder: Path, wanted: dict[str, Pair]) -> dict[str, PairMatches]:
+    """The pairs of ``wanted`` (key -> pair) that the checkpoints of an interrupted run hold,
+    by key; a damaged batch or pair is skipped with a warning (matched again)."""
+    found: dict[str, PairMatches] = {}
+    if not wanted or not folder.is_dir():
+        return found
+    for path in sorted(folder.glob("*.h5")):
+        try:
+            mf = MatchFile(path)
+        except SfmError as err:
+            log.warning("ignoring the damaged checkpoint %s (%s): its pairs are matched again",
+                        path, err)
+            continue
+        with mf:
+            for a, b in mf.keys():
+                key = mf.pair_key(a, b)
+                if wanted.get(key) != (a, b) or key in found:
+                    continue
+                try:
+                    found[key] = mf.pair(a, b)
+                except SfmError as err:  # a damaged chunk: only its pairs are matched again
+                    log.warning("matching %s %s again: %s", a, b, err)
+    if found:
+        log.info("resuming an interrupted match: %d pair(s) from %s", len(found), folder)
+    return found
 
 
 def _old_matches(ws: Workspace, stack: contextlib.ExitStack) -> MatchFile | None:
@@ -293,11 +344,40 @@ class _Tally:
         self.totals["with_pose"] += int(pm.verified and pm.has_pose)
 
 
+class _Checkpoints:
+    """Computed pairs, saved in batches to the checkpoint folder (see CHECKPOINT_PAIRS): each
+    batch one file of matches.h5's format, named by the sha256 of its pairs' keys."""
+
+    def __init__(self, folder: Path, match_opts: dict[str, Any], features_hash: str):
+        self.folder, self.match_opts, self.features_hash = folder, match_opts, features_hash
+        self.pending: list[PairMatches] = []
+        self.started = self.last = time.perf_counter()
+
+    def add(self, pm: PairMatches) -> None:
+        self.pending.append(pm)
+        now = time.perf_counter()
+        every = max(CHECKPOINT_SECONDS, CHECKPOINT_SHARE * (now - self.started))
+        if len(self.pending) >= CHECKPOINT_PAIRS or now - self.last >= every:
+            self.save()
+
+    def save(self) -> None:
+        if not self.pending:
+            return
+        name = hashlib.sha256("\n".join(pm.key for pm in self.pending).encode()).hexdigest()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(self.folder / f"{name}.h5") as tmp:
+            write_matches(tmp, self.pending, self.match_opts, self.features_hash,
+                          attrs={"checkpoint": True})
+        self.pending = []
+        self.last = time.perf_counter()
+
+
 def _in_pair_order(pairs: list[Pair], plan: _Plan,
                    computed: Iterator[tuple[PairMatches, float, float]], tally: _Tally,
-                   timer: Timer, bar: Any) -> Iterator[PairMatches]:
+                   timer: Timer, bar: Any, checkpoints: _Checkpoints) -> Iterator[PairMatches]:
     """Every pair's result in pair order: re-used ones from ``plan``, the others as the
-    workers deliver them (the time waited for them is the timer's ``wait``)."""
+    workers deliver them (the time waited for them is the timer's ``wait``), each of those
+    also to the checkpoints."""
     for pair in pairs:
         if pair in plan.reused:
             with timer("reuse"):
@@ -307,6 +387,8 @@ def _in_pair_order(pairs: list[Pair], plan: _Plan,
                 pm, t_match, t_verify = next(computed)
             tally.worker_seconds["matching"] += t_match
             tally.worker_seconds["verification"] += t_verify
+            with timer("checkpoint"):
+                checkpoints.add(pm)
         tally.add(pm)
         bar.advance()
         yield pm
@@ -340,15 +422,19 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         raise SfmError(f"no image pairs to match ({mopts.pairs})")
     with timer("reuse"):
         plan = _plan(ws, features, pairs, mopts, match_opts)
-    num_computed, num_reused = len(plan.tasks), len(plan.reused)
+    num_computed, num_resumed = len(plan.tasks), plan.resumed
+    num_reused = len(plan.reused) - num_resumed
     jobs = resolve_jobs(mopts.jobs, num_computed)
     tally = _Tally()
     bar = progress_task(ctx.progress, "match", len(pairs))
+    checkpoints = _Checkpoints(ws.match_checkpoint_dir, match_opts, features.features_hash)
     with timer("write"), atomic_path(ws.matches_path) as tmp, \
             contextlib.closing(_computed(ws.features_path, plan.tasks, jobs)) as computed:
-        written = write_matches(tmp, _in_pair_order(pairs, plan, computed, tally, timer, bar),
-                                match_opts, features.features_hash,
+        ordered = _in_pair_order(pairs, plan, computed, tally, timer, bar, checkpoints)
+        written = write_matches(tmp, ordered, match_opts, features.features_hash,
                                 attrs={"pairs_mode": mopts.pairs})
+    with timer("write"):  # matches.h5 is in place: the checkpoints are not needed any more
+        remove_checkpoints(ws.match_checkpoint_dir)
     report = {
         "matches_path": str(ws.matches_path),
         "features_hash": features.features_hash,
@@ -357,7 +443,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         "verification": {**ESTIMATORS, "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
                          "max_ransac_iterations": MAX_RANSAC_ITERATIONS,
                          "max_depth_baselines": MAX_DEPTH_BASELINES},
-        "counts": _counts(len(features.names), written, num_computed, num_reused, tally),
+        "counts": _counts(len(features.names), written, num_computed, num_reused, num_resumed,
+                          tally),
         "timings": _timings(timer, tally),
         "seconds_total": time.perf_counter() - t_start,
         "worker_seconds": tally.worker_seconds,
@@ -366,14 +453,15 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     return report
 
 
-def _counts(images: int, written: int, computed: int, reused: int, tally: _Tally
-            ) -> dict[str, Any]:
+def _counts(images: int, written: int, computed: int, reused: int, resumed: int,
+            tally: _Tally) -> dict[str, Any]:
     totals = tally.totals
     return {
         "images": images,
         "pairs": written,
         "pairs_computed": computed,
         "pairs_reused": reused,
+        "pairs_resumed": resumed,
         "verified_pairs": totals["verified"],
         "pairs_with_pose": totals["with_pose"],
         "putative_total": totals["putative"],
