@@ -182,12 +182,13 @@ def _command(name: str, body: Callable[..., dict[str, Any] | None],
 
 
 def _exit_if_hdf5_is_stuck(code: int) -> None:
-    """Leave at once when HDF5 files are still open after an OS error: the library could not
-    close a file whose write failed, and would crash the interpreter's exit (see
-    ``io.files.hdf5_files_open``). The temporary files and the lock are released by now."""
-    from .io.files import hdf5_files_open
+    """Leave at once when an HDF5 file is still open for writing after an OS error: the
+    library could not close a file whose write failed, and would crash the interpreter's exit
+    (see ``io.files.hdf5_files_open_for_writing``). The temporary files and the lock are
+    released by now."""
+    from .io.files import hdf5_files_open_for_writing
 
-    if hdf5_files_open():
+    if hdf5_files_open_for_writing():
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

@@ -120,6 +120,8 @@ _OPERATIONS = {
     "iterdir": "list", "scandir": "list", "walk": "list", "glob": "list", "rglob": "list",
     "stat": "look up", "copy": "copy", "copy2": "copy", "copyfile": "copy", "copytree": "copy",
 }
+_OWN_VERBS = {"open": "open", "read": "read", "load": "read", "write": "write",
+              "save": "write", "remove": "remove", "list": "list"}
 _WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 _PACKAGE_DIR = str(Path(__file__).resolve().parent)
 _H5_NAME = re.compile(r"\b(?:file)?name = '([^']*)'")
@@ -134,12 +136,17 @@ def note_output(err: OSError, final: Path, tmp: Path) -> None:
 
 
 def _operation(err: OSError) -> str | None:
-    """The operation named by the innermost library frame of the traceback, if one is known."""
+    """The operation named by the innermost frame of the traceback that tells one: a library
+    function of _OPERATIONS, or one of this package named after its verb (``open_h5``,
+    ``read_model``, ``write_json``)."""
     tb: TracebackType | None = err.__traceback__
     found = None
     while tb is not None:
         code = tb.tb_frame.f_code
-        if not code.co_filename.startswith(_PACKAGE_DIR) and code.co_name in _OPERATIONS:
+        if code.co_filename.startswith(_PACKAGE_DIR):
+            verb = code.co_name.lstrip("_").split("_", 1)[0]
+            found = _OWN_VERBS.get(verb, found) if "_" in code.co_name.lstrip("_") else found
+        elif code.co_name in _OPERATIONS:
             found = _OPERATIONS[code.co_name]
         tb = tb.tb_next
     return found
@@ -182,7 +189,8 @@ def describe_os_error(err: OSError) -> str:
     path, writing = _path(err)
     code = err.errno
     operation = _operation(err)
-    if operation is None or (writing and operation in ("open", "create")):
+    if operation is None or (writing and operation != "create the folder"):
+        # an output's temporary opened, written or renamed: to the user, the output written
         operation = ("write" if writing or code in _WRITE_ERRNOS else
                      "rename" if err.filename2 else "access")
     cause, advice = _CAUSES.get(code, ("", "")) if code is not None else ("", "")

@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import h5py
+import numpy as np
 import pytest
 
 from sfm_cli.options import Options
@@ -61,3 +63,42 @@ def detect_images(ws: Workspace, images: Path, opts: Options, progress: Any = No
                   ) -> dict[str, Any]:
     """`sfm detect IMAGES` in-process."""
     return detect.run(ws, opts, StageContext(images=images, progress=progress))
+
+
+def same_pair(a: Any, b: Any) -> bool:
+    """Whether two PairMatches are equal in every field (NaN equal to NaN)."""
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray) or isinstance(x, float):
+            if not np.array_equal(x, y, equal_nan=True):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def h5_contents(path: Path) -> dict[str, Any]:
+    """Every attribute and dataset of an HDF5 file, by name, as Python values and arrays."""
+    out: dict[str, Any] = {}
+    with h5py.File(path, "r") as f:
+        out.update({f"@{k}": f.attrs[k] for k in f.attrs})
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj.asstr()[()] if h5py.check_string_dtype(obj.dtype) else obj[()]
+            out.update({f"{name}@{k}": obj.attrs[k] for k in obj.attrs})
+
+        f.visititems(visit)
+    return out
+
+
+def h5_differences(a: Path, b: Path) -> list[str]:
+    """The names whose values differ between two HDF5 files (empty: the same content)."""
+    ca, cb = h5_contents(a), h5_contents(b)
+    differ = sorted(set(ca) ^ set(cb))
+    for name in set(ca) & set(cb):
+        x, y = np.asarray(ca[name]), np.asarray(cb[name])
+        nan = x.dtype.kind == "f" and y.dtype.kind == "f"
+        if x.shape != y.shape or not np.array_equal(x, y, equal_nan=nan):
+            differ.append(name)
+    return differ

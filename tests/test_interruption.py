@@ -1,5 +1,6 @@
-"""Interrupted stages leave nothing a later stage would trust, an interrupted detect resumes
-from its checkpoint, and a fixed seed (and any number of jobs) gives byte-identical models."""
+"""Interrupted stages (Ctrl-C, SIGTERM, SIGKILL) leave nothing a later stage would trust, an
+interrupted detect or match resumes from its checkpoints, and a fixed seed (and any number of
+jobs) gives byte-identical models."""
 
 import json
 import shutil
@@ -10,13 +11,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, SAMPLE, copy_workspace, detect_images, sfm, sfm_command
+from conftest import (
+    ROOT,
+    SAMPLE,
+    copy_workspace,
+    detect_images,
+    h5_differences,
+    same_pair,
+    sfm,
+    sfm_command,
+)
 
+from sfm_cli.errors import Terminated
 from sfm_cli.features.sift import detection_options
 from sfm_cli.io.features import checkpoint_key, read_features
 from sfm_cli.io.images import file_hash
+from sfm_cli.io.matches import MatchFile, read_matches
 from sfm_cli.options import Options
-from sfm_cli.stages import detect
+from sfm_cli.stages import detect, match
 from sfm_cli.workspace import Workspace
 
 RUN = ["run", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt", "-q"]
@@ -106,13 +118,13 @@ def checkpoint_files(ws: Path) -> list[Path]:
     return sorted(Workspace(ws).detect_checkpoint_dir.glob("*.npz"))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])  # SIGTERM: see match's
 def test_interrupted_detect_resumes_from_its_checkpoint(tmp_path, reference, sig):
     ws = tmp_path / "ws"
     # Two workers whatever the machine, so that the ten images take a few seconds and the
     # signal lands while detection is under way; the checkpoint does not depend on jobs.
     code = interrupt([*RUN, "--jobs", "2"], ws, sig, lambda: len(checkpoint_files(ws)) >= 2)
-    assert code != 0
+    assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL)
     assert not (ws / "features.h5").exists(), "detect finished before it was interrupted"
     done = len(checkpoint_files(ws))
     assert 2 <= done < NUM_IMAGES
@@ -178,3 +190,76 @@ def test_damaged_checkpoint_files_are_detected_again(tmp_path, monkeypatch):
         assert np.array_equal(im.colors, other.colors)
         assert (im.width, im.height, im.camera_id) == (other.width, other.height,
                                                          other.camera_id)
+
+
+# --- match ---------------------------------------------------------------------------------------
+def match_checkpoint_pairs(ws: Path) -> int:
+    """The pairs in the match checkpoints of ``ws`` (0 while a batch is being written)."""
+    total = 0
+    for path in Workspace(ws).match_checkpoint_dir.glob("*.h5"):
+        with MatchFile(path) as mf:
+            total += len(mf)
+    return total
+
+
+def test_sigterm_during_match_keeps_finished_pairs_and_the_rerun_matches_the_rest(
+        tmp_path, sample_ws):
+    """SIGTERM (a scheduler's time limit) during `sfm match`: exit 143, no temporary files,
+    the finished pairs kept and reported by doctor; the next run matches only the others and
+    writes the matches.h5 of an uninterrupted run."""
+    ws = copy_workspace(sample_ws, tmp_path / "ws")
+    (ws / "matches.h5").unlink()
+    checkpoints = Workspace(ws).match_checkpoint_dir
+    # One job, so that the 45 pairs take a few seconds and a batch is saved (every second)
+    # before the end.
+    code = interrupt(["match", "--jobs", "1", "-q"], ws, signal.SIGTERM,
+                     lambda: any(checkpoints.glob("*.h5")))
+    assert code == 143
+    assert not (ws / "matches.h5").exists()
+    assert not list(ws.rglob(".tmp-*")), "SIGTERM cleans up its temporary files"
+    done = match_checkpoint_pairs(ws)
+    assert 0 < done < 45
+    doctor = sfm("doctor", "-w", ws)
+    assert any(line.startswith("note") and "checkpoints/match/" in line and "resumes" in line
+               for line in doctor.stdout.splitlines()), doctor.stdout
+    sfm("match", "-w", ws, "-q", code=0)
+    counts = json.loads((ws / "reports" / "match.json").read_text())["counts"]
+    assert counts["pairs_resumed"] == done and counts["pairs_computed"] == 45 - done
+    assert not (ws / "checkpoints").exists(), "the checkpoints go once matches.h5 is written"
+    assert h5_differences(ws / "matches.h5", sample_ws / "matches.h5") == []
+
+
+def test_match_interrupted_after_n_pairs_resumes_exactly_those(tmp_path, sample_ws,
+                                                              monkeypatch):
+    """In this process: interrupted at the 13th computed pair with batches of 5, 10 pairs are
+    kept; a damaged batch is ignored (its pairs matched again), the others are resumed."""
+    ws = Workspace(copy_workspace(sample_ws, tmp_path / "ws"))
+    ws.matches_path.unlink()
+    opts = Options()
+    opts.match.pairs, opts.match.overlap, opts.match.jobs = "sequential", 3, 1  # 24 pairs
+    monkeypatch.setattr(match, "CHECKPOINT_PAIRS", 5)
+    monkeypatch.setattr(match, "CHECKPOINT_SECONDS", 1e9)
+    real_run, calls = match._PairWorker.run, []
+
+    def run_then_terminate(self, task):
+        calls.append(task)
+        if len(calls) == 13:
+            raise Terminated("signal SIGTERM")
+        return real_run(self, task)
+
+    monkeypatch.setattr(match._PairWorker, "run", run_then_terminate)
+    with pytest.raises(Terminated):
+        match.run(ws, opts)
+    monkeypatch.setattr(match._PairWorker, "run", real_run)
+    assert not ws.matches_path.exists() and not list(ws.root.rglob(".tmp-*"))
+    batches = sorted(ws.match_checkpoint_dir.glob("*.h5"))
+    assert len(batches) == 2 and match_checkpoint_pairs(ws.root) == 10
+    data = batches[0].read_bytes()
+    batches[0].write_bytes(data[: len(data) // 2])  # truncated: its 5 pairs are redone
+    report = match.run(ws, opts)
+    assert report["counts"]["pairs_resumed"] == 5
+    assert report["counts"]["pairs_computed"] == 24 - 5
+    ours, reference = read_matches(ws.matches_path), read_matches(sample_ws / "matches.h5")
+    assert len(ours) == 24
+    for names, pm in ours.items():
+        assert same_pair(pm, reference[names]), names

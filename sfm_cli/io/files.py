@@ -110,15 +110,17 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
         tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
-def hdf5_files_open() -> int:
-    """How many HDF5 files this process still has open (0 when h5py was never imported).
+def hdf5_files_open_for_writing() -> int:
+    """How many HDF5 files this process still has open for writing (0 when h5py was never
+    imported).
 
     After a write of an HDF5 file failed (a full disk), the library keeps the file open, and
     closing it, then or when the interpreter exits, crashes the process (SIGSEGV, HDF5 1.14).
-    A process that leaves on such an error checks this and exits with ``os._exit``, which
-    skips the library's own clean-up; nothing is lost, since it wrote only temporary files.
+    A command that leaves on an OS error checks this and exits with ``os._exit``, which skips
+    the library's own clean-up; nothing is lost, since it wrote only temporary files.
     """
     h5py = sys.modules.get("h5py")
     if h5py is None:
         return 0
-    return len(h5py.h5f.get_obj_ids(types=h5py.h5f.OBJ_FILE))
+    files = h5py.h5f.get_obj_ids(types=h5py.h5f.OBJ_FILE)
+    return sum(1 for f in files if f.get_intent() & h5py.h5f.ACC_RDWR)

@@ -10,11 +10,11 @@ largest, with colours sampled from the images at detection).
 
 from __future__ import annotations
 
-import shutil
 from typing import Any
 
 from ..errors import SfmError
 from ..io.colmap_model import read_model, write_model
+from ..io.files import atomic_path
 from ..io.ply import write_ply
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
@@ -51,11 +51,14 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
                        else None,
                        "passes": final.passes, "principal_points": final.principal_points})
     with timer("write"):
-        if output_root.exists():
-            shutil.rmtree(output_root)
-        for k, rec in enumerate(recs):
-            write_model(rec, output_root / str(k), text=ctx.text)
+        # points.ply first, then the folder of models in one rename: an interrupted write
+        # leaves the previous models whole (and older than their inputs: redone), never some
+        # of the new ones beside the previous run's others.
         write_ply(ply, recs[0].xyz, recs[0].rgb)
+        with atomic_path(output_root) as tmp:
+            tmp.mkdir()
+            for k, rec in enumerate(recs):
+                write_model(rec, tmp / str(k), text=ctx.text)
     report = {"timings": timer.seconds, "counts": {"models": len(recs)}, "models": models,
               "output": str(output_root), "ply": str(ply), "options": opts.as_dict()}
     ws.write_report("bundle_adjust", report)

@@ -8,11 +8,11 @@ model, further models ``1/``, ``2/``, ... seeded with the bootstrap and triangul
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any
 
 from ..io.colmap_model import read_model, write_model
+from ..io.files import atomic_path
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..sfm.incremental_pipeline import load_model, reconstruct_all
@@ -31,13 +31,14 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         mapper = load_model(graph, opts, rec_in)
     with timer("register"):
         result = reconstruct_all(mapper, opts, lambda _: task.advance())
-    with timer("write"):
-        if output_root.exists():
-            shutil.rmtree(output_root)
+    # The folder of models replaced in one rename: an interrupted write never leaves some of
+    # the models beside the previous run's others.
+    with timer("write"), atomic_path(output_root) as tmp:
+        tmp.mkdir()
         models = []
         for k, m in enumerate(result.mappers):
             rec = m.to_reconstruction()
-            write_model(rec, output_root / str(k), text=ctx.text)
+            write_model(rec, tmp / str(k), text=ctx.text)
             models.append({"images": len(rec.images), "points": rec.num_points,
                            "observations": rec.num_observations,
                            "initial_pair": list(m.stats.initial_pair or ()),
