@@ -216,8 +216,8 @@ def _try_body_lock(fd: int, root: Path, me: Holder) -> bool:
     if previous is not None and previous.pid != me.pid and previous.alive() is not False:
         return False
     if previous is not None and previous.pid != me.pid:
-        log.warning("%s: taking over the stale lock of %s (no longer running)", root,
-                    previous.describe())
+        log.warning("%s: taking over the stale lock of %s, which is no longer running (its "
+                    "PID is free or another program's)", root, previous.describe())
     _write_body(fd, me)
     return True
 

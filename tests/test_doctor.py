@@ -2,6 +2,7 @@
 time; each time the exit code, the file named and the stage to re-run."""
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -124,17 +125,37 @@ def test_wrong_format_version(ws, target):
     assert verdict.startswith(f"re-run: sfm {stage} ")
 
 
-def test_leftover_temporary_files_are_harmless(ws):
-    (ws / ".tmp-matches.h5-4242424").write_bytes(b"half written")
+def test_leftovers_are_to_clean_and_doctor_clean_removes_them(ws):
+    (ws / ".tmp-matches.h5-4242424").write_bytes(b"half written")  # no such PID is running
     (ws / "stages" / ".tmp-bootstrap-4242424").mkdir()
     (ws / "stages" / ".tmp-bootstrap-4242424" / "cameras.bin").write_bytes(b"x")
+    stale = ws / "checkpoints" / "match"  # older than matches.h5: a run ended in between
+    stale.mkdir(parents=True)
+    (stale / "a.h5").write_bytes(b"x")
+    os.utime(stale / "a.h5", (1e9, 1e9))
+    resumable = ws / "checkpoints" / "detect"  # newer than features.h5: the next run's
+    resumable.mkdir()
+    (resumable / "b.npz").write_bytes(b"x")
     code, lines, verdict = doctor(ws)
     assert code == 0, lines
-    assert verdict == "workspace is consistent"
-    leftovers = [line for line in lines if line.startswith("note") and "leftover" in line]
-    assert any(".tmp-matches.h5-4242424" in line for line in leftovers)
-    assert any("stages/.tmp-bootstrap-4242424/" in line for line in leftovers)
-    assert not any("cameras.bin" in line for line in leftovers)  # not inside a leftover
+    assert verdict == (f"workspace is consistent, with 3 leftover(s) to clean: sfm doctor "
+                       f"--clean -w {ws}")
+    to_clean = [line for line in lines if line.startswith("clean") and "leftover" in line]
+    assert any(".tmp-matches.h5-4242424" in line for line in to_clean)
+    assert any("stages/.tmp-bootstrap-4242424/" in line for line in to_clean)
+    assert any("checkpoints/match/" in line and "older than matches.h5" in line
+               for line in to_clean)
+    assert not any("cameras.bin" in line for line in lines)  # not inside a leftover
+    assert any(line.startswith("note") and "checkpoints/detect/" in line and "resumes" in line
+               for line in lines)
+
+    proc = sfm("doctor", "--clean", "-w", ws, code=0)
+    assert sorted(line.split()[1] for line in proc.stderr.splitlines()) == sorted(
+        str(p) for p in (ws / ".tmp-matches.h5-4242424", ws / "stages" /
+                         ".tmp-bootstrap-4242424", stale))
+    assert proc.stdout.strip().splitlines()[-1] == "workspace is consistent"
+    assert not (ws / ".tmp-matches.h5-4242424").exists() and not stale.exists()
+    assert (resumable / "b.npz").exists()  # kept for the next run to resume from
 
 
 def test_missing_workspace(tmp_path):
