@@ -14,6 +14,7 @@ import contextlib
 import multiprocessing
 import os
 import shutil
+import signal
 import time
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -95,7 +96,18 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
     the usual ``if __name__ == "__main__":`` guard)."""
     if threads:
         return ThreadPoolExecutor(max_workers=jobs)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_leave_interrupts_to_the_parent)
+
+
+def _leave_interrupts_to_the_parent() -> None:
+    """In a worker process: ignore SIGINT and SIGTERM, which a terminal's Ctrl-C and a batch
+    scheduler send to every process of the job. The parent handles them (cancels the queued
+    tasks, waits for the running ones, removes its temporary files); a worker killed by them
+    instead would break the pool under it. A worker whose parent is gone exits by itself (its
+    task queue closes)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 # --- checkpoints ------------------------------------------------------------------------------
