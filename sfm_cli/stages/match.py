@@ -88,7 +88,8 @@ VERIFIER_VERSION = 2
 # Finished pairs are saved in a batch of checkpoints when CHECKPOINT_PAIRS wait, or when
 # CHECKPOINT_SECONDS and CHECKPOINT_SHARE of the stage's time so far have passed since the
 # last batch: an interrupt loses at most that much work, a long run writes ~20 + 20 ln(T /
-# 20 s) files (a few hundred over days), each with the per-file cost of HDF5 (~5 ms).
+# 20 s) files (a few hundred over days). On sample_data (45 pairs, 7 s) the batches cost 2%
+# of the stage (~20 ms each, mostly HDF5's per-file cost), less on longer runs.
 CHECKPOINT_PAIRS = 2000
 CHECKPOINT_SECONDS = 1.0
 CHECKPOINT_SHARE = 0.05
