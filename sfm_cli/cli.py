@@ -33,6 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import __version__  # noqa: E402
+from .commands import EXPORT_FORMATS  # noqa: E402
 from .errors import SfmError  # noqa: E402
 from .options import SECTIONS, Options, load_config, save_config  # noqa: E402
 from .stages.common import StageContext  # noqa: E402
@@ -230,10 +231,11 @@ def _info(ws: Workspace, model: Path | None, **_: Any) -> None:
     info.print_table(info.run(ws, model), Console())
 
 
-def _export(ws: Workspace, model: Path | None, format: str, output: Path, **_: Any) -> None:
+def _export(ws: Workspace, model: Path | None, format: str, output: Path,
+            images: Path | None, **_: Any) -> None:
     from .commands import export
 
-    export.run(ws, model, format, output)
+    export.run(ws, model, format, output, images)
     console.print(f"wrote {output}")
 
 
@@ -280,9 +282,51 @@ _command("view", _view, [_MODEL],
          "Open an interactive open3d window with the points and camera frusta (needs a "
          "display and the `viewer` extra).")
 _command("export", _export,
-         [_MODEL, _option("format", str, ..., "--format", help="colmap-text, colmap-bin or ply"),
-          _option("output", Path, ..., "-o", "--output", help="path to write")],
-         "Convert the final model: COLMAP text or binary, or PLY points.")
+         [_MODEL, _option("format", str, ..., "--format", help=", ".join(EXPORT_FORMATS)),
+          _option("output", Path, ..., "-o", "--output", help="path to write"),
+          _path_param("images", "nerfstudio: the image folder to copy from (default: the one "
+                                "`sfm detect` recorded)")],
+         "Convert the final model: COLMAP text or binary, PLY points, nerfstudio's "
+         "transforms.json, Bundler, NVM, or a COLMAP database.db of the features and matches.")
+
+
+# --- into the tools people use next -----------------------------------------------------------
+def _undistort(ws: Workspace, model: Path | None, output: Path, images: Path | None,
+               max_image_size: int, blank_pixels: float, **_: Any) -> dict[str, Any]:
+    from .commands import undistort
+    from .geometry.undistortion import UndistortOptions
+
+    report = undistort.run(ws, output, model, UndistortOptions(
+        blank_pixels=blank_pixels, max_image_size=max_image_size), images)
+    console.print(f"wrote {output}/images, {output}/sparse (and sparse/0), {output}/stereo")
+    return report
+
+
+def _import(ws: Workspace, colmap_db: Path, images: Path | None, **_: Any) -> dict[str, Any]:
+    from .commands import import_colmap
+
+    return import_colmap.run(ws, colmap_db, images)
+
+
+_IMAGES_OPTION = _path_param("images", "the image folder (default: the one `sfm detect` "
+                                       "recorded)")
+_command("undistort", _undistort,
+         [_MODEL, _option("output", Path, ..., "-o", "--output",
+                          help="the dense workspace to write"), _IMAGES_OPTION,
+          _option("max_image_size", int, -1, "--max-image-size",
+                  help="largest side of the undistorted images (-1: no limit)"),
+          _option("blank_pixels", float, 0.0, "--blank-pixels",
+                  help="0: crop to the valid region (no black border); 1: keep every pixel")],
+         "Undistort the images to PINHOLE cameras in COLMAP's dense workspace layout "
+         "(OUT/images, OUT/sparse and OUT/sparse/0, OUT/stereo): for COLMAP's MVS, OpenMVS "
+         "and Gaussian splatting.")
+_command("import", _import,
+         [_path_param("colmap_db", "a COLMAP database.db to take the features and the verified "
+                                   "matches from", required=True),
+          _path_param("images", "the image folder (optional: content hashes and keypoint "
+                                "colours)")],
+         "Keypoints, descriptors and verified matches from a COLMAP database into WS/features.h5 "
+         "and WS/matches.h5, for `sfm bootstrap` and the stages after it.")
 
 
 # --- against pycolmap and ground truth --------------------------------------------------------

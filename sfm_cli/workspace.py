@@ -121,6 +121,24 @@ class Workspace:
         raise SfmError(f"{self.sparse_dir(0)} does not exist: run `sfm run` or "
                        "`sfm bundle-adjust`")
 
+    def image_folder(self, override: Path | None = None) -> Path:
+        """The image folder of the run (``override`` if given, else the one `sfm detect`
+        recorded in its report), which must still exist: the commands that write images
+        (`sfm undistort`, `sfm export --format nerfstudio`) read the originals."""
+        if override is not None:
+            folder, origin = Path(override), "given with --images"
+        else:
+            report = self.read_report("detect") or {}
+            if not report.get("images_dir"):
+                raise SfmError(f"{self.report_path('detect')} records no image folder: pass "
+                               "--images DIR")
+            folder = Path(report["images_dir"])
+            origin = f"recorded in {self.report_path('detect')}"
+        if not folder.is_dir():
+            raise SfmError(f"{folder}: the image folder ({origin}) does not exist: the images "
+                           "were moved or deleted; pass --images DIR")
+        return folder
+
     def require(self, path: Path, producer: str) -> Path:
         """Return ``path`` if it exists, else raise an error naming the stage that makes it.
 
