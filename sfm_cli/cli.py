@@ -321,8 +321,8 @@ _command("undistort", _undistort,
          "(OUT/images, OUT/sparse and OUT/sparse/0, OUT/stereo): for COLMAP's MVS, OpenMVS "
          "and Gaussian splatting.")
 _command("import", _import,
-         [_path_param("colmap_db", "a COLMAP database.db to take the features and the verified "
-                                   "matches from", required=True),
+         [_option("colmap_db", Path, ..., "--colmap-db",
+                  help="a COLMAP database.db to take the features and verified matches from"),
           _path_param("images", "the image folder (optional: content hashes and keypoint "
                                 "colours)")],
          "Keypoints, descriptors and verified matches from a COLMAP database into WS/features.h5 "

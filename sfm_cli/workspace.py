@@ -122,18 +122,20 @@ class Workspace:
                        "`sfm bundle-adjust`")
 
     def image_folder(self, override: Path | None = None) -> Path:
-        """The image folder of the run (``override`` if given, else the one `sfm detect`
-        recorded in its report), which must still exist: the commands that write images
+        """The image folder of the run (``override`` if given, else the one `sfm detect` or
+        `sfm import` recorded in its report), which must still exist: the commands that write images
         (`sfm undistort`, `sfm export --format nerfstudio`) read the originals."""
         if override is not None:
             folder, origin = Path(override), "given with --images"
         else:
-            report = self.read_report("detect") or {}
-            if not report.get("images_dir"):
+            # `sfm detect` records the folder, `sfm import --images` too.
+            stage = next((s for s in ("detect", "import")
+                          if (self.read_report(s) or {}).get("images_dir")), None)
+            if stage is None:
                 raise SfmError(f"{self.report_path('detect')} records no image folder: pass "
                                "--images DIR")
-            folder = Path(report["images_dir"])
-            origin = f"recorded in {self.report_path('detect')}"
+            folder = Path(self.read_report(stage)["images_dir"])
+            origin = f"recorded in {self.report_path(stage)}"
         if not folder.is_dir():
             raise SfmError(f"{folder}: the image folder ({origin}) does not exist: the images "
                            "were moved or deleted; pass --images DIR")
