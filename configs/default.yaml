@@ -1,6 +1,9 @@
 # Every option of sfm-cli with its default. Pass a file like this one with
 # --config FILE (any subset of it); command-line flags override the file.
 
+pipeline:
+  tracker: sift  # what `sfm run` makes features.h5 and matches.h5 with: sift (detect + match) or klt (track: corners tracked frame to frame)
+
 camera:
   camera_model: SIMPLE_RADIAL  # COLMAP camera model of the cameras
   camera_params: ''  # known intrinsics, comma-separated in COLMAP's order
@@ -25,6 +28,25 @@ match:
   confidence: 0.9999  # RANSAC confidence
   min_inliers: 15  # pairs with fewer verified inliers are dropped
   jobs: 0  # worker threads for matching and verification (0: the number of cores)
+
+frames:
+  fps: 0.0  # video input: take this many frames per second of video (0: see num_frames)
+  num_frames: 0  # video input: take this many frames, evenly spaced (0 with fps 0: every frame)
+  max_blur: 0.5  # video input: drop a frame whose sharpness (variance of the Laplacian) is more than this fraction below the median of its 2 neighbours on each side (1: keep all)
+
+track:
+  max_corners: 2000  # klt: corners tracked at most per frame
+  grid_cells: 8  # klt: new corners are spread over a grid of N x N cells
+  corner_quality: 0.01  # klt: Shi-Tomasi quality level (of the best corner)
+  corner_distance: 10.0  # klt: minimum distance between corners (px)
+  flow_window: 21  # klt: Lucas-Kanade window side (px)
+  flow_levels: 3  # klt: pyramid levels above the image
+  max_fb_error: 1.0  # klt: forward-backward check, largest distance (px)
+  max_track_error: 1.5  # klt: RANSAC threshold of each frame pair (px)
+  keyframe_parallax: 20.0  # klt: a new keyframe once the median displacement since the last one reaches this (px)
+  keyframe_tracked: 0.7  # klt: or once fewer than this fraction of the last keyframe's tracks survive
+  keyframe_window: 10  # klt: match each keyframe with the next N keyframes
+  descriptor_size: 12.0  # klt: keypoint size of the RootSIFT descriptors (px)
 
 mapper:
   seed: 0  # random seed of every RANSAC, so that a run is reproducible

@@ -86,6 +86,9 @@ def _flag(name: str, flag: str, help: str) -> inspect.Parameter:
 
 
 _IMAGES = _path_param("images", "the image folder (searched recursively)", argument=True)
+_IMAGES_OR_VIDEO = _path_param("images", "the image folder (searched recursively, the frames of "
+                                         "a sequence in name order), or a video file",
+                               argument=True)
 _TEXT = _flag("text", "--text", "write COLMAP's text format")
 _JSON = _flag("as_json", "--json", "print the result as JSON on stdout")
 _MODEL = _path_param("model", "model folder (default WS/sparse/0)")
@@ -124,16 +127,18 @@ def make_progress(quiet: bool) -> Progress:
 
 
 def _command(name: str, body: Callable[..., dict[str, Any] | None],
-             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = ()) -> None:
+             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = (),
+             workspace: bool = True) -> None:
     """Register a command whose signature is ``extra`` + common flags + option flags. ``body``
-    gets the workspace, the options (None without sections) and every parameter by name."""
+    gets the workspace (None for a command without ``-w``), the options (None without
+    sections) and every parameter by name."""
 
     def wrapper(**kwargs: Any) -> None:
         _setup_logging(kwargs["quiet"], kwargs["verbose"])
-        ws = Workspace(kwargs["workspace"])
+        ws = Workspace(kwargs["workspace"]) if workspace else None
         try:
             opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
-            if opts is not None:
+            if opts is not None and ws is not None:
                 ws.root.mkdir(parents=True, exist_ok=True)
                 save_config(opts, ws.config_path)
             start = time.perf_counter()
@@ -149,7 +154,8 @@ def _command(name: str, body: Callable[..., dict[str, Any] | None],
                           "not written; run the command again to resume")
             raise typer.Exit(130) from None
 
-    params = extra + _COMMON + _flag_parameters(sections)
+    common = _COMMON if workspace else _COMMON[1:]
+    params = extra + common + _flag_parameters(sections)
     wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     wrapper.__doc__ = help
     app.command(name, help=help)(wrapper)
@@ -176,7 +182,8 @@ def _print_summary(name: str, report: dict[str, Any], seconds: float) -> None:
 
 # --- the stages, from the stage table ---------------------------------------------------------
 def _stage_parameters(stage: Stage) -> list[inspect.Parameter]:
-    params = [_IMAGES] if stage.reads_images else []
+    params = [_IMAGES_OR_VIDEO if stage.tracker == "klt" else _IMAGES] if stage.reads_images \
+        else []
     if stage.input_flag:
         params.append(_path_param(stage.input_flag, stage.input_help))
     if stage.output_help:
@@ -218,9 +225,43 @@ def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, qu
 
 
 _command("run", _run,
-         [_IMAGES, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
-         "Run every stage in order, skipping those whose outputs are up to date.",
+         [_IMAGES_OR_VIDEO, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
+         "Run every stage in order, skipping those whose outputs are up to date. A video is "
+         "first cut into frames (WS/frames/, as `sfm frames`); --tracker klt tracks them "
+         "(`sfm track`) instead of detect and match.",
          list(SECTIONS))
+
+
+def _frames(opts: Options, video: Path, output: Path, **_: Any) -> dict[str, Any]:
+    from .stages import frames
+
+    return frames.run(video, output, opts.frames)
+
+
+_command("frames", _frames,
+         [_path_param("video", "the video file", argument=True),
+          _option("output", Path, ..., "-o", "--output", help="folder to write the frames to")],
+         "Write the frames of a video as numbered PNG images (<frame index>.png), every frame "
+         "or --fps / --num-frames of them chosen by index, blurred ones dropped (--max-blur).",
+         ["frames"], workspace=False)
+
+
+def _factorize(ws: Workspace, opts: Options, frames: str, output: Path, text: bool,
+               **_: Any) -> dict[str, Any]:
+    from .commands import factorize
+
+    return factorize.run(ws, opts, frames, output, text=text)
+
+
+_command("factorize", _factorize,
+         [_option("frames", str, "", "--frames",
+                  help="A:B: the images A..B-1 of features.h5 in name order (default: from the "
+                       "first, as many as share enough complete tracks)"),
+          _option("output", Path, ..., "-o", "--output", help="model folder to write"), _TEXT],
+         "Tomasi-Kanade factorization of the tracks seen in every image of a window, upgraded "
+         "to the perspective camera by bundle adjustment: a COLMAP model that `sfm register "
+         "--input MODEL` continues from.",
+         ["bundle_adjust"])
 
 
 # --- inspection -------------------------------------------------------------------------------

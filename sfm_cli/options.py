@@ -109,6 +109,71 @@ class MatchOptions:
 
 
 @dataclass
+class FramesOptions:
+    fps: float = opt(0.0, "video input: take this many frames per second of video (0: see "
+                     "num_frames)")
+    num_frames: int = opt(0, "video input: take this many frames, evenly spaced (0 with fps 0: "
+                          "every frame)")
+    max_blur: float = opt(
+        0.5, "video input: drop a frame whose sharpness (variance of the Laplacian) is more "
+        "than this fraction below the median of its 2 neighbours on each side (1: keep all)")
+
+    def check(self) -> None:
+        if self.fps < 0 or self.num_frames < 0:
+            raise SfmError("fps and num_frames must be >= 0")
+        if self.fps > 0 and self.num_frames > 0:
+            raise SfmError("give --fps or --num-frames, not both")
+        if not 0 <= self.max_blur <= 1:
+            raise SfmError("max_blur must be in [0, 1]")
+
+
+TRACKERS = ("sift", "klt")
+
+
+@dataclass
+class PipelineOptions:
+    tracker: str = opt("sift", "what `sfm run` makes features.h5 and matches.h5 with: sift "
+                       "(detect + match) or klt (track: corners tracked frame to frame)")
+
+    def check(self) -> None:
+        if self.tracker not in TRACKERS:
+            raise SfmError(f"unknown tracker {self.tracker!r}; known: {', '.join(TRACKERS)}")
+
+
+@dataclass
+class TrackOptions:
+    max_corners: int = opt(2000, "klt: corners tracked at most per frame")
+    grid_cells: int = opt(8, "klt: new corners are spread over a grid of N x N cells")
+    corner_quality: float = opt(0.01, "klt: Shi-Tomasi quality level (of the best corner)")
+    corner_distance: float = opt(10.0, "klt: minimum distance between corners (px)")
+    flow_window: int = opt(21, "klt: Lucas-Kanade window side (px)")
+    flow_levels: int = opt(3, "klt: pyramid levels above the image")
+    max_fb_error: float = opt(1.0, "klt: forward-backward check, largest distance (px)")
+    max_track_error: float = opt(1.5, "klt: RANSAC threshold of each frame pair (px)")
+    keyframe_parallax: float = opt(
+        20.0, "klt: a new keyframe once the median displacement since the last one reaches "
+        "this (px)")
+    keyframe_tracked: float = opt(
+        0.7, "klt: or once fewer than this fraction of the last keyframe's tracks survive")
+    keyframe_window: int = opt(10, "klt: match each keyframe with the next N keyframes")
+    descriptor_size: float = opt(12.0, "klt: keypoint size of the RootSIFT descriptors (px)")
+
+    def check(self) -> None:
+        if self.max_corners < 8 or self.grid_cells < 1 or self.flow_window < 5 \
+                or self.flow_levels < 0:
+            raise SfmError("max_corners >= 8, grid_cells >= 1, flow_window >= 5 and "
+                           "flow_levels >= 0 are required")
+        if not 0 < self.corner_quality < 1 or self.corner_distance <= 0:
+            raise SfmError("corner_quality in (0, 1) and corner_distance > 0 are required")
+        if min(self.max_fb_error, self.max_track_error, self.descriptor_size) <= 0 \
+                or self.keyframe_parallax < 0 or not 0 <= self.keyframe_tracked <= 1 \
+                or self.keyframe_window < 1:
+            raise SfmError("max_fb_error, max_track_error, descriptor_size > 0, "
+                           "keyframe_parallax >= 0, keyframe_tracked in [0, 1] and "
+                           "keyframe_window >= 1 are required")
+
+
+@dataclass
 class MapperOptions:
     seed: int = opt(0, "random seed of every RANSAC, so that a run is reproducible")
     max_rotation_error: float = opt(
@@ -165,9 +230,12 @@ class BundleAdjustOptions:
 class Options:
     """Every stage's options, one section per stage (the sections of the YAML files)."""
 
+    pipeline: PipelineOptions = field(default_factory=PipelineOptions)
     camera: CameraOptions = field(default_factory=CameraOptions)
     detect: DetectOptions = field(default_factory=DetectOptions)
     match: MatchOptions = field(default_factory=MatchOptions)
+    frames: FramesOptions = field(default_factory=FramesOptions)
+    track: TrackOptions = field(default_factory=TrackOptions)
     mapper: MapperOptions = field(default_factory=MapperOptions)
     bundle_adjust: BundleAdjustOptions = field(default_factory=BundleAdjustOptions)
 

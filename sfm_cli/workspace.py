@@ -29,6 +29,11 @@ class Workspace:
 
     # --- the layout ---------------------------------------------------------------------
     @property
+    def frames_dir(self) -> Path:
+        """The frames of a video given as the images (`sfm run VIDEO`, `sfm track VIDEO`)."""
+        return self.root / "frames"
+
+    @property
     def features_path(self) -> Path:
         return self.root / "features.h5"
 

@@ -8,9 +8,11 @@
 
 Registered / total ground-truth images; after a robust similarity alignment of the camera
 centres (``sfm_cli.evaluation.metrics.evaluate_poses``), rotation and camera-centre errors (median,
-mean, max and per image, centres in ground-truth units) and the relative-pose AUC at 1, 3, 5
-and 10 degrees (unregistered images count as failures). ``--model`` evaluates any model, e.g.
-the reference ``WS/reference/sparse/0``, with the same code. Writes ``WS/evaluation.json``
+mean, max and per image, centres in ground-truth units), the trajectory error (the RMS of the
+centre errors, absolute and relative to the length of the ground-truth path) and the
+relative-pose AUC at 1, 3, 5 and 10 degrees (unregistered images count as failures).
+``--model`` evaluates any model, e.g. the reference ``WS/reference/sparse/0``, with the same
+code. Writes ``WS/evaluation.json``
 (or ``--output``; non-finite numbers as null). A ground truth that names images the workspace
 does not have (not in ``features.h5``, or not in the model when there is none) is an error.
 """
@@ -55,6 +57,7 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
         from ..io.features import read_image_names
 
         known, where = set(read_image_names(ws.features_path)), ws.features_path
+        known |= _tracked_frames(ws)
     else:
         known, where = set(est), model_path
     missing = sorted(set(truth) - known)
@@ -71,6 +74,20 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     return result
 
 
+def _tracked_frames(ws: Workspace) -> set[str]:
+    """The frames `sfm track` read, keyframes or not, when it made the workspace's
+    features.h5 (only keyframes are in it; the others are unregistered, not unknown)."""
+    from ..io.features import FeatureFile
+
+    try:
+        report = ws.read_report("track") or {}
+        with FeatureFile(ws.features_path) as ff:
+            made_by_track = bool(report) and report.get("features_hash") == ff.features_hash
+    except SfmError:
+        return set()
+    return set(report.get("frames", [])) if made_by_track else set()
+
+
 def print_table(result: dict[str, Any], console: Console) -> None:
     def f(v: float, spec: str) -> str:
         return "-" if v is None or not math.isfinite(v) else format(v, spec)
@@ -85,6 +102,10 @@ def print_table(result: dict[str, Any], console: Console) -> None:
     for key, label, spec in (("rotation_error_deg", "rotation error (deg)", ".4f"),
                              ("center_error", "centre error (gt units)", ".4g")):
         table.add_row(label, *(f(result[key][s], spec) for s in ("median", "mean", "max")))
+    traj = result.get("trajectory_error", {})
+    if traj.get("rmse") is not None and math.isfinite(traj["rmse"]):
+        table.add_row("trajectory error (gt units)", f"rmse {traj['rmse']:.4g}",
+                      f"{100 * traj['relative_to_path_length']:.3g} % of the path", "")
     table.add_row("AUC @ " + " / ".join(f"{t}" for t in AUC_THRESHOLDS) + " deg",
                   " / ".join(f"{result['auc'][str(t)]:.1f}" for t in AUC_THRESHOLDS), "", "")
     if result["unregistered"]:

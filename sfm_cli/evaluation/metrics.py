@@ -84,6 +84,27 @@ def relative_pose_errors(est: Mapping[str, Pose], gt: Mapping[str, Pose]) -> lis
     return errors
 
 
+def path_length(gt: Mapping[str, Sequence[np.ndarray]]) -> float:
+    """The length of the polyline through the gt camera centres in name order (the order of
+    a sequence's frames)."""
+    centres = np.array([-_pose(gt[n])[0].T @ _pose(gt[n])[1] for n in sorted(gt)])
+    return float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum()) if len(centres) > 1 \
+        else 0.0
+
+
+def trajectory_error(center_errors: np.ndarray, gt: Mapping[str, Sequence[np.ndarray]]
+                     ) -> dict[str, float]:
+    """The absolute trajectory error (RMS of the centre errors after the similarity
+    alignment, gt units) and that error relative to the gt path length; NaN without errors
+    or without a path."""
+    length = path_length(gt)
+    if len(center_errors) == 0:
+        return {"rmse": math.nan, "path_length": length, "relative_to_path_length": math.nan}
+    rmse = float(np.sqrt(np.mean(np.square(center_errors))))
+    return {"rmse": rmse, "path_length": length,
+            "relative_to_path_length": rmse / length if length > 0 else math.nan}
+
+
 def evaluate_poses(
     est: Mapping[str, Sequence[np.ndarray]],
     gt: Mapping[str, Sequence[np.ndarray]],
@@ -95,7 +116,9 @@ def evaluate_poses(
     similarity); rotation errors are of ``R_est @ R_align.T`` vs ``R_gt``, centre errors are in
     gt units. Returns num_gt, num_registered, num_inliers, scale, per_image
     ``{name: {"rotation_error_deg", "center_error"}}``, rotation_error_deg and center_error
-    (median/mean/max; NaN if fewer than 3 images are registered) and auc ``{1,3,5,10: %}``.
+    (median/mean/max; NaN if fewer than 3 images are registered), trajectory_error (RMS of the
+    centre errors, absolute and relative to the gt path length: see :func:`trajectory_error`)
+    and auc ``{1,3,5,10: %}``.
     """
     common = sorted(set(est) & set(gt))
     res: dict[str, Any] = {"num_gt": len(gt), "num_registered": len(common), "num_inliers": 0,
@@ -115,5 +138,6 @@ def evaluate_poses(
                             for n, r, c in zip(common, rot_err, ctr_err, strict=True)}
     res["rotation_error_deg"] = error_statistics(rot_err)
     res["center_error"] = error_statistics(ctr_err)
+    res["trajectory_error"] = trajectory_error(ctr_err, gt)
     res["auc"] = pose_auc(relative_pose_errors(est, gt))
     return res

@@ -22,7 +22,8 @@ from ..options import Options
 from ..scene.correspondence_graph import GraphCache
 from ..workspace import Workspace
 from .common import StageContext
-from .registry import STAGES, Stage
+from .frames import images_folder
+from .registry import Stage, pipeline_stages, writes_same
 
 log = logging.getLogger("sfm_cli")
 
@@ -42,8 +43,21 @@ def is_up_to_date(ws: Workspace, stage: Stage, inputs: list[Path], opts: Options
     recorded = {s: v for s, v in report.get("options", {}).items() if s in stage.sections}
     if opts.as_dict(stage.sections) != recorded:
         return False
+    if _overwritten(ws, stage):
+        return False
     newest_input = max((newest_mtime(p) for p in inputs), default=0.0)
     return newest_mtime(output) >= newest_input
+
+
+def _overwritten(ws: Workspace, stage: Stage) -> bool:
+    """Whether a stage that writes the same file ran after ``stage`` (its report is newer):
+    then the output is that stage's, not this one's (detect after track, say)."""
+    mine = ws.report_path(stage.report).stat().st_mtime_ns
+    for other in writes_same(stage):
+        path = ws.report_path(other.report)
+        if path.exists() and path.stat().st_mtime_ns > mine:
+            return True
+    return False
 
 
 def _process_age() -> float | None:
@@ -87,16 +101,18 @@ def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: flo
 
 def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
         ) -> dict[str, Any]:
-    """Every stage of the table in order on the images of ``ctx.images``; ``force`` redoes
-    those that are up to date."""
+    """Every stage of the table in order on the images of ``ctx.images`` (a folder, or a video
+    whose frames are written to ``ws.frames_dir`` first), detect and match or track by
+    ``opts.pipeline.tracker``; ``force`` redoes those that are up to date."""
     started = time.perf_counter()
-    images = Path(ctx.images)
+    images = images_folder(ws, Path(ctx.images), opts)
+    stages = pipeline_stages(opts.pipeline.tracker)
     image_files = [images / name for name in list_images(images)]
     # The mapper stages load one correspondence graph: it is read once for all of them.
     graphs = GraphCache()
     ran, skipped = [], []
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
-    for stage in STAGES:
+    for stage in stages:
         inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
         if not force and is_up_to_date(ws, stage, inputs, opts):
             log.info("%s is up to date: skipped", stage.name)
@@ -130,7 +146,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
                  "coordinate frame): %s", len(models),
                  ", ".join(f"{ws.sparse_dir(k)} ({m['images']} images)"
                            for k, m in enumerate(models)))
-    for stage in STAGES:
+    for stage in stages:
         message = stage.notice(ws, reports[stage.report])
         if message:
             log.warning("%s", message)

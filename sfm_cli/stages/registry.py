@@ -48,6 +48,9 @@ class Stage:
     input_help: str = ""
     output_help: str = ""
     shows_progress: bool = False  # the CLI opens a progress display for it
+    tracker: str = ""            # "sift" or "klt": `sfm run` runs it only with that
+                                 # --tracker (the stages that make features.h5 and matches.h5);
+                                 # "": always
 
     @property
     def report(self) -> str:
@@ -81,10 +84,17 @@ _MAPPER = ("mapper", "bundle_adjust")
 STAGES: tuple[Stage, ...] = (
     Stage("detect", "detect", "features",
           "Detect SIFT features (RootSIFT) in every image: WS/features.h5.",
-          ("camera", "detect"), "features_path", (), reads_images=True, shows_progress=True),
+          ("camera", "detect"), "features_path", (), reads_images=True, shows_progress=True,
+          tracker="sift"),
     Stage("match", "match", "matching",
           "Match features between image pairs and verify them geometrically: WS/matches.h5.",
-          ("match",), "matches_path", ("features_path",), shows_progress=True),
+          ("match",), "matches_path", ("features_path",), shows_progress=True, tracker="sift"),
+    Stage("track", "track", "features",
+          "Track corners through a sequence (frames in name order, or a video) with "
+          "Lucas-Kanade, keep keyframes and verify the keyframe pairs: WS/features.h5 and "
+          "WS/matches.h5, in place of detect and match (`sfm run --tracker klt`).",
+          ("camera", "track"), "features_path", (), extra_outputs=("matches_path",),
+          reads_images=True, shows_progress=True, tracker="klt"),
     Stage("bootstrap", "bootstrap", "mapping",
           "Choose the initial pair and reconstruct it: WS/stages/bootstrap/.",
           _MAPPER, "bootstrap_dir", ("features_path", "matches_path"), models="one",
@@ -116,6 +126,18 @@ BY_NAME = {stage.name: stage for stage in STAGES}
 PHASES = {phase: tuple(s.report for s in STAGES if s.phase == phase)
           for phase in ("features", "matching", "mapping")}
 BY_REPORT = {stage.report: stage for stage in STAGES}
+
+
+def pipeline_stages(tracker: str) -> tuple[Stage, ...]:
+    """The stages `sfm run` runs with ``--tracker tracker``, in order."""
+    return tuple(s for s in STAGES if s.tracker in ("", tracker))
+
+
+def writes_same(stage: Stage) -> tuple[Stage, ...]:
+    """The other stages that write one of ``stage``'s outputs (track and detect both write
+    features.h5): whichever ran last made the file."""
+    mine = {stage.output, *stage.extra_outputs}
+    return tuple(s for s in STAGES if s is not stage and mine & {s.output, *s.extra_outputs})
 
 
 def stages_after(stage: Stage) -> tuple[Stage, ...]:

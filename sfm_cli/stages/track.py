@@ -1,0 +1,256 @@
+"""Stage `track`: the KLT tracker over a sequence -> features.h5 and matches.h5, in place of
+detect and match (`sfm run --tracker klt`).
+
+    report = run(ws, opts, StageContext(images=Path("frames")))   # or a video file
+
+The phases (each a part of the report's ``timings``):
+
+- frames: a video given as the images is written to ``WS/frames/`` first
+  (:func:`sfm_cli.stages.frames.images_folder`); a folder is read as it is, its images in
+  name order being the sequence.
+- hash, decode: content hashes of the frames (features.h5 records them, as detect does) and
+  their decoding.
+- track: :class:`sfm_cli.features.klt.KltTracker`, frame by frame; only keyframes are kept.
+- descriptors: RootSIFT at each keyframe's tracked positions (``cv2.SIFT.compute`` on
+  keypoints of size ``descriptor_size``, upright: orientation 0; on the frame halved), so
+  that a later retrieval or loop closure can match keyframes that no track links.
+- verification: each pair of keyframes at most ``keyframe_window`` keyframes apart whose
+  shared tracks number at least the match stage's ``min_inliers`` is verified as `sfm match`
+  verifies a pair (:func:`sfm_cli.features.verification.verify_pair`, the match stage's
+  default thresholds): its putative matches are the shared tracks, its inliers those E/F/H
+  keeps, with the relative pose and triangulation angle bootstrap reads.
+- write: features.h5 (the keyframes only; keypoints in track order) and matches.h5, in the
+  layouts of detect and match, renamed into place together, so bootstrap, triangulate,
+  register and bundle-adjust read them unchanged. ``detect_options`` of features.h5 are the
+  tracker's options (with ``"tracker": "klt"``), so its features_hash differs from any
+  SIFT run's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import SfmError
+from ..features.klt import RANSAC_CONFIDENCE, RANSAC_ITERATIONS, Keyframe, KltTracker
+from ..features.sift import root_sift
+from ..features.verification import VerifyOptions, verify_pair
+from ..io.features import (
+    FeatureWriter,
+    ImageFeatures,
+    ImageSize,
+    assign_cameras,
+    features_fingerprint,
+)
+from ..io.files import atomic_path
+from ..io.images import file_hash, list_images, read_image
+from ..io.matches import PairMatches, write_matches
+from ..options import MatchOptions, Options, TrackOptions
+from ..workspace import Workspace
+from .common import DEFAULT_CONTEXT, StageContext, Timer, progress_task
+from .frames import images_folder
+from .match import PAIR_SEED, pair_seed
+
+log = logging.getLogger("sfm_cli")
+
+STAGE = "track"
+TIMINGS = ("frames", "list", "hash", "decode", "track", "descriptors", "verification", "write")
+TRACKER = f"klt opencv {cv2.__version__}"
+DESCRIPTOR_SCALE = 0.5  # descriptors are computed on the frame resized by this
+
+
+def klt_options(opts: TrackOptions) -> dict[str, Any]:
+    """The options the keypoints depend on (features.h5's ``detect_options``)."""
+    return {"tracker": "klt", **dataclasses.asdict(opts),
+            "ransac": [RANSAC_CONFIDENCE, RANSAC_ITERATIONS],
+            "descriptor_scale": DESCRIPTOR_SCALE, "detector": TRACKER}
+
+
+def _images_dir(ws: Workspace, opts: Options, ctx: StageContext) -> Path:
+    """The image folder (or the frames of the video) given, or the one of the previous run."""
+    if ctx.images is not None:
+        return images_folder(ws, Path(ctx.images), opts)
+    with contextlib.suppress(OSError, ValueError):
+        report = ws.read_report(STAGE)
+        if report and report.get("images_dir"):
+            return Path(report["images_dir"])
+    raise SfmError("no image folder or video given (and no previous `sfm track` run to take "
+                   "it from)")
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def keyframe_features(keyframe: Keyframe, img: np.ndarray, size: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A keyframe's keypoints (N, 4) in COLMAP's convention, RootSIFT (N, 128) at them and
+    the colours (N, 3) under them."""
+    # On the frame halved, where the keypoint's size is halved too: the same descriptor up
+    # to the resampling (as SIFT computes a keypoint of octave 1), at a quarter of the cost
+    # (a descriptor's cost grows with its window, ~ size^2).
+    gray = cv2.resize(_gray(img), None, fx=DESCRIPTOR_SCALE, fy=DESCRIPTOR_SCALE,
+                      interpolation=cv2.INTER_AREA)
+    scaled = (keyframe.xy + 0.5) * DESCRIPTOR_SCALE - 0.5
+    cv_points = [cv2.KeyPoint(float(x), float(y), size * DESCRIPTOR_SCALE, 0.0)
+                 for x, y in scaled]
+    kept, desc = cv2.SIFT_create().compute(gray, cv_points)
+    if desc is None or len(kept) != len(cv_points):
+        raise SfmError(f"SIFT dropped {len(cv_points) - len(kept or ())} tracked keypoints of "
+                       f"frame {keyframe.frame}")
+    kp = np.zeros((len(cv_points), 4), np.float32)
+    kp[:, :2] = keyframe.xy + 0.5
+    kp[:, 2] = size / 2.0  # OpenCV's size is the diameter, features.h5 holds sigma
+    ix = np.clip(np.floor(kp[:, 0]).astype(np.int64), 0, img.shape[1] - 1)
+    iy = np.clip(np.floor(kp[:, 1]).astype(np.int64), 0, img.shape[0] - 1)
+    colors = img[iy, ix]
+    if colors.ndim == 1:
+        colors = np.repeat(colors[:, None], 3, axis=1)
+    return kp, root_sift(desc), np.ascontiguousarray(colors, np.uint8)
+
+
+def keyframe_pairs(keyframes: list[Keyframe], window: int, min_shared: int
+                   ) -> list[tuple[int, int, np.ndarray]]:
+    """(a, b, putative (L, 2) keypoint indices) of the keyframes at most ``window`` apart
+    that share at least ``min_shared`` tracks."""
+    pairs = []
+    for a in range(len(keyframes)):
+        for b in range(a + 1, min(len(keyframes), a + window + 1)):
+            _, ia, ib = np.intersect1d(keyframes[a].track_ids, keyframes[b].track_ids,
+                                       assume_unique=True, return_indices=True)
+            if len(ia) >= min_shared:
+                pairs.append((a, b, np.column_stack([ia, ib]).astype(np.int32)))
+    return pairs
+
+
+def _pair_key(features_hash: str, name0: str, name1: str) -> str:
+    return hashlib.sha256(json.dumps([features_hash, name0, name1, STAGE]).encode()).hexdigest()
+
+
+def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
+    """Track the frames of ``ctx.images`` (a folder or a video) into ``ws.features_path`` and
+    ``ws.matches_path``."""
+    timer, t_start = Timer(), time.perf_counter()
+    opts.track.check()
+    opts.camera.check()
+    params = klt_options(opts.track)
+    with timer("frames"):
+        images_dir = _images_dir(ws, opts, ctx)
+    with timer("list"):
+        names = list_images(images_dir)
+    if len(names) < 2:
+        raise SfmError(f"{images_dir}: tracking needs at least two frames, found {len(names)}")
+    with timer("hash"):
+        hashes = {n: file_hash(images_dir / n) for n in names}
+    with timer("decode"):
+        first = read_image(images_dir / names[0])
+    h, w = first.shape[:2]
+    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names[:1]], opts.camera)
+    tracker = KltTracker(opts.track, cameras[camera_of[names[0]]])
+    keyframes: list[Keyframe] = []
+    features: list[ImageFeatures] = []
+    bar = progress_task(ctx.progress, "track", len(names))
+    for k, name in enumerate(names):
+        with timer("decode"):
+            img = first if k == 0 else read_image(images_dir / name)
+        if img.shape[:2] != (h, w):
+            raise SfmError(f"{images_dir / name}: {img.shape[1]}x{img.shape[0]}, the frames "
+                           f"before it are {w}x{h}: a sequence has one frame size")
+        with timer("track"):
+            keyframe = tracker.add(_gray(img))
+        if keyframe is not None:
+            with timer("descriptors"):
+                kp, desc, colors = keyframe_features(keyframe, img,
+                                                     opts.track.descriptor_size)
+            keyframes.append(keyframe)
+            features.append(ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc,
+                                          colors))
+        bar.advance()
+    if len(keyframes) < 2:
+        raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
+                       f"frames (the camera hardly moves?): lower --keyframe-parallax")
+    key_names = [f.name for f in features]
+    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in key_names], opts.camera)
+    features_hash = _features_hash(features, params)
+    verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
+    pairs: list[PairMatches] = []
+    with timer("verification"):
+        for a, b, putative in keyframe_pairs(keyframes, opts.track.keyframe_window,
+                                             verify.min_inliers):
+            n0, n1 = key_names[a], key_names[b]
+            pm = verify_pair(features[a].keypoints, features[b].keypoints, putative,
+                             cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
+                             pair_seed(n0, n1, PAIR_SEED), n0, n1)
+            pm.key = _pair_key(features_hash, n0, n1)
+            pairs.append(pm)
+    with timer("write"):
+        # Both files renamed into place one right after the other: a kill leaves either the
+        # old pair of files or the new one, save for the instant between the two renames.
+        with atomic_path(ws.features_path) as f_tmp, atomic_path(ws.matches_path) as m_tmp:
+            with FeatureWriter(f_tmp, params) as writer:
+                for im in features:
+                    writer.add(im)
+                written_hash = writer.finish(cameras, camera_of)
+            write_matches(m_tmp, pairs, params, written_hash, attrs={"pairs_mode": "klt"})
+    report = _report(ws, opts, images_dir, names, keyframes, features, pairs, tracker,
+                     written_hash, cameras)
+    report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
+    report["seconds_total"] = time.perf_counter() - t_start
+    ws.write_report(STAGE, report)
+    return report
+
+
+def _features_hash(features: list[ImageFeatures], params: dict[str, Any]) -> str:
+    return features_fingerprint([(f.name, f.content_hash) for f in features], params)
+
+
+def _report(ws: Workspace, opts: Options, images_dir: Path, names: list[str],
+            keyframes: list[Keyframe], features: list[ImageFeatures],
+            pairs: list[PairMatches], tracker: KltTracker, features_hash: str,
+            cameras: dict) -> dict[str, Any]:
+    """The stage's report but its times."""
+    ids = np.concatenate([k.track_ids for k in keyframes])
+    per_track = np.bincount(np.unique(ids, return_inverse=True)[1]) if len(ids) else ids
+    seen_twice = per_track[per_track >= 2]
+    verified = [p for p in pairs if p.verified]
+    num_kp = {f.name: f.num_keypoints for f in features}
+    stats = tracker.stats
+    return {
+        "images_dir": str(images_dir.resolve()),
+        "features_path": str(ws.features_path),
+        "matches_path": str(ws.matches_path),
+        "features_hash": features_hash,
+        "options": opts.as_dict(("camera", "track")),
+        "detector": TRACKER,
+        "counts": {
+            "frames": len(names),
+            "images": len(features),  # the keyframes: the images of features.h5
+            "keyframes": len(features),
+            "tracks_started": stats.tracks_started,
+            "tracks_in_two_keyframes": int(len(seen_twice)),
+            "track_length_mean_keyframes": float(seen_twice.mean()) if len(seen_twice) else 0.0,
+            "keypoints_total": int(sum(num_kp.values())),
+            "keypoints_mean": float(np.mean(list(num_kp.values()))),
+            "lost_flow": stats.lost_flow,
+            "lost_forward_backward": stats.lost_forward_backward,
+            "lost_ransac": stats.lost_ransac,
+            "cameras": len(cameras),
+            "pairs": len(pairs),
+            "verified_pairs": len(verified),
+            "putative_total": int(sum(p.num_putative for p in pairs)),
+            "inliers_total": int(sum(p.num_inliers for p in pairs)),
+        },
+        "frame_pair_models": stats.ransac_pairs,
+        "frames": names,
+        "keyframes": [f.name for f in features],
+        "keypoints_per_image": num_kp,
+    }
