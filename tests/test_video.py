@@ -1,0 +1,179 @@
+"""Video input (`sfm frames`, `sfm run VIDEO`), the KLT tracker (`sfm track`, `--tracker klt`)
+and the trajectory error of `sfm evaluate`, on small synthetic sequences rendered in the test
+(``synthetic_video``: 320x240, a few px of motion per frame)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import detect_images, sfm
+from synthetic_video import poses, render_sequence, write_frames, write_k, write_video
+
+from sfm_cli.errors import SfmError
+from sfm_cli.evaluation.metrics import trajectory_error
+from sfm_cli.features.frames import blur_scores, frame_indices
+from sfm_cli.features.klt import KltTracker
+from sfm_cli.geometry.rotation import rotation_angle_deg
+from sfm_cli.io.colmap_model import read_model
+from sfm_cli.io.features import read_features
+from sfm_cli.io.matches import read_matches
+from sfm_cli.options import Options, TrackOptions
+from sfm_cli.scene.camera_prior import CameraPrior
+from sfm_cli.stages import frames, pipeline, track
+from sfm_cli.stages.common import StageContext
+from sfm_cli.stages.registry import BY_NAME
+from sfm_cli.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    """20 frames and their poses, rendered once for the module."""
+    return render_sequence(20)
+
+
+def klt_options(k_file: Path, **track) -> Options:
+    opts = Options()
+    opts.pipeline.tracker = "klt"
+    opts.camera.intrinsics = str(k_file)
+    opts.track = dataclasses.replace(opts.track, keyframe_parallax=8.0, **track)
+    return opts
+
+
+def relative_rotation_errors(model: Path, n: int) -> list[float]:
+    """Rotation error (deg) of each image relative to the first one of the model."""
+    gt = {f"{k:06d}.png": p for k, p in enumerate(poses(n))}
+    images = sorted(read_model(model).images.values(), key=lambda im: im.name)
+    first = images[0]
+    return [rotation_angle_deg(im.R @ first.R.T, gt[im.name][0] @ gt[first.name][0].T)
+            for im in images[1:]]
+
+
+# --- frames -----------------------------------------------------------------------------------
+def test_frame_indices_are_chosen_by_index():
+    assert frame_indices(10, 30.0) == list(range(10))
+    assert frame_indices(10, 30.0, num_frames=4) == [0, 3, 6, 9]
+    assert frame_indices(90, 30.0, fps=10.0) == list(range(0, 90, 3))
+    assert frame_indices(10, 30.0, fps=60.0) == list(range(10))  # not more than the video has
+
+
+def test_blur_is_measured_against_the_neighbours():
+    scores = blur_scores(np.array([100.0, 110.0, 30.0, 105.0, 95.0]))
+    assert scores[2] > 0.6 and np.all(scores[[0, 1, 3, 4]] < 0.3)
+
+
+def test_frames_of_an_mp4_are_reproducible_and_blurred_ones_dropped(tmp_path, sequence):
+    images = [f.copy() for f in sequence[0][:10]]
+    images[4] = cv2.GaussianBlur(images[4], (0, 0), 4.0)
+    video = write_video(tmp_path / "clip.mp4", images)
+    opts = Options().frames
+    report = frames.run(video, tmp_path / "a", opts)
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == report["frames"] and "000004.png" not in names and len(names) == 9
+    assert report["counts"]["blurred_dropped"] == 1
+    frames.run(video, tmp_path / "b", opts)
+    for name in names:  # the same frames, pixel for pixel, on a second run
+        assert np.array_equal(cv2.imread(str(tmp_path / "a" / name)),
+                              cv2.imread(str(tmp_path / "b" / name)))
+    every = frames.run(video, tmp_path / "c", dataclasses.replace(opts, max_blur=1.0,
+                                                                   num_frames=5))
+    assert every["frames"] == ["000000.png", "000002.png", "000004.png", "000007.png",
+                               "000009.png"]
+
+
+def test_a_file_that_is_not_a_video_is_a_clear_error(tmp_path):
+    fake = tmp_path / "notes.mp4"
+    fake.write_text("not a video\n")
+    proc = sfm("frames", fake, "-o", tmp_path / "out", code=1)
+    assert "notes.mp4" in proc.stderr and "not a video" in proc.stderr
+    with pytest.raises(SfmError, match="holds other files"):
+        (tmp_path / "busy").mkdir()
+        (tmp_path / "busy" / "keep.txt").write_text("mine")
+        frames.run(fake, tmp_path / "busy", Options().frames)
+
+
+# --- the tracker ------------------------------------------------------------------------------
+def _camera() -> CameraPrior:
+    from synthetic_video import FOCAL, HEIGHT, WIDTH
+
+    return CameraPrior(1, "PINHOLE", WIDTH, HEIGHT, [FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2],
+                       "intrinsics_file", True)
+
+
+def test_tracks_return_to_where_they_started(sequence):
+    """Drift: tracked forward through 8 frames and back, corners end within a fraction of
+    a pixel of where they started."""
+    gray = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in sequence[0][:8]]
+    tracker = KltTracker(TrackOptions(keyframe_parallax=0.0), _camera())
+    first = tracker.add(gray[0])
+    for g in gray[1:] + gray[-2::-1]:
+        last = tracker.add(g)
+    assert last is not None  # parallax 0: every frame is a keyframe
+    common, i0, i1 = np.intersect1d(first.track_ids, last.track_ids, return_indices=True)
+    assert len(common) > 100
+    drift = np.linalg.norm(first.xy[i0] - last.xy[i1], axis=1)
+    assert np.median(drift) < 0.1 and np.percentile(drift, 90) < 0.5
+
+
+def test_forward_backward_check_ends_tracks_on_an_unrelated_frame(sequence):
+    gray = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in sequence[0][:2]]
+    tracker = KltTracker(TrackOptions(), _camera())
+    tracker.add(gray[0])
+    alive = len(tracker.ids)
+    noise = np.random.default_rng(0).integers(0, 256, gray[0].shape).astype(np.uint8)
+    tracker.add(noise)
+    stats = tracker.stats
+    assert stats.lost_forward_backward + stats.lost_flow + stats.lost_ransac > 0.9 * alive
+    assert stats.lost_forward_backward > 0
+
+
+def test_run_with_the_klt_tracker_reconstructs_the_keyframes(tmp_path, sequence):
+    write_frames(tmp_path / "frames", sequence[0])
+    opts = klt_options(write_k(tmp_path / "K.txt"))
+    ws = Workspace(tmp_path / "ws")
+    report = pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))
+    assert "track" in report["ran"] and "detect" not in report["ran"]
+    keyframes = ws.read_report("track")["keyframes"]
+    assert keyframes[0] == "000000.png" and 3 <= len(keyframes) < 20
+    fs = read_features(ws.features_path)
+    assert sorted(fs.images) == keyframes and fs.detect_options["tracker"] == "klt"
+    im = fs.images[keyframes[1]]
+    assert im.descriptors.shape == (im.num_keypoints, 128)
+    pairs = read_matches(ws.matches_path)
+    assert pairs and all(pm.verified and pm.has_pose for pm in pairs.values())
+    assert report["counts"]["registered"] == len(keyframes)
+    assert max(relative_rotation_errors(ws.sparse_dir(0), 20)) < 0.2
+    # up to date: nothing runs again; once detect rewrote features.h5 (`--tracker sift`),
+    # track is not up to date any more, and detect not once track ran again
+    again = pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))
+    assert again["ran"] == []
+    inputs = [tmp_path / "frames"]
+    assert pipeline.is_up_to_date(ws, BY_NAME["track"], inputs, opts)
+    detect_images(ws, tmp_path / "frames", opts)
+    assert not pipeline.is_up_to_date(ws, BY_NAME["track"], inputs, opts)
+    assert pipeline.is_up_to_date(ws, BY_NAME["detect"], inputs, opts)
+    track.run(ws, opts, StageContext(images=tmp_path / "frames"))
+    assert not pipeline.is_up_to_date(ws, BY_NAME["detect"], inputs, opts)
+
+
+def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
+    video = write_video(tmp_path / "walk.mp4", sequence[0][:12])
+    opts = klt_options(write_k(tmp_path / "K.txt"))
+    ws = Workspace(tmp_path / "ws")
+    report = pipeline.run(ws, opts, StageContext(images=video))
+    assert sorted(p.name for p in ws.frames_dir.iterdir()) == [f"{k:06d}.png"
+                                                               for k in range(12)]
+    assert report["counts"]["registered"] == len(ws.read_report("track")["keyframes"]) >= 2
+    assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
+
+
+# --- evaluation -------------------------------------------------------------------------------
+def test_trajectory_error_is_relative_to_the_path_length():
+    gt = {f"{k}": (np.eye(3), -np.array([2.0 * k, 0.0, 0.0])) for k in range(4)}  # 6 m path
+    err = trajectory_error(np.array([0.3, 0.3, 0.3, 0.3]), gt)
+    assert err["path_length"] == pytest.approx(6.0)
+    assert err["rmse"] == pytest.approx(0.3)
+    assert err["relative_to_path_length"] == pytest.approx(0.05)
