@@ -4,13 +4,17 @@ failed row; and detect + match on a Dask LocalCluster giving the same h5 content
 import csv
 import json
 import shutil
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py
 import numpy as np
+import psutil
 import pytest
-from conftest import K_FILE, SAMPLE, sfm
+from conftest import K_FILE, ROOT, SAMPLE, sfm, sfm_command
 
 from sfm_cli.commands import batch
 from sfm_cli.errors import SfmError
@@ -45,7 +49,7 @@ def table(out: Path) -> dict[str, dict]:
     assert csv_rows.keys() == rows.keys()
     for name, row in rows.items():  # the CSV says the same as the JSON
         assert csv_rows[name]["status"] == row["status"]
-        assert csv_rows[name]["error"] == row["error"]
+        assert csv_rows[name]["error"] == (row["error"] or "")
     return rows
 
 
@@ -165,3 +169,26 @@ def test_dask_detect_and_match_give_the_same_files_as_local(tmp_path):
     assert json.loads((dask / "reports" / "match.json").read_text())["executor"] == "dask"
     assert_same_h5(local / "features.h5", dask / "features.h5")
     assert_same_h5(local / "matches.h5", dask / "matches.h5")
+
+
+def test_sigterm_stops_the_batch_and_its_jobs(tmp_path):
+    """SIGTERM (a scheduler's time limit) to a batch: it exits 143 at once, its running job
+    stops too, and the next batch finishes the job."""
+    folder = image_folder(tmp_path / "views", SUBSET)
+    out = tmp_path / "out"
+    args = ["batch", folder, "-o", out, "--intrinsics", K_FILE, "-q"]
+    proc = subprocess.Popen(sfm_command(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (out / "views" / "config.yaml").exists() and time.time() < deadline:
+        time.sleep(0.05)  # the job has started its `sfm run`
+    batch_process = psutil.Process(proc.pid)
+    jobs = batch_process.children()
+    assert jobs, "no job process"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 143
+    psutil.wait_procs(jobs, timeout=20)
+    assert not any(job.is_running() for job in jobs)
+    assert table(out)["views"]["status"] == "pending"
+    sfm(*args, code=0)
+    assert table(out)["views"]["status"] == "done"

@@ -36,6 +36,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -116,6 +117,19 @@ def _die_with_parent(parent: int) -> None:
         os._exit(143)
 
 
+# The job processes this process is waiting for (in its threads), stopped when the batch is.
+_RUNNING: set[subprocess.Popen] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
+def stop_jobs() -> None:
+    """SIGTERM to the running jobs: each stops as `sfm run` does (exit 143, resumable)."""
+    with _RUNNING_LOCK:
+        for proc in _RUNNING:
+            with contextlib.suppress(OSError):
+                proc.send_signal(signal.SIGTERM)
+
+
 def _job_command(spec: dict[str, Any]) -> list[str]:
     # --wait: a job run again while another process still holds its workspace (the job of a
     # worker that was given up for dead, another batch) waits for it, then resumes
@@ -192,9 +206,16 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
             out.flush()
             offset = out.tell()
             preexec = functools.partial(_die_with_parent, os.getpid()) if _PRCTL else None
-            code = subprocess.run(_job_command(spec), stdout=out, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, env=_job_env(),
-                                  preexec_fn=preexec, check=False).returncode
+            proc = subprocess.Popen(_job_command(spec), stdout=out, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=_job_env(),
+                                    preexec_fn=preexec)
+            with _RUNNING_LOCK:
+                _RUNNING.add(proc)
+            try:
+                code = proc.wait()
+            finally:
+                with _RUNNING_LOCK:
+                    _RUNNING.discard(proc)
         with open(log_path, encoding="utf-8", errors="replace") as f:
             f.seek(offset)
             error = "" if code == 0 else _error_message(code, f.read())
@@ -307,14 +328,18 @@ def run(folders: list[Path], out: Path, opts: Options, settings: BatchSettings,
                  len(rows) - len(specs))
         bar = progress_task(progress, "batch", len(specs))
         with _executor(settings) as executor:
-            for index, result, error in executor.each(run_job, specs):
-                name = specs[index]["name"]
-                if error is not None:  # the task itself failed: a Dask worker died, mostly
-                    result = {"status": FAILED, "error": f"{type(error).__name__}: {error}"}
-                rows[name].update(result)
-                _write_table(out, table(), settings)
-                _log_job(rows[name])
-                bar.advance()
+            try:
+                for index, result, error in executor.each(run_job, specs):
+                    name = specs[index]["name"]
+                    if error is not None:  # the task itself failed: a Dask worker died
+                        result = {"status": FAILED, "error": f"{type(error).__name__}: {error}"}
+                    rows[name].update(result)
+                    _write_table(out, table(), settings)
+                    _log_job(rows[name])
+                    bar.advance()
+            except BaseException:  # Ctrl-C, SIGTERM: the running jobs stop too (resumable)
+                stop_jobs()
+                raise
     this = list(rows.values())
     return {"rows": this, "table": out / "batch.csv", "seconds": time.perf_counter() - t0,
             "exit_code": 0 if all(r["status"] == DONE for r in this) else 1}

@@ -25,7 +25,11 @@ from typing import Any
 import numpy as np
 
 from ..geometry import camera_models
-from ..geometry.absolute_pose import estimate_pose_ransac, refine_pose
+from ..geometry.absolute_pose import (
+    estimate_pose_and_focal_ransac,
+    estimate_pose_ransac,
+    refine_pose,
+)
 from ..geometry.bundle_adjustment import (
     BAOptions,
     BAProblem,
@@ -84,6 +88,11 @@ TWO_VIEW_MAX_DIRECTION_DEG = 10.0
 # fraction (and this many) fit the similarity: fewer could agree by coincidence.
 MERGE_MIN_COMMON_POINTS = 10
 MERGE_MIN_INLIER_RATIO = 0.5
+# Failing that, through the images both registered: at least two, each giving the same
+# rotation between the models within this many degrees, and their centres fitting the
+# similarity within this fraction of their spread.
+MERGE_MAX_IMAGE_ROTATION_DEG = 5.0
+MERGE_MAX_IMAGE_CENTER_ERROR = 0.05
 
 
 @dataclass(frozen=True)
@@ -121,6 +130,8 @@ class MapperStats:
     initial_pair: tuple[str, str] | None = None
     pnp_failures: dict[str, int] = field(default_factory=dict)
     confirmed_registrations: list[str] = field(default_factory=list)
+    # image -> the scale of its own camera's prior focal that PnP chose (when not 1)
+    focal_scales: dict[str, float] = field(default_factory=dict)
     merged_models: int = 0
     local_ba: int = 0
     global_ba: list[dict[str, Any]] = field(default_factory=list)
@@ -167,6 +178,15 @@ class IncrementalMapper:
                 self.elem_y[sel] = camera_models.pixel_to_normalized(
                     cam.model, cam.params, self.elem_xy[sel])
 
+    def _scale_focal(self, camera: int, scale: float) -> None:
+        """Multiply a camera's focal length(s) by ``scale`` and renormalise its elements."""
+        cam = self.cameras[camera]
+        cam.params = np.asarray(cam.params, np.float64).copy()
+        cam.params[list(camera_models.focal_indices(cam.model))] *= scale
+        sel = self.elem_camera == camera
+        self.elem_y[sel] = camera_models.pixel_to_normalized(cam.model, cam.params,
+                                                             self.elem_xy[sel])
+
     def observations(self) -> np.ndarray:
         """Indices of the elements that are observations of triangulated points."""
         tr = self.graph.tracks
@@ -201,6 +221,10 @@ class IncrementalMapper:
     @property
     def num_registered(self) -> int:
         return int(self.registered.sum())
+
+    @property
+    def num_triangulated(self) -> int:
+        return int(self.triangulated.sum())
 
     def num_visible_points(self) -> np.ndarray:
         """Per image, how many triangulated points it observes (registered or not)."""
@@ -394,10 +418,22 @@ class IncrementalMapper:
         elems = np.flatnonzero((tr.elem_image == image) & self.elem_valid
                                & self.triangulated[tr.elem_track])
         X = self.xyz[tr.elem_track[elems]]
-        y = self.elem_y[elems]
         f = self.focal(image)
-        result = estimate_pose_ransac(X, y, o.abs_pose_max_error / f,
-                                      seed=o.seed + 7919 * (image + 1))
+        seed = o.seed + 7919 * (image + 1)
+        cam = int(self.graph.image_camera[image])
+        # The image's own camera, with only a prior focal: its focal length is searched with
+        # the pose (a prior several times off makes PnP fail or register the view wrongly).
+        own_prior = not self.graph.known_intrinsics[cam] and \
+            not self.registered[self.graph.image_camera == cam].any()
+        scale = 1.0  # of the focal length, for the camera if the image registers
+        if own_prior:
+            result = estimate_pose_and_focal_ransac(X, self.elem_y[elems],
+                                                    o.abs_pose_max_error / f, seed)
+            if result is not None:
+                result, scale = result[:3], result[3]
+        else:
+            result = estimate_pose_ransac(X, self.elem_y[elems], o.abs_pose_max_error / f, seed)
+        y, f = self.elem_y[elems] / scale, f * scale
         name = self.graph.names[image]
         if result is None:
             self.stats.pnp_failures[name] = self.stats.pnp_failures.get(name, 0) + 1
@@ -414,10 +450,10 @@ class IncrementalMapper:
             return False
         R, t = refine_pose(R, t, X[inliers], y[inliers], huber=1.0 / f)
         self.R[image], self.t[image] = R, t
-        cam = int(self.graph.image_camera[image])
-        if not self.graph.known_intrinsics[cam] and \
-                not self.registered[self.graph.image_camera == cam].any():
-            # The image's own camera, with only a prior focal: refine it with the pose.
+        if own_prior:  # refine the focal with the pose
+            if scale != 1.0:
+                self._scale_focal(cam, scale)
+                self.stats.focal_scales[name] = scale
             free = np.zeros(self.graph.num_images, bool)
             free[image] = True
             self._bundle_adjust(elems[inliers], AdjustmentConfig(
@@ -631,16 +667,14 @@ class IncrementalMapper:
 
     # --- merging -------------------------------------------------------------------------
     def merge_model(self, other: IncrementalMapper) -> bool:
-        """Bring another model of the same graph into this one's frame, through the tracks
-        both triangulated (a robust similarity on their 3D points), and take its images and
-        points. Returns False, changing nothing, when too few common points agree."""
-        common = np.flatnonzero(self.triangulated & other.triangulated)
-        if len(common) < MERGE_MIN_COMMON_POINTS:
+        """Bring another model of the same graph into this one's frame and take its images
+        and points: through the tracks both triangulated (a robust similarity on their 3D
+        points), else through the images both registered (their poses). Returns False,
+        changing nothing, when neither agrees."""
+        aligned = self._align_through_points(other) or self._align_through_images(other)
+        if aligned is None:
             return False
-        s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
-                                        seed=self.options.seed)
-        if inliers.sum() < max(MERGE_MIN_COMMON_POINTS, MERGE_MIN_INLIER_RATIO * len(common)):
-            return False
+        s, R, t = aligned
         # X_self = s R X_other + t, so x_cam = s (R_o R^T) (X_self - t) / s + s t_o.
         new_images = other.registered & ~self.registered
         R_new = other.R[new_images] @ R.T
@@ -656,6 +690,44 @@ class IncrementalMapper:
         self.adjust_global_bundle()
         self.retriangulate()
         return True
+
+    def _align_through_points(self, other: IncrementalMapper
+                              ) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(s, R, t) with X_self = s R X_other + t from the tracks both models triangulated."""
+        common = np.flatnonzero(self.triangulated & other.triangulated)
+        if len(common) < MERGE_MIN_COMMON_POINTS:
+            return None
+        s, R, t, inliers = robust_align(other.xyz[common], self.xyz[common],
+                                        seed=self.options.seed)
+        if inliers.sum() < max(MERGE_MIN_COMMON_POINTS, MERGE_MIN_INLIER_RATIO * len(common)):
+            return None
+        return s, R, t
+
+    def _align_through_images(self, other: IncrementalMapper
+                              ) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(s, R, t) with X_self = s R X_other + t from the images both models registered:
+        each gives R = R_self^T R_other, the centres give s and t (COLMAP merges models
+        through their common images)."""
+        common = np.flatnonzero(self.registered & other.registered)
+        if len(common) < 2:
+            return None
+        per_image = np.einsum("nji,njk->nik", self.R[common], other.R[common])
+        U, _, Vt = np.linalg.svd(per_image.sum(axis=0))  # the chordal mean of the rotations
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        if max(rotation_angle_deg(Ri, R) for Ri in per_image) > MERGE_MAX_IMAGE_ROTATION_DEG:
+            return None
+        C_self, C_other = self.centers()[common], other.centers()[common]
+        d_self = C_self - C_self.mean(axis=0)
+        d_other = (C_other - C_other.mean(axis=0)) @ R.T
+        spread = np.sqrt(np.mean(np.sum(d_self**2, axis=1)))
+        s = float(np.sum(d_self * d_other) / max(np.sum(d_other**2), 1e-300))
+        if not s > 0 or spread == 0:
+            return None
+        t = C_self.mean(axis=0) - s * R @ C_other.mean(axis=0)
+        error = np.linalg.norm(C_self - (s * C_other @ R.T + t), axis=1)
+        if error.max() > MERGE_MAX_IMAGE_CENTER_ERROR * spread:
+            return None
+        return s, R, t
 
     # --- models on disk -------------------------------------------------------------------
     def to_reconstruction(self) -> Reconstruction:

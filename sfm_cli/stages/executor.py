@@ -69,15 +69,15 @@ class LocalExecutor:
              ) -> Iterator[tuple[int, Any, BaseException | None]]:
         """(index, result, None) or (index, None, error) of ``fn`` on each item, as they
         finish."""
-        with ThreadPoolExecutor(max_workers=self.workers) as pool:
-            futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
-            try:
-                for fut in as_completed(futures):
-                    err = fut.exception()
-                    yield futures[fut], None if err else fut.result(), err
-            finally:
-                for fut in futures:
-                    fut.cancel()
+        pool = ThreadPoolExecutor(max_workers=self.workers)
+        futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        try:
+            for fut in as_completed(futures):
+                err = fut.exception()
+                yield futures[fut], None if err else fut.result(), err
+        finally:
+            # not waiting for the running items: on Ctrl-C or SIGTERM the caller stops them
+            pool.shutdown(wait=False, cancel_futures=True)
 
 
 class DaskExecutor:
