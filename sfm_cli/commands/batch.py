@@ -54,6 +54,7 @@ from ..options import Options, save_config
 from ..stages.common import progress_task
 from ..stages.executor import LocalExecutor, open_executor
 from ..stages.pipeline import stages_to_run
+from ..stages.registry import pipeline_stages
 from ..workspace import Workspace
 
 log = logging.getLogger("sfm_cli")
@@ -271,8 +272,10 @@ def _complete(ws: Workspace, folder: Path, opts: Options) -> bool:
     """Whether `sfm run` of ``folder`` in ``ws`` would run no stage (reads reports and
     modification times only), its workspace made from that folder."""
     try:
-        detect = ws.read_report("detect") or {}
-        if detect.get("images_dir") != str(folder) or ws.read_report("run") is None:
+        # the stage that reads the images (detect, or track with --tracker klt) records them
+        first = next(s for s in pipeline_stages(opts.pipeline.tracker) if s.reads_images)
+        recorded = (ws.read_report(first.report) or {}).get("images_dir")
+        if recorded != str(folder) or ws.read_report("run") is None:
             return False
         return not stages_to_run(ws, opts, folder)
     except (SfmError, OSError):  # the folder or a report is gone: the job says why
