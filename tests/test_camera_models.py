@@ -10,6 +10,7 @@ import pytest
 
 from sfm_cli.errors import SfmError
 from sfm_cli.geometry import camera_models as cm
+from sfm_cli.geometry.bundle_adjustment import BAOptions, BAProblem, bundle_adjust
 from sfm_cli.geometry.rotation import (
     angle_axis_to_rotmat,
     rotation_angle_deg,
@@ -30,7 +31,18 @@ PARAMS = {
     "SIMPLE_RADIAL": [1300.0, 800.5, 600.5, -0.08],
     "RADIAL": [1300.0, 800.5, 600.5, -0.12, 0.04],
     "OPENCV": [1310.0, 1290.0, 805.0, 597.0, -0.12, 0.04, 1.5e-3, -8e-4],
+    # a fisheye lens of the same field of view: the angle off the axis, slightly compressed
+    "OPENCV_FISHEYE": [1310.0, 1290.0, 805.0, 597.0, -0.05, 0.01, -2e-3, 4e-4],
+    "FULL_OPENCV": [1310.0, 1290.0, 805.0, 597.0, -0.12, 0.04, 1.5e-3, -8e-4, 5e-3, 0.06, 0.01,
+                    2e-3],
+    "SIMPLE_RADIAL_FISHEYE": [1300.0, 800.5, 600.5, -0.06],
+    "RADIAL_FISHEYE": [1300.0, 800.5, 600.5, -0.06, 0.012],
+    "THIN_PRISM_FISHEYE": [1310.0, 1290.0, 805.0, 597.0, -0.05, 0.01, 1.5e-3, -8e-4, -2e-3,
+                           4e-4, 6e-4, -9e-4],
+    "SIMPLE_FISHEYE": [1300.0, 800.5, 600.5],
+    "FISHEYE": [1310.0, 1290.0, 805.0, 597.0],
 }
+FISHEYE_MODELS = [m for m in PARAMS if cm.CAMERA_MODELS[m].fisheye]
 
 
 def points_in_view(n: int = 500, seed: int = 0) -> np.ndarray:
@@ -86,7 +98,7 @@ def test_undistortion_inverts_projection(model: str) -> None:
     X = points_in_view()
     xy = cm.project(model, PARAMS[model], X)
     # The distortion matters (tens of pixels at the corners) or the test would be trivial.
-    if cm.distortion_indices(model):
+    if cm.distortion_indices(model) and not cm.CAMERA_MODELS[model].fisheye:
         undistorted = cm.normalized_to_pixel(model, np.r_[PARAMS[model][:-len(
             cm.distortion_indices(model))], [0.0] * len(cm.distortion_indices(model))],
             X[:, :2] / X[:, 2:])
@@ -121,12 +133,46 @@ def test_jacobians_match_central_differences(model: str) -> None:
 
     numeric_params = []
     for j in range(len(params)):
-        h = 1e-6 * max(abs(params[j]), 1e-2)
+        h = 1e-6 * max(abs(params[j]), 1.0)  # a smaller step is rounding noise
         step = np.eye(len(params))[j] * h
         numeric_params.append((cm.project(model, params + step, X)
                                - cm.project(model, params - step, X)) / (2 * h))
     np.testing.assert_allclose(J_params, np.stack(numeric_params, axis=-1), rtol=1e-5,
                                atol=1e-5)
+
+
+@pytest.mark.parametrize("model", FISHEYE_MODELS)
+def test_fisheye_jacobians_on_and_near_the_axis(model: str) -> None:
+    """The fisheye map's factors are series near the axis (atan(r) / r cancels there): the
+    Jacobians stay right across the switch, and on the axis itself."""
+    params = np.asarray(PARAMS[model])
+    r = np.array([0.0, 1e-7, 5e-5, 9.9e-5, 1.01e-4, 3e-4, 1e-2])
+    X = np.column_stack([r * 0.6, r * 0.8, np.ones_like(r)]) * 2.0
+    _, J_point, J_params = cm.project_jacobians(model, params, X)
+
+    def central(f, h: float) -> np.ndarray:
+        return (f(h) - f(-h)) / (2 * h)
+
+    numeric = np.stack([central(lambda h, e=e: cm.project(model, params, X + h * e), 1e-7)
+                        for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(J_point, numeric, rtol=1e-6, atol=1e-3)
+    numeric = np.stack([central(lambda h, e=e: cm.project(model, params + h * e, X), 1e-3)
+                        for e in np.eye(len(params))], axis=-1)
+    np.testing.assert_allclose(J_params, numeric, rtol=1e-6, atol=1e-6)
+    xy = cm.project(model, params, X)
+    np.testing.assert_allclose(cm.pixel_to_normalized(model, params, xy), X[:, :2] / X[:, 2:],
+                               atol=1e-12)
+
+
+def test_fisheye_rays_from_90_degrees_have_no_normalized_point() -> None:
+    """A fisheye image holds rays up to and past 90 degrees off the axis; those have no point
+    on z = 1, which is NaN rather than a wrong point (COLMAP leaves them unscaled)."""
+    f, cx, cy = PARAMS["SIMPLE_FISHEYE"]
+    angles = np.array([0.3, 1.5, np.pi / 2, 1.7])
+    xy = np.column_stack([cx + f * angles, np.full(4, cy)])
+    uv = cm.pixel_to_normalized("SIMPLE_FISHEYE", PARAMS["SIMPLE_FISHEYE"], xy)
+    np.testing.assert_allclose(uv[:2, 0], np.tan(angles[:2]), rtol=1e-12)
+    assert np.all(np.isnan(uv[2:]))
 
 
 def test_focal_length_and_default_params() -> None:
@@ -147,7 +193,7 @@ def test_from_K_and_to_K() -> None:
 
 def test_unknown_model_and_wrong_parameter_count_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown camera model"):
-        cm.project("FISHEYE", [1.0, 2.0, 3.0], points_in_view(3))
+        cm.project("FOV", [1.0, 2.0, 3.0, 4.0, 0.1], points_in_view(3))
     with pytest.raises(ValueError, match="takes 4 parameters"):
         cm.project("PINHOLE", [1.0, 2.0, 3.0], points_in_view(3))
 
@@ -181,8 +227,11 @@ def test_projected_models_project_as_pycolmap(model: str) -> None:
     np.testing.assert_array_equal(cm.default_params(model, 1300.0, 1600, 1200), camera.params)
     camera.params = PARAMS[model]
     X = points_in_view(200)
-    np.testing.assert_allclose(cm.project(model, PARAMS[model], X), camera.img_from_cam(X),
-                               rtol=0, atol=1e-9)
+    xy = cm.project(model, PARAMS[model], X)
+    np.testing.assert_allclose(xy, camera.img_from_cam(X), rtol=0, atol=1e-9)
+    # COLMAP's undistortion iterates to ~1e-11; ours to 1e-13
+    np.testing.assert_allclose(cm.pixel_to_normalized(model, PARAMS[model], xy),
+                               camera.cam_from_img(xy), rtol=0, atol=1e-9)
     np.testing.assert_allclose(cm.to_K(model, PARAMS[model]), camera.calibration_matrix(),
                                rtol=0, atol=0)
 
@@ -216,7 +265,11 @@ def test_a_projected_model_goes_through_options_priors_and_colmap_files(
     expected = [distortion.get(k, 0.0) for k in ("k1", "k2", "p1", "p2")]
     if model == "SIMPLE_RADIAL":
         expected[0] = distortion["k"]
-    np.testing.assert_array_equal(prior.distortion(), expected)
+    if cm.CAMERA_MODELS[model].opencv_compatible:
+        np.testing.assert_array_equal(prior.distortion(), expected)
+    else:  # fisheye and rational: OpenCV's four coefficients cannot stand for them
+        with pytest.raises(ValueError, match="not OpenCV's"):
+            prior.distortion()
     (tmp_path / "cameras.txt").write_text(f"1 {model} 1600 1200 {' '.join(map(str, params))}\n")
     assert read_intrinsics_file(tmp_path / "cameras.txt").model == model
     for text in (False, True):
@@ -229,7 +282,7 @@ def test_a_projected_model_goes_through_options_priors_and_colmap_files(
 
 
 def test_a_model_we_cannot_project_is_read_and_written_then_refused(tmp_path: Path) -> None:
-    model = cm.CAMERA_MODELS["OPENCV_FISHEYE"]
+    model = cm.CAMERA_MODELS["FOV"]
     assert not model.projected
     params = pycolmap_camera(model.name).params
     for text in (False, True):
@@ -237,11 +290,11 @@ def test_a_model_we_cannot_project_is_read_and_written_then_refused(tmp_path: Pa
         assert read_model(tmp_path / f"m{text}").cameras[1].model == model.name
     with pytest.raises(ValueError, match="unknown camera model"):
         cm.pixel_to_normalized(model.name, params, np.zeros((1, 2)))
-    with pytest.raises(SfmError, match="unknown camera model 'OPENCV_FISHEYE'"):
+    with pytest.raises(SfmError, match="unknown camera model 'FOV'"):
         CameraOptions(camera_model=model.name).check()
     (tmp_path / "cameras.txt").write_text(f"1 {model.name} 1600 1200 "
                                           f"{' '.join(map(str, params))}\n")
-    with pytest.raises(SfmError, match="OPENCV_FISHEYE is not supported"):
+    with pytest.raises(SfmError, match="FOV is not supported"):
         read_intrinsics_file(tmp_path / "cameras.txt")
 
 
@@ -312,3 +365,63 @@ def test_skew_is_the_cross_product() -> None:
     v, x = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
     np.testing.assert_allclose((skew(v) @ x[:, :, None])[:, :, 0], np.cross(v, x), atol=1e-15)
     np.testing.assert_array_equal(skew(v), -np.swapaxes(skew(v), -1, -2))
+
+
+# --- bundle adjustment through the table ---------------------------------------------------------
+
+def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation of a camera at ``center`` looking at ``target``."""
+    z = (target - center) / np.linalg.norm(target - center)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def test_bundle_adjustment_recovers_a_fisheye_lens() -> None:
+    """Bundle adjustment knows OPENCV_FISHEYE through the table alone: 8 cameras of a lens
+    seeing up to ~88 degrees off its axis, started at focal +5 %, the principal point 8 px
+    off and no distortion, end at the true lens within the noise."""
+    truth = np.array([560.0, 565.0, 803.0, 597.0, -0.04, 0.01, -3e-3, 5e-4])
+    rng = np.random.default_rng(0)
+    n_images, n_points = 8, 600
+    angles = np.radians(np.linspace(-30, 30, n_images))
+    centers = np.column_stack([3 * np.sin(angles), 0.3 * np.cos(2 * angles),
+                               -3 * np.cos(angles)])
+    R = np.stack([_look_at(c, np.zeros(3)) for c in centers])
+    t = -(R @ centers[:, :, None])[:, :, 0]
+    points = rng.uniform([-6, -4, -1.0], [6, 4, 3.0], (n_points, 3))
+    obs_image = np.repeat(np.arange(n_images), n_points)
+    obs_point = np.tile(np.arange(n_points), n_images)
+    x_cam = (R[obs_image] @ points[obs_point][:, :, None])[:, :, 0] + t[obs_image]
+    front = x_cam[:, 2] > 0.2
+    xy = np.full((len(x_cam), 2), -1.0)
+    xy[front] = cm.project("OPENCV_FISHEYE", truth, x_cam[front])
+    seen = front & np.all((xy > 0) & (xy < [1600, 1200]), axis=1)
+    off_axis = np.degrees(np.arctan2(np.linalg.norm(x_cam[seen, :2], axis=1), x_cam[seen, 2]))
+    assert off_axis.max() > 80  # a fisheye's field of view, where a pinhole model cannot go
+
+    w = rng.normal(size=(n_images, 3))
+    w *= np.radians(1.0) / np.linalg.norm(w, axis=1, keepdims=True)
+    R0, t0 = angle_axis_to_rotmat(w) @ R, t + 0.03 * rng.normal(size=t.shape)
+    R0[0], t0[0] = R[0], t[0]  # the gauge: image 0 and one coordinate of image 1
+    coord = int(np.argmax(np.abs(t[1])))
+    t0[1, coord] = t[1, coord]
+    start = truth.copy()
+    start[:2] *= 1.05
+    start[2:4] += (6.0, -5.0)
+    start[4:] = 0.0
+    fixed = np.zeros(n_images, bool)
+    fixed[0] = True
+    problem = BAProblem(
+        camera_models=["OPENCV_FISHEYE"], camera_params=[start],
+        image_camera=np.zeros(n_images, np.int64), R=R0, t=t0,
+        points=points + rng.normal(0, 0.05, points.shape), obs_image=obs_image[seen],
+        obs_point=obs_point[seen], obs_xy=xy[seen] + rng.normal(0, 0.5, (int(seen.sum()), 2)),
+        fixed_images=fixed, fixed_points=None, refine_params=[np.arange(8)],
+        fixed_scale_image=1, fixed_scale_coord=coord)
+    summary = bundle_adjust(problem, BAOptions(loss="trivial"))
+    assert summary.initial_rmse_px > 20 and summary.final_rmse_px < 0.75
+    found = problem.camera_params[0]
+    np.testing.assert_allclose(found[:4], truth[:4], atol=1.5)  # pixels
+    np.testing.assert_allclose(found[4:], truth[4:], atol=2e-3)
+    assert rotation_angle_deg(problem.R, R).max() < 0.1

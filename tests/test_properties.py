@@ -143,7 +143,11 @@ def cameras(draw):
     params[list(principal_point_indices(model))] = (draw(st.floats(100.0, 2000.0)),
                                                     draw(st.floats(100.0, 2000.0)))
     ranges = {"SIMPLE_RADIAL": ["k1"], "RADIAL": ["k1", "k2"],
-              "OPENCV": ["k1", "k2", "p", "p"]}.get(model, [])
+              "OPENCV": ["k1", "k2", "p", "p"], "SIMPLE_RADIAL_FISHEYE": ["k1"],
+              "RADIAL_FISHEYE": ["k1", "k2"], "OPENCV_FISHEYE": ["k1", "k2", "k2", "k2"],
+              "FULL_OPENCV": ["k1", "k2", "p", "p", "k2", "k1", "k2", "k2"],
+              "THIN_PRISM_FISHEYE": ["k1", "k2", "p", "p", "k2", "k2", "p", "p"]
+              }.get(model, [])
     for index, name in zip(distortion_indices(model), ranges):
         r = DISTORTION_RANGE[name]
         params[index] = draw(st.floats(-r, r))

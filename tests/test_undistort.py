@@ -38,7 +38,8 @@ def _params(model: str) -> np.ndarray:
     params[focal[-1]] *= 1.01
     params[list(cm.principal_point_indices(model))] += (4.0, -3.0)
     distortion = cm.distortion_indices(model)
-    params[list(distortion)] = [-0.12, 0.03, 1e-3, -2e-3, 0.01, 0.002][:len(distortion)]
+    params[list(distortion)] = [-0.12, 0.03, 1e-3, -2e-3, 0.01, 0.002, 1e-3, -1e-3][
+        :len(distortion)]
     return params
 
 

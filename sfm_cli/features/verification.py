@@ -4,7 +4,9 @@
 
 1. :func:`estimate` (OpenCV's USAC, methods in ``ESTIMATORS``): keypoints are converted to
    normalised camera coordinates with the camera priors (pinhole part; distortion removed with
-   cv2.undistortPoints when the prior has any). Both cameras ``known``: E (threshold
+   cv2.undistortPoints when the prior has any, by the camera-model table for the fisheye and
+   rational models, whose F and H are fitted to the prior's undistorted pixels: a fisheye
+   image's own pixels fit no F). Both cameras ``known``: E (threshold
    ``max_error / focal``), and F from E and the priors; otherwise F in pixels (threshold
    ``max_error``), and E on the F inliers with the focal priors, for a pose. H (threshold
    ``max_error`` pixels) on all putative matches.
@@ -34,6 +36,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..geometry import camera_models
 from ..geometry.two_view import essential_from_pose, prefer_homography_pose
 from ..io.matches import PairMatches
 from ..scene.camera_prior import CameraPrior
@@ -110,6 +113,12 @@ def ransac_iterations(num_matches: int, min_inliers: int, sample_size: int,
 def normalized_points(points: np.ndarray, cam: CameraPrior) -> np.ndarray:
     """COLMAP pixels (N, 2) -> normalised camera coordinates (N, 2), distortion removed."""
     points = np.asarray(points, np.float64).reshape(-1, 2)
+    if not camera_models.CAMERA_MODELS[cam.model].opencv_compatible:  # fisheye, FULL_OPENCV
+        y = camera_models.pixel_to_normalized(cam.model, cam.params, points)
+        # a fisheye ray 90 degrees or more off the axis has no such point: far away, it is an
+        # outlier of every model instead of a NaN inside OpenCV's RANSAC
+        y[~np.isfinite(y).all(axis=1)] = 1e6
+        return y
     dist = cam.distortion()
     if np.any(dist != 0) and len(points):
         return cv2.undistortPoints(points[:, None, :], cam.calibration_matrix(),
@@ -124,8 +133,18 @@ def pair_points(kp0: np.ndarray, kp1: np.ndarray, putative: np.ndarray, cam0: Ca
     p0 = np.ascontiguousarray(kp0[putative[:, 0], :2], np.float64)
     p1 = np.ascontiguousarray(kp1[putative[:, 1], :2], np.float64)
     focal = (sum(cam0.focal) + sum(cam1.focal)) / 4.0
-    return PairPoints(p0, p1, normalized_points(p0, cam0), normalized_points(p1, cam1),
+    y0, y1 = normalized_points(p0, cam0), normalized_points(p1, cam1)
+    return PairPoints(_fitted_pixels(p0, y0, cam0), _fitted_pixels(p1, y1, cam1), y0, y1,
                       max_error / focal)
+
+
+def _fitted_pixels(p: np.ndarray, y: np.ndarray, cam: CameraPrior) -> np.ndarray:
+    """The pixels F and H are fitted to: the image's own, or for a fisheye camera those of
+    its prior's pinhole (K y), where lines are straight as F and H need them."""
+    if not camera_models.CAMERA_MODELS[cam.model].fisheye:
+        return p
+    (fx, fy), (cx, cy) = cam.focal, cam.principal_point
+    return np.column_stack([fx * y[:, 0] + cx, fy * y[:, 1] + cy])
 
 
 def _mask(mask: np.ndarray | None, n: int) -> np.ndarray:

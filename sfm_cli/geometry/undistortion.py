@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera_models import (
+    CAMERA_MODELS,
     focal_indices,
     normalized_to_pixel,
     pixel_to_normalized,
@@ -60,9 +61,12 @@ class UndistortOptions:
 
 
 def is_undistorted(model: str, params: np.ndarray) -> bool:
-    """Whether the camera has no distortion (COLMAP's IsUndistorted: every extra |p| <= 1e-8)."""
+    """Whether the camera has no distortion (COLMAP's IsUndistorted: every extra |p| <= 1e-8;
+    a fisheye model never is, its projection is not a pinhole's whatever its parameters)."""
     if model in PINHOLE_MODELS:
         return True
+    if CAMERA_MODELS[model].fisheye:
+        return False
     extra = np.delete(np.asarray(params, np.float64),
                       list(focal_indices(model)) + list(principal_point_indices(model)))
     return bool(np.all(np.abs(extra) <= 1e-8))

@@ -39,6 +39,7 @@ import numpy as np
 
 from ..errors import SfmError
 from ..geometry.camera_models import (
+    CAMERA_MODELS,
     PROJECTED_MODELS,
     focal_length,
     opencv_distortion,
@@ -74,7 +75,7 @@ class ViewSet:
 
 def _radial(cam: Camera) -> tuple[float, float]:
     """COLMAP's k1, k2 of a camera with radial distortion only; SfmError otherwise."""
-    if cam.model not in PROJECTED_MODELS:
+    if cam.model not in PROJECTED_MODELS or not CAMERA_MODELS[cam.model].opencv_compatible:
         raise SfmError(f"camera {cam.camera_id}: {cam.model} cannot be written to Bundler or "
                        "NVM files; run `sfm undistort` and export its model (--model DIR/sparse)")
     k1, k2, p1, p2 = opencv_distortion(cam.model, cam.params)
