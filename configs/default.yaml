@@ -6,6 +6,7 @@ camera:
   camera_params: ''  # known intrinsics, comma-separated in COLMAP's order
   intrinsics: ''  # file with a 3x3 K (rows on lines) or a COLMAP cameras.txt
   single_camera: null  # share one camera between all images (default: when sizes and EXIF agree)
+  camera_per_folder: false  # one camera per sub-folder of the images (COLMAP's single_camera_per_folder)
   default_focal_factor: 1.2  # focal prior as a factor of the larger image side
 
 detect:
@@ -15,6 +16,7 @@ detect:
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold
   jobs: 0  # parallel workers for detection (0: the number of cores)
+  mask_path: ''  # folder of masks, COLMAP's convention: <image name>.png of the image's size, black (0) = no keypoints there; an image without one is not masked
 
 match:
   pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines

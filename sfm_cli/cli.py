@@ -357,6 +357,33 @@ def _import(ws: Workspace, colmap_db: Path, images: Path | None, **_: Any) -> di
     return import_colmap.run(ws, colmap_db, images)
 
 
+def _align(ws: Workspace, gps: bool, ref: Path | None, model: Path | None,
+           output: Path | None, max_error: float, text: bool, **_: Any) -> dict[str, Any]:
+    from .commands import align
+
+    report = align.run(ws, gps=gps, ref=ref, model=model, output=output, max_error=max_error,
+                       text=text)
+    console.print(f"wrote {report['output']}: scale {report['scale']:.6g}, inlier RMSE "
+                  f"{report['errors']['inlier_rmse']:.3g} (residuals in "
+                  f"{ws.report_path('align')})", highlight=False, soft_wrap=True)
+    return report
+
+
+_command("align", _align,
+         [_flag("gps", "--gps", "align to the images' EXIF GPS positions (local east-north-up "
+                                "metres, origin at their mean)"),
+          _path_param("ref", "align to the positions of a file of 'name x y z' lines "
+                             "(COLMAP's model_aligner ref_images)"),
+          _MODEL, _option("output", Path | None, None, "-o", "--output",
+                          help="model folder to write (default: the final model, replaced, "
+                               "with WS/points.ply)"),
+          _option("max_error", float, 0.0, "--max-error",
+                  help="inlier threshold in the positions' units (metres for --gps); 0: 5 % "
+                       "of their spread"), _TEXT],
+         "Move, turn and scale the model onto known camera positions (a robust similarity), "
+         "as COLMAP's model_aligner: per-image residuals in WS/reports/align.json.",
+         locks=True)
+
 _IMAGES_OPTION = _path_param("images", "the image folder (default: the one `sfm detect` "
                                        "recorded)")
 _command("undistort", _undistort,

@@ -35,6 +35,8 @@ class CameraOptions:
     intrinsics: str = opt("", "file with a 3x3 K (rows on lines) or a COLMAP cameras.txt")
     single_camera: bool | None = opt(
         None, "share one camera between all images (default: when sizes and EXIF agree)")
+    camera_per_folder: bool = opt(
+        False, "one camera per sub-folder of the images (COLMAP's single_camera_per_folder)")
     default_focal_factor: float = opt(1.2, "focal prior as a factor of the larger image side")
 
     def check(self) -> None:
@@ -59,6 +61,9 @@ class CameraOptions:
             raise SfmError(f"--intrinsics {self.intrinsics}: no such file")
         if self.default_focal_factor <= 0:
             raise SfmError("default_focal_factor must be positive")
+        if self.camera_per_folder and self.single_camera is not None:
+            raise SfmError("--camera-per-folder and --single-camera/--no-single-camera exclude "
+                           "each other: give one")
 
 
 def parse_camera_params(text: str) -> list[float]:
@@ -78,8 +83,13 @@ class DetectOptions:
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
     edge_threshold: float = opt(10.0, "SIFT edge threshold")
     jobs: int = opt(0, "parallel workers for detection (0: the number of cores)")
+    mask_path: str = opt(
+        "", "folder of masks, COLMAP's convention: <image name>.png of the image's size, "
+        "black (0) = no keypoints there; an image without one is not masked")
 
     def check(self) -> None:
+        if self.mask_path and not Path(self.mask_path).is_dir():
+            raise SfmError(f"--mask-path {self.mask_path}: no such folder")
         if self.max_image_size < 16:
             raise SfmError("max_image_size must be at least 16")
         if self.max_num_features < 8:

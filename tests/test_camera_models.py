@@ -18,7 +18,12 @@ from sfm_cli.geometry.rotation import (
     skew,
 )
 from sfm_cli.io.colmap_model import read_model, write_model
-from sfm_cli.io.features import known_intrinsics, read_intrinsics_file
+from sfm_cli.io.features import (
+    ImageSize,
+    assign_cameras,
+    known_intrinsics,
+    read_intrinsics_file,
+)
 from sfm_cli.options import CameraOptions
 from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
@@ -425,3 +430,34 @@ def test_bundle_adjustment_recovers_a_fisheye_lens() -> None:
     np.testing.assert_allclose(found[:4], truth[:4], atol=1.5)  # pixels
     np.testing.assert_allclose(found[4:], truth[4:], atol=2e-3)
     assert rotation_angle_deg(problem.R, R).max() < 0.1
+
+
+# --- cameras of images ---------------------------------------------------------------------------
+
+def test_camera_per_folder_gives_each_sub_folder_its_camera() -> None:
+    """COLMAP's single_camera_per_folder: alike images share one camera by default, and with
+    --camera-per-folder the two sub-folders get one each (the folder of the image's name)."""
+    images = [ImageSize(name, 640, 480, 700.0, "Cam X") for name in
+              ("left/0001.jpg", "left/0002.jpg", "right/0001.jpg", "right/0002.jpg")]
+    camera_of, cameras = assign_cameras(images, CameraOptions())
+    assert len(cameras) == 1
+    opts = CameraOptions(camera_per_folder=True)
+    opts.check()
+    camera_of, cameras = assign_cameras(images, opts)
+    assert len(cameras) == 2
+    assert camera_of["left/0001.jpg"] == camera_of["left/0002.jpg"] != \
+        camera_of["right/0001.jpg"] == camera_of["right/0002.jpg"]
+    assert all(cam.prior_source == "exif" and cam.params[0] == 700.0
+               for cam in cameras.values())
+    # images at the top level are a folder of their own
+    top = [ImageSize("a.jpg", 640, 480), ImageSize("b.jpg", 640, 480)]
+    assert len(assign_cameras(top + images, opts)[1]) == 3
+
+
+def test_camera_per_folder_refuses_two_sizes_in_a_folder_and_single_camera() -> None:
+    images = [ImageSize("left/0001.jpg", 640, 480), ImageSize("left/0002.jpg", 480, 640)]
+    with pytest.raises(SfmError, match="folder 'left' holds images of two sizes.*0002.jpg "
+                                       "480 x 640"):
+        assign_cameras(images, CameraOptions(camera_per_folder=True))
+    with pytest.raises(SfmError, match="exclude each other"):
+        CameraOptions(camera_per_folder=True, single_camera=True).check()

@@ -381,7 +381,7 @@ def check_features(c: _Checker) -> _Features | None:
                 num_kp[name] = im.num_keypoints
                 xy[name] = im.keypoints[:, :2].copy()
                 sizes[name] = (im.width, im.height)
-                hashes.append((name, im.content_hash))
+                hashes.append((name, im.source_hash))
                 if im.camera_id not in cameras:
                     no_camera.append(name)
             stored_hash, detect_options = ff.features_hash, ff.detect_options

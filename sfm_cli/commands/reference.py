@@ -44,7 +44,10 @@ log = logging.getLogger("sfm_cli")
 
 
 def _camera_mode(images_dir: Path, names: list[str], cam: CameraOptions) -> str:
-    """SINGLE where ours shares one camera between all images, else PER_IMAGE."""
+    """SINGLE where ours shares one camera between all images, PER_FOLDER with
+    camera_per_folder, else PER_IMAGE."""
+    if cam.camera_per_folder:
+        return "PER_FOLDER"
     if cam.single_camera is not None:
         return "SINGLE" if cam.single_camera else "PER_IMAGE"
     from PIL import Image
@@ -76,6 +79,8 @@ def settings_of(images_dir: Path, names: list[str], opts: Options, mapper: str
         "max_image_size": det.max_image_size,
         "max_num_features": det.max_num_features,
         "pycolmap_version": pycolmap.__version__,
+        # only when set, so that the cache of a reference without masks stays valid
+        **({"mask_path": str(Path(det.mask_path).resolve())} if det.mask_path else {}),
     }
 
 
@@ -120,6 +125,7 @@ def _pycolmap_pipeline(folder: Path, images_dir: Path, names: list[str],
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = settings["camera_model"]
     reader.camera_params = settings["camera_params"]
+    reader.mask_path = settings.get("mask_path", "")
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = settings["max_image_size"]
     extraction.sift.max_num_features = settings["max_num_features"]
@@ -151,7 +157,8 @@ def _effective(cam: CameraOptions, det: DetectOptions) -> tuple:
     known = known_intrinsics(cam)
     return ((known.model, known.params.tolist()) if known else
             (cam.camera_model, cam.default_focal_factor),
-            cam.single_camera, det.max_image_size, det.max_num_features)
+            cam.single_camera, cam.camera_per_folder, det.max_image_size,
+            det.max_num_features)
 
 
 def _warn_if_options_differ(ws: Workspace, opts: Options) -> None:

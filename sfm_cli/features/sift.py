@@ -153,6 +153,19 @@ def keypoint_colors(img: np.ndarray, kp: np.ndarray, reduction: int) -> np.ndarr
     return np.ascontiguousarray(colors, dtype=np.uint8)
 
 
+def in_mask(keypoints: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """(N,) bool: which keypoints (COLMAP pixels, full resolution) fall on a pixel of the
+    mask ``keep`` (H, W) bool that is True. As COLMAP's MaskKeypoints: the pixel is the
+    keypoint's coordinates truncated; one outside the mask is dropped."""
+    ix = np.floor(keypoints[:, 0]).astype(np.int64)
+    iy = np.floor(keypoints[:, 1]).astype(np.int64)
+    h, w = keep.shape
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    out = np.zeros(len(keypoints), bool)
+    out[inside] = keep[iy[inside], ix[inside]]
+    return out
+
+
 def extract(img: np.ndarray, params: dict[str, Any], full_size: tuple[int, int] | None = None,
             reduction: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SIFT of a decoded image: keypoints (N,4) float32, descriptors (N,128) uint8, colors.

@@ -14,7 +14,11 @@ Layout (HDF5)::
         attrs: name (the image path relative to the image folder, posix), width, height,
                content_hash (sha256 of the file), camera_id, exif_focal (pixels, NaN if none),
                exif_make_model ("" if none), exif_orientation (the EXIF Orientation tag,
-               1..8; 1 when absent; recorded only: the pixels are used as stored)
+               1..8; 1 when absent; recorded only: the pixels are used as stored),
+               mask_hash (sha256 of the image's mask file, "" without one),
+               masked_keypoints (how many keypoints the mask removed), and gps (EXIF GPS:
+               latitude, longitude in degrees, altitude in metres, NaN if the file has
+               none; only on images with a GPS position)
     /cameras/<camera_id>     one group per camera (ids 1, 2, ...)
         attrs: model (COLMAP name), width, height, params (float64, COLMAP's order),
                prior_source ("camera_params" | "intrinsics_file" | "exif" | "default"),
@@ -42,6 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import posixpath
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,10 +83,20 @@ class ImageFeatures:
     colors: np.ndarray  # (N, 3) uint8 RGB
     exif_make_model: str = ""
     exif_orientation: int = 1  # EXIF Orientation tag, recorded only (pixels used as stored)
+    mask_hash: str = ""  # sha256 of the mask file the keypoints were filtered by, "" if none
+    masked_keypoints: int = 0  # keypoints the mask removed
+    gps: tuple[float, float, float] | None = None  # EXIF latitude, longitude (deg), altitude
 
     @property
     def num_keypoints(self) -> int:
         return len(self.keypoints)
+
+    @property
+    def source_hash(self) -> str:
+        """What the keypoints were detected from: the file's content hash, and its mask's when
+        it has one (what matches and features_hash depend on)."""
+        return f"{self.content_hash}+mask:{self.mask_hash}" if self.mask_hash else \
+            self.content_hash
 
 
 @dataclass
@@ -159,7 +174,11 @@ class FeatureWriter(_H5Handle):
         g.attrs["exif_focal"] = float(im.exif_focal)
         g.attrs["exif_make_model"] = im.exif_make_model
         g.attrs["exif_orientation"] = int(im.exif_orientation)
-        self._hashes[im.name] = im.content_hash
+        g.attrs["mask_hash"] = im.mask_hash
+        g.attrs["masked_keypoints"] = int(im.masked_keypoints)
+        if im.gps is not None:
+            g.attrs["gps"] = np.asarray(im.gps, np.float64)
+        self._hashes[im.name] = im.source_hash
 
     def finish(self, cameras: dict[int, CameraPrior],
                camera_of: dict[str, int] | None = None) -> str:
@@ -200,11 +219,13 @@ def write_features(path: Path, images: Iterable[ImageFeatures], cameras: dict[in
 CHECKPOINT_VERSION = 1
 
 
-def checkpoint_key(name: str, content_hash: str, detect_options: dict[str, Any]) -> str:
+def checkpoint_key(name: str, content_hash: str, detect_options: dict[str, Any],
+                   mask_hash: str = "") -> str:
     """The file stem of an image's checkpoint: sha256 of the image name, its content hash,
-    the detection options and the layout versions."""
+    its mask's, the detection options and the layout versions."""
     data = {"name": name, "content_hash": content_hash, "detect_options": detect_options,
-            "format_version": WORKSPACE_FORMAT_VERSION, "checkpoint_version": CHECKPOINT_VERSION}
+            "format_version": WORKSPACE_FORMAT_VERSION, "checkpoint_version": CHECKPOINT_VERSION,
+            "mask_hash": mask_hash}
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
@@ -231,6 +252,9 @@ def write_checkpoint(file: BinaryIO, im: ImageFeatures, key: str) -> None:
             "content_hash": im.content_hash,
             "exif_focal": None if math.isnan(im.exif_focal) else float(im.exif_focal),
             "exif_make_model": im.exif_make_model, "exif_orientation": int(im.exif_orientation),
+            "mask_hash": im.mask_hash, "masked_keypoints": int(im.masked_keypoints),
+            # NaN is no JSON: an unknown altitude is written as None
+            "gps": None if im.gps is None else [None if math.isnan(v) else v for v in im.gps],
             "digest": _arrays_digest(kp, desc, colors)}
     np.savez(file, keypoints=kp, descriptors=desc, colors=colors, meta=np.array(json.dumps(meta)))
 
@@ -259,7 +283,10 @@ def read_checkpoint(path: Path, key: str) -> ImageFeatures | None:
             exif_focal=math.nan if focal is None else float(focal),
             keypoints=kp, descriptors=desc, colors=colors,
             exif_make_model=str(meta["exif_make_model"]),
-            exif_orientation=int(meta["exif_orientation"]))
+            exif_orientation=int(meta["exif_orientation"]),
+            mask_hash=str(meta["mask_hash"]), masked_keypoints=int(meta["masked_keypoints"]),
+            gps=None if meta["gps"] is None else tuple(
+                math.nan if v is None else float(v) for v in meta["gps"]))
     except Exception:  # any unreadable file (zip, JSON, missing key, ...) is not a checkpoint
         return None
 
@@ -376,7 +403,10 @@ class FeatureFile(StageFile):
                 exif_focal=float(a.get("exif_focal", math.nan)),
                 keypoints=kp, descriptors=desc, colors=colors,
                 exif_make_model=_text(a.get("exif_make_model", "")),
-                exif_orientation=int(a.get("exif_orientation", 1)))
+                exif_orientation=int(a.get("exif_orientation", 1)),
+                mask_hash=_text(a.get("mask_hash", "")),
+                masked_keypoints=int(a.get("masked_keypoints", 0)),
+                gps=_gps(a.get("gps")))
         except (KeyError, ValueError, OSError, TypeError) as err:
             raise self._corrupted(err) from err
 
@@ -410,6 +440,13 @@ def read_features(path: Path, descriptors: bool = True) -> FeatureSet:
                 raise SfmError(f"{ff.path} is corrupted (image {im.name} has camera "
                                f"{im.camera_id}, which is not in cameras/): run `sfm detect`")
         return FeatureSet(images, cameras, ff.detect_options, ff.features_hash)
+
+
+def _gps(value: Any) -> tuple[float, float, float] | None:
+    if value is None:
+        return None
+    lat, lon, alt = (float(v) for v in np.asarray(value, np.float64).reshape(3))
+    return lat, lon, alt
 
 
 def _text(value: Any) -> str:
@@ -521,7 +558,8 @@ def assign_cameras(images: list[ImageSize], opts: CameraOptions
     distortion zero). single_camera None shares one camera between the images of the same size
     (and, for priors that are not known intrinsics, the same EXIF make/model and focal): one
     camera when all images agree, one per group of alike images otherwise; True forces one
-    camera (the first image's size and prior), False gives one per image.
+    camera (the first image's size and prior), False gives one per image. camera_per_folder
+    gives one camera to the images of each sub-folder (of the same size: SfmError otherwise).
     """
     known = known_intrinsics(opts)
 
@@ -532,7 +570,9 @@ def assign_cameras(images: list[ImageSize], opts: CameraOptions
             round(im.exif_focal, 3)
         return (im.width, im.height, im.exif_make_model, focal)
 
-    if opts.single_camera is True:
+    if opts.camera_per_folder:
+        groups = _per_folder(images)
+    elif opts.single_camera is True:
         groups = [list(images)]
     elif opts.single_camera is False:
         groups = [[im] for im in images]
@@ -560,3 +600,19 @@ def assign_cameras(images: list[ImageSize], opts: CameraOptions
         for im in group:
             camera_of[im.name] = cam_id
     return camera_of, cameras
+
+
+def _per_folder(images: list[ImageSize]) -> list[list[ImageSize]]:
+    """The images grouped by the folder of their name (in the order of first appearance);
+    SfmError when one folder holds images of two sizes, which one camera cannot have."""
+    by_folder: dict[str, list[ImageSize]] = {}
+    for im in images:
+        by_folder.setdefault(posixpath.dirname(im.name), []).append(im)
+    for folder, group in by_folder.items():
+        odd = next((im for im in group if (im.width, im.height) != (group[0].width,
+                                                                    group[0].height)), None)
+        if odd is not None:
+            raise SfmError(f"--camera-per-folder: folder {folder or '.'!r} holds images of two "
+                           f"sizes ({group[0].name} is {group[0].width} x {group[0].height}, "
+                           f"{odd.name} {odd.width} x {odd.height}); one camera has one size")
+    return list(by_folder.values())

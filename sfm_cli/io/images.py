@@ -1,10 +1,12 @@
-"""Image files: listing, decoding, EXIF focal length priors and content hashes.
+"""Image files: listing, decoding, EXIF focal length priors, content hashes, masks.
 
     names = list_images(Path("images"))          # ["a/0001.jpg", "b.png", ...], sorted
     rgb = read_image(Path("images") / names[0])  # (H, W, 3) uint8 RGB or (H, W) uint8 gray
     focal = read_exif_focal(path, w, h)          # pixels, or None
-    exif = read_exif(path, w, h)                 # ExifInfo(focal_px, make, model, orientation)
+    exif = read_exif(path, w, h)                 # ExifInfo(focal_px, make, model, orientation,
+                                                 #          gps: (lat, lon, alt) or None)
     digest = file_hash(path)                     # sha256 hex of the file content
+    keep = read_mask(mask_file(masks, names[0]), w, h)  # (h, w) bool: False where black
     dec = decode_for_detection(data, path, 3200)  # JPEG: reduced by 2/4/8 when very large
 
 Pixels are returned as stored in the file: the EXIF orientation tag is NOT applied (COLMAP
@@ -41,6 +43,9 @@ _TAG_FOCAL_PLANE_X_RES = 0xA20E
 _TAG_FOCAL_PLANE_UNIT = 0xA210
 _TAG_PIXEL_X_DIM = 0xA002
 _TAG_PIXEL_Y_DIM = 0xA003
+_TAG_GPS_IFD = 0x8825
+# In the GPS IFD: (ref, value) of latitude and longitude, altitude's ref (1: below sea level)
+_GPS_LATITUDE, _GPS_LONGITUDE, _GPS_ALTITUDE = (1, 2), (3, 4), (5, 6)
 # FocalPlaneResolutionUnit -> millimetres per unit (1 "no unit" is read as inch, the default).
 _UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
 
@@ -243,12 +248,51 @@ def file_hash(path: Path) -> str:
     return digest.hexdigest()
 
 
+# --- masks (COLMAP's convention) ------------------------------------------------------------
+
+def mask_file(mask_dir: Path, name: str) -> Path:
+    """The mask of image ``name`` (a path relative to the image folder): ``<name>.png`` in
+    ``mask_dir``, sub-folders included, as COLMAP's ``ImageReaderOptions.mask_path``."""
+    return Path(mask_dir) / f"{name}.png"
+
+
+def check_mask_size(path: Path, width: int, height: int) -> None:
+    """SfmError naming the mask unless it is a readable image of ``width`` x ``height``."""
+    from PIL import Image
+
+    try:
+        with _quiet_bomb_check(), Image.open(path) as im:
+            size = im.size
+    except Exception as err:  # not an image Pillow reads
+        raise SfmError(f"mask {path}: cannot read it as an image ({err})") from err
+    if size != (width, height):
+        raise SfmError(f"mask {path} is {size[0]} x {size[1]} pixels, its image "
+                       f"{width} x {height}: a mask has the size of its image")
+
+
+def read_mask(path: Path, width: int, height: int) -> np.ndarray:
+    """(height, width) bool, True where keypoints are kept: the mask's gray value is not 0
+    (black = ignore, COLMAP's convention). SfmError naming the file when it is unreadable or
+    of another size."""
+    from PIL import Image
+
+    check_mask_size(path, width, height)
+    try:
+        with _quiet_bomb_check(), Image.open(path) as im:
+            return np.asarray(im.convert("L")) > 0
+    except Exception as err:  # a truncated file whose header was readable
+        raise SfmError(f"mask {path}: cannot read it as an image ({err})") from err
+
+
 @dataclass
 class ExifInfo:
     focal_px: float | None  # focal length prior in pixels of the image as stored
     make: str
     model: str
     orientation: int = 1  # EXIF Orientation (1..8), 1 when absent or invalid; NOT applied
+    # GPS latitude and longitude (degrees, north and east positive) and altitude (metres above
+    # sea level; NaN when the file has latitude and longitude only); None without GPS
+    gps: tuple[float, float, float] | None = None
 
     @property
     def make_model(self) -> str:
@@ -262,7 +306,9 @@ def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
     FocalLength in mm with FocalPlaneXResolution and FocalPlaneResolutionUnit (rescaled when
     PixelXDimension says the image was resized); otherwise None. Values outside
     [0.1, 20] x max(w, h) are ignored as nonsense. ``orientation`` is the Orientation tag
-    (0x0112) of IFD0, recorded but never applied to the pixels.
+    (0x0112) of IFD0, recorded but never applied to the pixels. ``gps`` comes from the GPS
+    IFD (0x8825): GPSLatitude / GPSLongitude (degrees, minutes, seconds) with their N/S and
+    E/W refs, GPSAltitude with its ref.
     """
     from PIL import Image
 
@@ -287,7 +333,36 @@ def read_exif(source: Path | bytes, width: int, height: int) -> ExifInfo:
     orientation = _number(exif.get(_TAG_ORIENTATION))
     # 1..8 are the only defined values; anything else is a broken tag, read as "as stored"
     orientation = int(orientation) if orientation in range(1, 9) else 1
-    return ExifInfo(_focal_from_tags(tags, width, height), make, model, orientation)
+    try:
+        gps = _gps_position(exif.get_ifd(_TAG_GPS_IFD))
+    except Exception:  # a malformed GPS block: no position
+        gps = None
+    return ExifInfo(_focal_from_tags(tags, width, height), make, model, orientation, gps)
+
+
+def _gps_position(ifd: dict) -> tuple[float, float, float] | None:
+    """(latitude, longitude, altitude) of an EXIF GPS IFD, or None without a valid position."""
+    def angle(ref_tag: int, value_tag: int, negative: str) -> float | None:
+        value = ifd.get(value_tag)
+        if not isinstance(value, tuple) or not 1 <= len(value) <= 3:
+            return None
+        parts = [_number(v) for v in value]
+        if any(p is None for p in parts):
+            return None
+        degrees = sum(p / 60.0**k for k, p in enumerate(parts))
+        return -degrees if _clean_text(ifd.get(ref_tag)).upper() == negative else degrees
+
+    lat = angle(*_GPS_LATITUDE, "S")
+    lon = angle(*_GPS_LONGITUDE, "W")
+    if lat is None or lon is None or abs(lat) > 90 or abs(lon) > 180:
+        return None
+    alt = _number(ifd.get(_GPS_ALTITUDE[1]))
+    below = ifd.get(_GPS_ALTITUDE[0])
+    if isinstance(below, bytes):
+        below = below[:1] == b"\x01"
+    if alt is not None and below:
+        alt = -alt
+    return float(lat), float(lon), math.nan if alt is None else float(alt)
 
 
 def read_exif_focal(path: Path, width: int, height: int) -> float | None:

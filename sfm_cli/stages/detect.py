@@ -19,6 +19,14 @@ The phases, in order (each a part of the report's ``timings``):
   :func:`sfm_cli.io.features.assign_cameras`), on every run since they depend on the camera
   options only; then features.h5 is finished and put in place.
 
+- EXIF GPS (latitude, longitude, altitude) of each image goes to features.h5 (``gps``, for
+  `sfm align --gps` and ``--pairs spatial``); the report counts the images with one.
+- masks (``detect.mask_path``, COLMAP's convention): the image ``a/b.jpg`` has the mask
+  ``MASKS/a/b.jpg.png`` if that file exists (else it is not masked), of the image's size (an
+  error naming the file otherwise); keypoints on its black (0) pixels are dropped after
+  detection, as COLMAP drops them (``max_num_features`` counts before the mask). The mask's
+  content hash is part of what makes an image's features reusable, and of its checkpoint's
+  key; the report counts the keypoints each mask removed (``masked_keypoints_per_image``).
 - Unreadable files (not an image, truncated, empty) are skipped with a warning and listed in
   the report's ``skipped_files``; fewer than two usable images is an error.
 - Pixels are used as stored (COLMAP's convention): images whose EXIF orientation is not 1 are
@@ -52,7 +60,7 @@ import cv2
 import numpy as np
 
 from ..errors import SfmError, raise_if_resource_error
-from ..features.sift import detection_options, detector_summary, extract
+from ..features.sift import detection_options, detector_summary, extract, in_mask
 from ..io.features import (
     CameraPrior,
     FeatureFile,
@@ -67,11 +75,14 @@ from ..io.features import (
 from ..io.files import atomic_path
 from ..io.images import (
     Header,
+    check_mask_size,
     decode_for_detection,
     file_hash,
     image_header,
     list_images,
+    mask_file,
     read_exif,
+    read_mask,
 )
 from ..options import DetectOptions, Options
 from ..workspace import Workspace
@@ -146,9 +157,12 @@ def keep_heap() -> None:
 _HEAP_KEPT = False
 
 
-def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> dict[str, Any]:
+_Task = tuple[str, str, dict[str, Any], int, Header | None, str]  # ..., the mask file or ""
+
+
+def _detect_task(task: _Task) -> dict[str, Any]:
     """Decode one image file and detect it: its features and EXIF as a dict, or its error."""
-    path, name, params, threads, header = task
+    path, name, params, threads, header, mask = task
     if threads > 0:  # a worker process
         cv2.setNumThreads(threads)
         keep_heap()
@@ -170,8 +184,17 @@ def _detect_task(task: tuple[str, str, dict[str, Any], int, Header | None]) -> d
         kp, desc, colors = extract(dec.pixels, params, (w, h), dec.reduction)
     except cv2.error as err:
         return {"name": name, "error": f"{path}: SIFT failed: {err}"}
+    masked = 0
+    if mask:
+        try:
+            keep = in_mask(kp, read_mask(Path(mask), w, h))
+        except SfmError as err:  # the user's mask file is wrong: not a reason to skip the image
+            return {"name": name, "mask_error": str(err)}
+        masked = int(len(kp) - keep.sum())
+        kp, desc, colors = kp[keep], desc[keep], colors[keep]
     return {"name": name, "width": w, "height": h, "keypoints": kp, "descriptors": desc,
-            "colors": colors, "exif_focal": exif.focal_px, "exif_make_model": exif.make_model,
+            "colors": colors, "masked_keypoints": masked, "gps": exif.gps,
+            "exif_focal": exif.focal_px, "exif_make_model": exif.make_model,
             "exif_orientation": exif.orientation, "decode_reduction": dec.reduction,
             "decode_seconds": t1 - t0, "sift_seconds": time.perf_counter() - t1}
 
@@ -186,11 +209,17 @@ class _FeatureSink:
         self.sizes: dict[str, ImageSize] = {}
         self.num_keypoints: dict[str, int] = {}
         self.orientation: dict[str, int] = {}
+        self.masked: dict[str, int] = {}  # keypoints removed by each image's mask
+        self.gps: list[str] = []  # the images with an EXIF GPS position
 
     def add(self, im: ImageFeatures) -> None:
         with self.timer("write"):
             self.writer.add(im)
         self.num_keypoints[im.name] = im.num_keypoints
+        if im.mask_hash:
+            self.masked[im.name] = im.masked_keypoints
+        if im.gps is not None:
+            self.gps.append(im.name)
         focal = None if math.isnan(im.exif_focal) else im.exif_focal
         self.sizes[im.name] = ImageSize(im.name, im.width, im.height, focal, im.exif_make_model)
         if im.exif_orientation != 1:
@@ -235,6 +264,24 @@ def _hash_images(images_dir: Path, names: list[str]
     return hashes, skipped
 
 
+def _hash_masks(mask_dir: Path | None, images_dir: Path, hashes: dict[str, str]
+                ) -> dict[str, Path]:
+    """The mask file of each image that has one, after checking that it has the image's size
+    (SfmError naming it otherwise); none without a mask folder."""
+    if mask_dir is None:
+        return {}
+    masks = {}
+    for name in hashes:
+        path = mask_file(mask_dir, name)
+        if not path.is_file():
+            continue  # no mask: the whole image is used, as COLMAP does
+        header = image_header(images_dir / name)
+        if header is not None:  # an unreadable image is skipped at detection anyway
+            check_mask_size(path, header[2], header[3])
+        masks[name] = path
+    return masks
+
+
 def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None, str]:
     """The existing features.h5 if its keypoints can be re-used, and why not otherwise."""
     path = ws.features_path
@@ -250,7 +297,8 @@ def _reusable(ws: Workspace, params: dict[str, Any]) -> tuple[FeatureFile | None
     return ff, ""
 
 
-def _reuse(ws: Workspace, params: dict[str, Any], hashes: dict[str, str], sink: _FeatureSink
+def _reuse(ws: Workspace, params: dict[str, Any], hashes: dict[str, str],
+           mask_hashes: dict[str, str], sink: _FeatureSink, images_dir: Path
            ) -> tuple[list[str], list[str]]:
     """Add the images of the existing features.h5 whose content is unchanged: (the names
     re-used, those whose stored descriptors are damaged, to be detected again)."""
@@ -268,7 +316,7 @@ def _reuse(ws: Workspace, params: dict[str, Any], hashes: dict[str, str], sink: 
                 except SfmError as err:  # a damaged image of the old file: detect it
                     log.warning("re-detecting %s: %s", name, err)
                     continue
-                if im.content_hash == digest:
+                if im.content_hash == digest and im.mask_hash == mask_hashes.get(name, ""):
                     unchanged.append(name)
         reused, damaged = [], []
         for name in unchanged:
@@ -278,13 +326,15 @@ def _reuse(ws: Workspace, params: dict[str, Any], hashes: dict[str, str], sink: 
                 log.warning("re-detecting %s: %s", name, err)
                 damaged.append(name)
                 continue
+            if im.gps is None:  # none, or a file of before GPS: the EXIF says (in ms)
+                im.gps = read_exif(images_dir / name, im.width, im.height).gps
             sink.add(im)
             reused.append(name)
     return reused, damaged
 
 
 def _resume(checkpoints: Path, keys: dict[str, str], hashes: dict[str, str],
-            sink: _FeatureSink) -> list[str]:
+            mask_hashes: dict[str, str], sink: _FeatureSink) -> list[str]:
     """Add the images an interrupted run detected, if their checkpoint is intact: the same
     arrays go into features.h5 as if they had just been detected."""
     resumed = []
@@ -293,7 +343,8 @@ def _resume(checkpoints: Path, keys: dict[str, str], hashes: dict[str, str],
         if not path.is_file():
             continue
         im = read_checkpoint(path, key)
-        if im is None or im.name != name or im.content_hash != hashes[name]:
+        if im is None or im.name != name or im.content_hash != hashes[name] \
+                or im.mask_hash != mask_hashes.get(name, ""):
             log.warning("ignoring the damaged checkpoint %s of %s: detecting it again", path,
                         name)
             continue
@@ -305,8 +356,7 @@ def _resume(checkpoints: Path, keys: dict[str, str], hashes: dict[str, str],
     return resumed
 
 
-def _detected(tasks: list[tuple[str, str, dict[str, Any], int, Header | None]], jobs: int,
-              in_threads: bool) -> Iterator[dict[str, Any]]:
+def _detected(tasks: list[_Task], jobs: int, in_threads: bool) -> Iterator[dict[str, Any]]:
     """The results of :func:`_detect_task` for ``tasks``: in order in this process with one
     job, else as the workers finish them. Closing the iterator early (Ctrl-C, an error)
     cancels the queued images and waits for the running ones only."""
@@ -338,8 +388,8 @@ def _checkpoint(checkpoints: Path, im: ImageFeatures, key: str) -> None:
 
 
 def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
-            params: dict[str, Any], det: DetectOptions, ctx: StageContext,
-            sink: _FeatureSink, checkpoints: Path) -> _Detection:
+            masks: dict[str, tuple[Path, str]], params: dict[str, Any], det: DetectOptions,
+            ctx: StageContext, sink: _FeatureSink, checkpoints: Path) -> _Detection:
     """Detect the images of ``keys`` (name -> checkpoint key), adding each to features.h5 and
     to its checkpoint as it comes."""
     jobs = resolve_jobs(det.jobs, len(keys))
@@ -350,7 +400,8 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
                            else "in-process")
     # OpenCV threads per worker process; 0: a thread of this process (or this process)
     threads = 0 if in_threads or jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
-    tasks = [(str(images_dir / n), n, params, threads, headers[n]) for n in keys]
+    tasks = [(str(images_dir / n), n, params, threads, headers[n],
+              str(masks[n][0]) if n in masks else "") for n in keys]
     bar = progress_task(ctx.progress, "detect", len(keys))
     with contextlib.closing(_detected(tasks, jobs, in_threads)) as results:
         for r in results:
@@ -358,6 +409,8 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
             name = r["name"]
             detection.worker_seconds["decode"] += r.get("decode_seconds", 0.0)
             detection.worker_seconds["sift"] += r.get("sift_seconds", 0.0)
+            if "mask_error" in r:
+                raise SfmError(r["mask_error"])
             if "error" in r:
                 detection.skipped.append({"file": name, "reason": r["error"]})
                 log.warning("skipping %s", r["error"])
@@ -367,7 +420,9 @@ def _detect(images_dir: Path, keys: dict[str, str], hashes: dict[str, str],
                 camera_id=0, keypoints=r["keypoints"], descriptors=r["descriptors"],
                 colors=r["colors"], exif_make_model=r["exif_make_model"],
                 exif_focal=math.nan if r["exif_focal"] is None else r["exif_focal"],
-                exif_orientation=r["exif_orientation"])
+                exif_orientation=r["exif_orientation"],
+                mask_hash=masks[name][1] if name in masks else "",
+                masked_keypoints=r["masked_keypoints"], gps=r["gps"])
             if r["decode_reduction"] > 1:
                 detection.reductions[name] = r["decode_reduction"]
             sink.add(im)
@@ -401,18 +456,23 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         names = list_images(images_dir)
     with timer("hash"):
         hashes, skipped = _hash_images(images_dir, names)
+        mask_dir = Path(opts.detect.mask_path) if opts.detect.mask_path else None
+        masks = {n: (path, file_hash(path))
+                 for n, path in _hash_masks(mask_dir, images_dir, hashes).items()}
+        mask_hashes = {n: digest for n, (_, digest) in masks.items()}
     with atomic_path(ws.features_path) as tmp, FeatureWriter(tmp, params) as writer:
         sink = _FeatureSink(writer, timer)
         with timer("reuse"):
-            reused, damaged = _reuse(ws, params, hashes, sink)
+            reused, damaged = _reuse(ws, params, hashes, mask_hashes, sink, images_dir)
         with timer("resume"):
             # the damaged re-used images last, as they were found after the others
             left = [n for n in hashes if n not in reused and n not in damaged] + damaged
-            keys = {n: checkpoint_key(n, hashes[n], params) for n in left}
-            resumed = _resume(checkpoints, keys, hashes, sink)
+            keys = {n: checkpoint_key(n, hashes[n], params, mask_hashes.get(n, ""))
+                    for n in left}
+            resumed = _resume(checkpoints, keys, hashes, mask_hashes, sink)
         with timer("detect"):
             detection = _detect(images_dir, {n: k for n, k in keys.items() if n not in resumed},
-                                hashes, params, opts.detect, ctx, sink, checkpoints)
+                                hashes, masks, params, opts.detect, ctx, sink, checkpoints)
         skipped = sorted(skipped + detection.skipped, key=lambda s: s["file"])
         usable = [n for n in hashes if n in sink.sizes]  # in name order
         _require_two(images_dir, usable, len(names), skipped)
@@ -464,9 +524,14 @@ def _report(ws: Workspace, opts: Options, params: dict[str, Any], images_dir: Pa
             "skipped": len(skipped),
             **_keypoint_counts(np.array(list(sink.num_keypoints.values()), dtype=np.int64)),
             "cameras": len(cameras),
+            "masked_images": len(sink.masked),
+            "keypoints_masked": sum(sink.masked.values()),
+            "gps_images": len(sink.gps),
         },
         "cameras": [_camera_summary(cam, camera_of) for cam in cameras.values()],
         "keypoints_per_image": sink.num_keypoints,
+        # keypoints each mask removed (images with a mask only); keypoints_per_image is after
+        "masked_keypoints_per_image": dict(sorted(sink.masked.items())),
         "exif_orientation": dict(sorted(sink.orientation.items())),
         "reduced_decoding": dict(sorted(detection.reductions.items())),
         "skipped_files": skipped,

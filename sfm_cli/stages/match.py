@@ -188,8 +188,8 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
     verify = VerifyOptions(max_error=mopts.max_error, confidence=mopts.confidence,
                            min_inliers=mopts.min_inliers)
     plan = _Plan([], {})
-    keys = {(a, b): pair_key(a, b, features.images[a].content_hash,
-                             features.images[b].content_hash, features.camera(a),
+    keys = {(a, b): pair_key(a, b, features.images[a].source_hash,
+                             features.images[b].source_hash, features.camera(a),
                              features.camera(b), features.detect_options, match_opts)
             for a, b in pairs}
     with contextlib.ExitStack() as stack:

@@ -98,6 +98,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
     for stage in STAGES:
         inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
+        if stage.reads_images and opts.detect.mask_path:  # a mask edited in place redoes it
+            inputs.append(Path(opts.detect.mask_path))
         if not force and is_up_to_date(ws, stage, inputs, opts):
             log.info("%s is up to date: skipped", stage.name)
             skipped.append(stage.report)
