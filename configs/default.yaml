@@ -19,8 +19,9 @@ detect:
   mask_path: ''  # folder of masks, COLMAP's convention: <image name>.png of the image's size, black (0) = no keypoints there; an image without one is not masked
 
 match:
-  pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines
+  pairs: exhaustive  # exhaustive, sequential, spatial (nearest by EXIF GPS), or a text file of 'name0 name1' lines
   overlap: 10  # sequential pairs: match each image with the next N
+  num_neighbors: 20  # spatial pairs: match each image with its N nearest by GPS
   ratio: 0.8  # Lowe's ratio test threshold
   mutual: true  # keep only mutual nearest neighbours
   max_error: 4.0  # RANSAC inlier threshold in pixels

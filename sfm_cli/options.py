@@ -100,8 +100,10 @@ class DetectOptions:
 
 @dataclass
 class MatchOptions:
-    pairs: str = opt("exhaustive", "exhaustive, sequential, or a text file of 'name0 name1' lines")
+    pairs: str = opt("exhaustive", "exhaustive, sequential, spatial (nearest by EXIF GPS), or a "
+                     "text file of 'name0 name1' lines")
     overlap: int = opt(10, "sequential pairs: match each image with the next N")
+    num_neighbors: int = opt(20, "spatial pairs: match each image with its N nearest by GPS")
     ratio: float = opt(0.8, "Lowe's ratio test threshold")
     mutual: bool = opt(True, "keep only mutual nearest neighbours")
     max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
@@ -112,8 +114,12 @@ class MatchOptions:
     def check(self) -> None:
         if not 0 < self.ratio <= 1:
             raise SfmError("ratio must be in (0, 1]")
-        if self.pairs not in ("exhaustive", "sequential") and not Path(self.pairs).is_file():
-            raise SfmError(f"--pairs {self.pairs}: neither exhaustive, sequential nor a file")
+        if self.pairs not in ("exhaustive", "sequential", "spatial") \
+                and not Path(self.pairs).is_file():
+            raise SfmError(f"--pairs {self.pairs}: neither exhaustive, sequential, spatial nor "
+                           "a file")
+        if self.num_neighbors < 1:
+            raise SfmError("num_neighbors >= 1 is required")
         if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
             raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
 

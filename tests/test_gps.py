@@ -220,3 +220,35 @@ def test_align_refuses_what_it_cannot_align(sample_ws: Path, tmp_path: Path) -> 
     with pytest.raises(SfmError, match="only 2 registered image"):
         align.run(ws, ref=ref, output=tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+# --- --pairs spatial -------------------------------------------------------------------------
+
+def test_spatial_pairs_are_the_nearest_neighbours() -> None:
+    from sfm_cli.features.spatial_pairs import spatial_pairs
+
+    # five cameras along a street, 10 m apart, and one without a position
+    names = ["e.jpg", "a.jpg", "c.jpg", "b.jpg", "d.jpg", "nogps.jpg"]
+    x = {"a.jpg": 0.0, "b.jpg": 10.0, "c.jpg": 20.0, "d.jpg": 30.0, "e.jpg": 40.0}
+    positions = np.array([[x[n], 0.0, 0.0] if n in x else [np.nan] * 3 for n in names])
+    assert spatial_pairs(names, positions, 1) == [("a.jpg", "b.jpg"), ("b.jpg", "c.jpg"),
+                                                  ("c.jpg", "d.jpg"), ("d.jpg", "e.jpg")]
+    two = spatial_pairs(names, positions, 2)
+    assert ("a.jpg", "c.jpg") in two and ("a.jpg", "d.jpg") not in two
+    assert len(spatial_pairs(names, positions, 10)) == 10  # every pair of the five
+    assert spatial_pairs(names, positions[[5, 5, 5, 5, 5, 1]], 3) == []
+
+
+def test_match_with_spatial_pairs_reads_the_gps_of_features_h5(sample_ws: Path,
+                                                                tmp_path: Path) -> None:
+    ws = copy_workspace(sample_ws, tmp_path / "ws")
+    with h5py.File(ws / "features.h5", "r+") as f:
+        names = sorted(f["images"][g].attrs["name"] for g in f["images"])
+        for k, name in enumerate(names):  # along a line north, 5 m apart: by name order
+            f["images"][group_name(name)].attrs["gps"] = enu_to_geodetic([0, 5.0 * k, 0],
+                                                                         ZURICH)[0]
+    sfm("match", "-w", ws, "--pairs", "spatial", "--num-neighbors", "2", "-q", code=0)
+    report = json.loads((ws / "reports" / "match.json").read_text())
+    # the two nearest of an image inside the line are the images before and after it, of the
+    # ends the next two: the 9 consecutive pairs and 2 more; re-used from the exhaustive run
+    assert report["counts"]["pairs"] == report["counts"]["pairs_reused"] == 9 + 2

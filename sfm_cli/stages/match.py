@@ -5,7 +5,8 @@
 The phases, in order (each a part of the report's ``timings``):
 
 - read: the images and cameras of features.h5.
-- pairs: the pairs to match (:func:`sfm_cli.features.pairs.select_pairs`).
+- pairs: the pairs to match (:func:`sfm_cli.features.pairs.select_pairs`; ``spatial``: each
+  image with its ``num_neighbors`` nearest by EXIF GPS, :mod:`sfm_cli.features.spatial_pairs`).
 - reuse: a pair already in matches.h5 is re-used when its key (content hashes of both images,
   detection options, both camera priors and the matching options) is unchanged; pairs that
   the pair selection no longer lists are dropped from the file.
@@ -50,6 +51,7 @@ import numpy as np
 from ..errors import SfmError
 from ..features.matching import BLOCK_ROWS, MATCHER, match_descriptors, normalized_descriptors
 from ..features.pairs import Pair, select_pairs
+from ..features.spatial_pairs import spatial_pairs
 from ..features.verification import (
     ESTIMATORS,
     MAX_DEPTH_BASELINES,
@@ -61,6 +63,7 @@ from ..features.verification import (
     VerifyOptions,
     verify_pair,
 )
+from ..geometry.geodesy import geodetic_to_enu
 from ..io.features import FeatureFile, ImageFeatures
 from ..io.files import atomic_path
 from ..io.matches import MatchFile, PairMatches, write_matches
@@ -152,6 +155,27 @@ def _read_features(path: Path) -> _Features:
     if len(names) < 2:
         raise SfmError(f"{path} has {len(names)} image(s): matching needs two")
     return features
+
+
+# --- pairs ----------------------------------------------------------------------------------
+def _select_pairs(features: _Features, mopts: MatchOptions) -> list[Pair]:
+    """The pairs to match: by GPS positions for ``spatial``, else by name or from a file."""
+    if mopts.pairs != "spatial":
+        return select_pairs(features.names, mopts.pairs, mopts.overlap)
+    lla = np.array([features.images[n].gps or (np.nan,) * 3 for n in features.names])
+    missing = [n for n, row in zip(features.names, lla) if np.isnan(row[:2]).any()]
+    if len(missing) > len(lla) - 2:
+        raise SfmError(f"--pairs spatial: {len(lla) - len(missing)} image(s) have an EXIF GPS "
+                       "position, at least 2 are needed")
+    if missing:
+        log.warning("--pairs spatial: %d image(s) have no GPS position and get no pairs: %s",
+                    len(missing), ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""))
+    known = ~np.isnan(lla[:, :2]).any(axis=1)
+    no_alt = known & np.isnan(lla[:, 2])
+    lla[no_alt, 2] = np.nanmean(lla[known, 2]) if (known & ~no_alt).any() else 0.0
+    enu = np.full_like(lla, np.nan)
+    enu[known] = geodetic_to_enu(lla[known], lla[known].mean(axis=0))
+    return spatial_pairs(features.names, enu, mopts.num_neighbors)
 
 
 # --- reuse ----------------------------------------------------------------------------------
@@ -418,7 +442,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     with timer("read"):
         features = _read_features(ws.features_path)
     with timer("pairs"):
-        pairs = select_pairs(features.names, mopts.pairs, mopts.overlap)
+        pairs = _select_pairs(features, mopts)
     if not pairs:
         raise SfmError(f"no image pairs to match ({mopts.pairs})")
     with timer("reuse"):
