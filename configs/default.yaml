@@ -17,8 +17,13 @@ detect:
   jobs: 0  # parallel workers for detection (0: the number of cores)
 
 match:
-  pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines
+  pairs: auto  # auto (exhaustive up to exhaustive_max_images, retrieval above), exhaustive, sequential, retrieval, or a file of 'name0 name1' lines
   overlap: 10  # sequential pairs: match each image with the next N
+  quadratic_overlap: false  # sequential pairs: also match each image with the images 2^k after it (k < overlap), as COLMAP's sequential matcher
+  loop_closure: false  # sequential pairs: also match every loop_closure_period-th image with its num_neighbors most similar images more than overlap frames away (retrieval)
+  loop_closure_period: 10  # sequential pairs with loop_closure: query every N-th image
+  num_neighbors: 20  # retrieval pairs: match each image with its N most similar images
+  exhaustive_max_images: 100  # auto pairs: exhaustive up to this many images, retrieval above
   ratio: 0.8  # Lowe's ratio test threshold
   mutual: true  # keep only mutual nearest neighbours
   max_error: 4.0  # RANSAC inlier threshold in pixels

@@ -88,10 +88,26 @@ class DetectOptions:
             raise SfmError("jobs must be >= 0")
 
 
+# The pair modes of MatchOptions.pairs besides a pairs file (features/pairs.py).
+PAIR_MODES = ("auto", "exhaustive", "sequential", "retrieval")
+
+
 @dataclass
 class MatchOptions:
-    pairs: str = opt("exhaustive", "exhaustive, sequential, or a text file of 'name0 name1' lines")
+    pairs: str = opt("auto", "auto (exhaustive up to exhaustive_max_images, retrieval above), "
+                     "exhaustive, sequential, retrieval, or a file of 'name0 name1' lines")
     overlap: int = opt(10, "sequential pairs: match each image with the next N")
+    quadratic_overlap: bool = opt(
+        False, "sequential pairs: also match each image with the images 2^k after it "
+        "(k < overlap), as COLMAP's sequential matcher")
+    loop_closure: bool = opt(
+        False, "sequential pairs: also match every loop_closure_period-th image with its "
+        "num_neighbors most similar images more than overlap frames away (retrieval)")
+    loop_closure_period: int = opt(10, "sequential pairs with loop_closure: query every N-th image")
+    num_neighbors: int = opt(
+        20, "retrieval pairs: match each image with its N most similar images")
+    exhaustive_max_images: int = opt(
+        100, "auto pairs: exhaustive up to this many images, retrieval above")
     ratio: float = opt(0.8, "Lowe's ratio test threshold")
     mutual: bool = opt(True, "keep only mutual nearest neighbours")
     max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
@@ -102,10 +118,14 @@ class MatchOptions:
     def check(self) -> None:
         if not 0 < self.ratio <= 1:
             raise SfmError("ratio must be in (0, 1]")
-        if self.pairs not in ("exhaustive", "sequential") and not Path(self.pairs).is_file():
-            raise SfmError(f"--pairs {self.pairs}: neither exhaustive, sequential nor a file")
+        if self.pairs not in PAIR_MODES and not Path(self.pairs).is_file():
+            raise SfmError(f"--pairs {self.pairs}: neither {', '.join(PAIR_MODES)} nor a file")
         if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
             raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
+        if self.num_neighbors < 1 or self.loop_closure_period < 1 \
+                or self.exhaustive_max_images < 2:
+            raise SfmError("num_neighbors >= 1, loop_closure_period >= 1 and "
+                           "exhaustive_max_images >= 2 are required")
 
 
 @dataclass

@@ -43,6 +43,16 @@ class Workspace:
         return self.root / "matches.h5"
 
     @property
+    def pairs_path(self) -> Path:
+        """The pairs `sfm match` chose, one ``name0 name1`` per line (hloc's format)."""
+        return self.root / "pairs.txt"
+
+    @property
+    def retrieval_path(self) -> Path:
+        """The visual vocabulary and global descriptors of retrieval pairs (a cache)."""
+        return self.root / "retrieval.h5"
+
+    @property
     def bootstrap_dir(self) -> Path:
         return self.root / "stages" / "bootstrap"
 

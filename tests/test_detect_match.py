@@ -28,7 +28,7 @@ from sfm_cli.io.features import (
 )
 from sfm_cli.io.images import ExifInfo, jpeg_reduction, list_images, read_exif, read_image
 from sfm_cli.io.matches import check_matches_file, read_matches
-from sfm_cli.options import CameraOptions, Options
+from sfm_cli.options import CameraOptions, MatchOptions, Options
 from sfm_cli.stages import detect, match
 from sfm_cli.stages.common import StageContext, Timer
 from sfm_cli.workspace import Workspace
@@ -458,15 +458,18 @@ def test_corrupted_features_file_is_refused(scene, tmp_path):
 
 def test_pairs_selection(tmp_path):
     names = ["a.jpg", "b.jpg", "c d.jpg", "e.jpg"]
-    assert len(select_pairs(names, "exhaustive")) == 6
-    assert select_pairs(names, "sequential", 1) == [("a.jpg", "b.jpg"), ("b.jpg", "c d.jpg"),
-                                                   ("c d.jpg", "e.jpg")]
+    assert len(select_pairs(names, MatchOptions(pairs="exhaustive"))) == 6
+    assert select_pairs(names, MatchOptions()) == select_pairs(  # auto: exhaustive when few
+        names, MatchOptions(pairs="exhaustive"))
+    assert select_pairs(names, MatchOptions(pairs="sequential", overlap=1)) == [
+        ("a.jpg", "b.jpg"), ("b.jpg", "c d.jpg"), ("c d.jpg", "e.jpg")]
     f = tmp_path / "pairs.txt"
     f.write_text("# comment\ne.jpg a.jpg\nc d.jpg b.jpg\n\na.jpg e.jpg\n")
-    assert select_pairs(names, str(f)) == [("a.jpg", "e.jpg"), ("b.jpg", "c d.jpg")]
+    assert select_pairs(names, MatchOptions(pairs=str(f))) == [("a.jpg", "e.jpg"),
+                                                                ("b.jpg", "c d.jpg")]
     f.write_text("a.jpg x.jpg\ny.jpg b.jpg\n")
     with pytest.raises(SfmError, match="x.jpg, y.jpg"):
-        select_pairs(names, str(f))
+        select_pairs(names, MatchOptions(pairs=str(f)))
 
 
 # --- matching and verification on synthetic data ----------------------------------------

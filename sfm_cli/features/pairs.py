@@ -1,30 +1,73 @@
-"""Which image pairs to match: ``exhaustive`` (every pair), ``sequential`` (each image with
-the next ``overlap`` ones in name order) or a text file of ``name0 name1`` lines ('#'
-comments; a name may contain spaces when the split is unambiguous).
+"""Which image pairs to match, in the order of the sorted names (``MatchOptions.pairs``):
 
-    pairs = select_pairs(names, "sequential", overlap=10)     # [(name0, name1), ...]
+- ``exhaustive``: every pair;
+- ``sequential``: each image with the next ``overlap`` ones in name order (video frames); with
+  ``quadratic_overlap`` also with the images 2^k after it (k < overlap), as COLMAP's sequential
+  matcher; with ``loop_closure`` every ``loop_closure_period``-th image also with its
+  ``num_neighbors`` most similar images more than ``overlap`` frames away (retrieval), which
+  closes a loop when the camera comes back;
+- ``retrieval``: each image with its ``num_neighbors`` most similar images (global descriptors,
+  :mod:`sfm_cli.features.retrieval`), the pairs of both directions merged;
+- ``auto``: exhaustive up to ``exhaustive_max_images`` images, retrieval above;
+- otherwise a text file of ``name0 name1`` lines ('#' comments; a name may contain spaces when
+  the split is unambiguous), hloc's and COLMAP's format, as `sfm match` writes WS/pairs.txt.
+
+    pairs = select_pairs(names, MatchOptions(pairs="sequential", overlap=10))
+    pairs = select_pairs(names, opts, index=lambda: build_index(sorted(names), read))
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ..errors import SfmError
+from ..options import PAIR_MODES, MatchOptions
+from .retrieval import GlobalIndex
 
 log = logging.getLogger("sfm_cli")
 
 Pair = tuple[str, str]
+IndexPair = tuple[int, int]
 
 
-def exhaustive_pairs(names: list[str]) -> list[Pair]:
-    """Every pair of the sorted ``names``."""
-    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+def exhaustive_pairs(n: int) -> list[IndexPair]:
+    """Every pair (i, j), i < j, of ``n`` images."""
+    return [(i, j) for i in range(n) for j in range(i + 1, n)]
 
 
-def sequential_pairs(names: list[str], overlap: int) -> list[Pair]:
-    """Each of the sorted ``names`` with the next ``overlap`` ones."""
-    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:i + 1 + overlap]]
+def sequential_pairs(n: int, overlap: int, quadratic: bool = False) -> list[IndexPair]:
+    """Each of ``n`` images with the next ``overlap`` ones, and with ``quadratic`` also with
+    the ones 2^k after it, k < overlap (COLMAP's quadratic overlap: a few long jumps per image
+    that tie distant parts of a sequence together, where drift would bend it)."""
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + overlap))}
+    if quadratic:
+        pairs |= {(i, i + (1 << k)) for i in range(n) for k in range(overlap)
+                  if i + (1 << k) < n}
+    return sorted(pairs)
+
+
+def retrieval_pairs(index: GlobalIndex, num_neighbors: int) -> list[IndexPair]:
+    """Each image with its ``num_neighbors`` most similar ones, (i, j) and (j, i) merged."""
+    return _merged(index.neighbors(num_neighbors))
+
+
+def loop_closure_pairs(index: GlobalIndex, num_neighbors: int, period: int, overlap: int
+                       ) -> list[IndexPair]:
+    """Every ``period``-th image (0, period, ...) with its ``num_neighbors`` most similar
+    images more than ``overlap`` frames away, before or after it: a loop that returns to
+    frames matched long ago is found whichever of its ends the query falls on."""
+    queries = list(range(0, len(index.names), period))
+    near = [(max(0, q - overlap), q + overlap + 1) for q in queries]
+    return _merged(index.neighbors(num_neighbors, queries=queries, exclude=near), queries)
+
+
+def _merged(neighbors, queries: Iterable[int] | None = None) -> list[IndexPair]:
+    rows = range(len(neighbors)) if queries is None else queries
+    pairs = {(min(q, int(j)), max(q, int(j))) for q, row in zip(rows, neighbors)
+             for j in row if j >= 0 and j != q}
+    return sorted(pairs)
 
 
 def split_pair_line(line: str, index: dict[str, int]) -> Pair | None:
@@ -73,12 +116,48 @@ def pairs_from_file(path: Path, index: dict[str, int]) -> list[Pair]:
     return sorted(pairs, key=lambda p: (index[p[0]], index[p[1]]))
 
 
-def select_pairs(names: list[str], mode: str, overlap: int = 10) -> list[Pair]:
-    """Image pairs (name0 < name1), sorted by the positions of the names in sorted order;
-    ``mode`` is ``exhaustive``, ``sequential`` or the path of a pairs file."""
+def pair_mode(num_images: int, opts: MatchOptions) -> str:
+    """The mode ``opts.pairs`` stands for with ``num_images`` images: ``auto`` resolved to
+    exhaustive or retrieval, ``file`` for a pairs file."""
+    if opts.pairs == "auto":
+        return "exhaustive" if num_images <= opts.exhaustive_max_images else "retrieval"
+    return opts.pairs if opts.pairs in PAIR_MODES else "file"
+
+
+def needs_index(num_images: int, opts: MatchOptions) -> bool:
+    """Whether the pairs of ``opts`` need the global descriptors of the images."""
+    mode = pair_mode(num_images, opts)
+    return mode == "retrieval" or (mode == "sequential" and opts.loop_closure)
+
+
+def select_pairs(names: list[str], opts: MatchOptions,
+                 index: Callable[[], GlobalIndex] | None = None) -> list[Pair]:
+    """Image pairs (name0 < name1), sorted by the positions of the names in sorted order.
+    ``index()`` gives the global descriptors of the sorted names, asked only for retrieval."""
     names = sorted(names)
+    mode = pair_mode(len(names), opts)
+    if mode == "file":
+        return pairs_from_file(Path(opts.pairs), {n: i for i, n in enumerate(names)})
     if mode == "exhaustive":
-        return exhaustive_pairs(names)
-    if mode == "sequential":
-        return sequential_pairs(names, overlap)
-    return pairs_from_file(Path(mode), {n: i for i, n in enumerate(names)})
+        found = exhaustive_pairs(len(names))
+    else:
+        gi = None
+        if needs_index(len(names), opts):
+            if index is None:
+                raise ValueError(f"pairs {mode}: the global descriptors are needed")
+            gi = index()
+            if gi.names != names:
+                raise ValueError("the global descriptors are not of these images")
+        if mode == "retrieval":
+            found = retrieval_pairs(gi, opts.num_neighbors)
+        else:
+            found = sequential_pairs(len(names), opts.overlap, opts.quadratic_overlap)
+            if gi is not None:
+                found = sorted(set(found) | set(loop_closure_pairs(
+                    gi, opts.num_neighbors, opts.loop_closure_period, opts.overlap)))
+    return [(names[i], names[j]) for i, j in found]
+
+
+def write_pairs_file(path: Path, pairs: list[Pair]) -> None:
+    """``name0 name1`` per line (``path``: a temporary name of ``atomic_path``)."""
+    path.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")

@@ -5,7 +5,11 @@
 The phases, in order (each a part of the report's ``timings``):
 
 - read: the images and cameras of features.h5.
-- pairs: the pairs to match (:func:`sfm_cli.features.pairs.select_pairs`).
+- pairs: the pairs to match (:func:`sfm_cli.features.pairs.select_pairs`), written to
+  WS/pairs.txt. Retrieval (``retrieval``, ``auto`` above ``exhaustive_max_images`` images,
+  ``sequential`` with ``loop_closure``) needs the images' global descriptors: read from
+  WS/retrieval.h5 when its key (the features' hash and the retrieval's constants) is unchanged,
+  made from features.h5 otherwise (the part ``retrieval``).
 - reuse: a pair already in matches.h5 is re-used when its key (content hashes of both images,
   detection options, both camera priors and the matching options) is unchanged; pairs that
   the pair selection no longer lists are dropped from the file.
@@ -42,7 +46,8 @@ import numpy as np
 
 from ..errors import SfmError
 from ..features.matching import BLOCK_ROWS, MATCHER, match_descriptors, normalized_descriptors
-from ..features.pairs import Pair, select_pairs
+from ..features.pairs import Pair, pair_mode, select_pairs, write_pairs_file
+from ..features.retrieval import GlobalIndex, build_index, index_constants
 from ..features.verification import (
     ESTIMATORS,
     MAX_DEPTH_BASELINES,
@@ -57,6 +62,7 @@ from ..features.verification import (
 from ..io.features import FeatureFile, ImageFeatures
 from ..io.files import atomic_path
 from ..io.matches import MatchFile, PairMatches, write_matches
+from ..io.retrieval import StoredIndex, index_key, read_index, write_index
 from ..options import MatchOptions, Options
 from ..scene.camera_prior import CameraPrior
 from ..workspace import Workspace
@@ -72,7 +78,7 @@ from .common import (
 log = logging.getLogger("sfm_cli")
 
 STAGE = "match"
-TIMINGS = ("read", "pairs", "matching", "verification", "reuse", "write")
+TIMINGS = ("read", "pairs", "retrieval", "matching", "verification", "reuse", "write")
 CONFIGS = ("calibrated", "uncalibrated", "planar_or_panoramic", "degenerate")
 PAIR_SEED = 0  # mixed with the pair's names into the seed of its RANSACs
 # Part of every pair's key: a change of the verification's results invalidates re-use.
@@ -136,6 +142,41 @@ def _read_features(path: Path) -> _Features:
     if len(names) < 2:
         raise SfmError(f"{path} has {len(names)} image(s): matching needs two")
     return features
+
+
+# --- pairs ----------------------------------------------------------------------------------
+def _global_index(ws: Workspace, features: _Features, timer: Timer, info: dict[str, Any]
+                  ) -> GlobalIndex:
+    """The global descriptors of the sorted images: WS/retrieval.h5's when its key matches,
+    else made from features.h5 and stored there."""
+    names = sorted(features.names)
+    key = index_key(features.features_hash, index_constants())
+    with timer("retrieval"):
+        stored = read_index(ws.retrieval_path, key)
+        if stored is not None and stored.names == names:
+            info["index"] = "reused"
+            return GlobalIndex(stored.names, stored.vocabulary, stored.vectors)
+        with FeatureFile(ws.features_path) as ff:
+            index = build_index(names, lambda name: ff.image(name).descriptors)
+        with atomic_path(ws.retrieval_path) as tmp:
+            write_index(tmp, StoredIndex(index.names, index.vocabulary, index.vectors), key)
+        info["index"] = "built"
+        return index
+
+
+def _pairs(ws: Workspace, features: _Features, mopts: MatchOptions, timer: Timer
+           ) -> tuple[list[Pair], dict[str, Any]]:
+    """The pairs to match, written to WS/pairs.txt, and what the report says of them."""
+    n = len(features.names)
+    info: dict[str, Any] = {"mode": pair_mode(n, mopts), "index": None}
+    pairs = select_pairs(features.names, mopts,
+                         index=lambda: _global_index(ws, features, timer, info))
+    with atomic_path(ws.pairs_path) as tmp:
+        write_pairs_file(tmp, pairs)
+    info["fraction_of_all"] = len(pairs) / (n * (n - 1) // 2)
+    log.info("pairs: %s, %d of the %d pairs of %d images (%.1f%%)", info["mode"], len(pairs),
+             n * (n - 1) // 2, n, 100 * info["fraction_of_all"])
+    return pairs, info
 
 
 # --- reuse ----------------------------------------------------------------------------------
@@ -335,7 +376,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     with timer("read"):
         features = _read_features(ws.features_path)
     with timer("pairs"):
-        pairs = select_pairs(features.names, mopts.pairs, mopts.overlap)
+        pairs, pairs_info = _pairs(ws, features, mopts, timer)
     if not pairs:
         raise SfmError(f"no image pairs to match ({mopts.pairs})")
     with timer("reuse"):
@@ -353,12 +394,14 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         "matches_path": str(ws.matches_path),
         "features_hash": features.features_hash,
         "jobs": jobs,
+        "pairs": pairs_info,
         "options": opts.as_dict(("match",)),
         "verification": {**ESTIMATORS, "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
                          "max_ransac_iterations": MAX_RANSAC_ITERATIONS,
                          "max_depth_baselines": MAX_DEPTH_BASELINES},
         "counts": _counts(len(features.names), written, num_computed, num_reused, tally),
         "timings": _timings(timer, tally),
+        "timings_nested": timer.nested,
         "seconds_total": time.perf_counter() - t_start,
         "worker_seconds": tally.worker_seconds,
     }

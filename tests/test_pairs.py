@@ -1,0 +1,154 @@
+"""Pair selection: retrieval recall on a synthetic loop of views whose overlaps are known,
+loop closure, quadratic overlap, auto, WS/pairs.txt and the reuse of WS/retrieval.h5."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT, sfm
+
+from sfm_cli.errors import SfmError
+from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs
+from sfm_cli.features.retrieval import build_index
+from sfm_cli.io.features import FeatureFile
+from sfm_cli.io.matches import read_matches
+from sfm_cli.options import MatchOptions, Options
+from sfm_cli.stages import match
+from sfm_cli.workspace import Workspace
+
+VIEWS = 80
+
+
+def _ring_module():
+    spec = importlib.util.spec_from_file_location("make_ring_views",
+                                                  ROOT / "scripts" / "make_ring_views.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclass looks its module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def _options(**match_options) -> Options:
+    opts = Options()
+    for name, value in match_options.items():
+        setattr(opts.match, name, value)
+    return opts
+
+
+@pytest.fixture(scope="module")
+def ring(tmp_path_factory):
+    """80 views along a closed loop over a textured plane, detected; the true pairs are those
+    that matching verifies with >= 100 inliers among the pairs whose footprints overlap (a
+    pair without overlap shares no texture: an exhaustive run of this set, docs/DECISIONS.md,
+    verified no inlier on any of them)."""
+    root = tmp_path_factory.mktemp("ring")
+    module = _ring_module()
+    views = module.render_ring(root / "data", VIEWS)
+    ws = Workspace(root / "ws")
+    # detect and the matching of the overlapping pairs run as `sfm`, whose BLAS is single
+    # threaded (cli.py): in this process a threaded BLAS would stall on a busy machine
+    sfm("detect", root / "data" / "images", "-w", ws.root, "--min-num-features", 256, "-q",
+        code=0)
+    overlapping = [(a.name, b.name) for i, a in enumerate(views) for b in views[i + 1:]
+                   if module.overlap_fraction(a.footprint, b.footprint) > 0]
+    pairs_file = root / "overlapping.txt"
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in overlapping))
+    sfm("match", "-w", ws.root, "--pairs", pairs_file, "-q", code=0)
+    true = {pair for pair, pm in read_matches(ws.matches_path).items()
+            if pm.verified and pm.num_inliers >= 100}
+    return {"ws": ws, "names": [v.name for v in views], "true": true}
+
+
+def test_retrieval_finds_the_overlapping_pairs_with_a_few_of_all(ring):
+    ws, true = ring["ws"], ring["true"]
+    assert len(true) > 2 * VIEWS  # each view overlaps a few others well
+    report = match.run(ws, _options(pairs="retrieval", num_neighbors=6))
+    assert report["pairs"]["mode"] == "retrieval" and report["pairs"]["index"] == "built"
+    proposed = {tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()}
+    assert len(proposed) == report["counts"]["pairs"]
+    recall = len(proposed & true) / len(true)
+    assert recall >= 0.95, (recall, sorted(true - proposed))
+    assert len(proposed) <= 0.10 * VIEWS * (VIEWS - 1) / 2
+    # a rerun reuses the stored global descriptors and proposes the same pairs; the pairs file
+    # it wrote, given back as --pairs, reproduces them (every pair then re-used)
+    saved = ws.pairs_path.read_text()
+    again = match.run(ws, _options(pairs="retrieval", num_neighbors=6))
+    assert again["pairs"]["index"] == "reused" and ws.pairs_path.read_text() == saved
+    copy = ws.root.parent / "pairs-copy.txt"
+    copy.write_text(saved)
+    from_file = match.run(ws, _options(pairs=str(copy)))
+    assert from_file["pairs"]["mode"] == "file" and ws.pairs_path.read_text() == saved
+    assert from_file["counts"]["pairs_reused"] == from_file["counts"]["pairs"]
+
+
+def test_a_damaged_retrieval_file_is_made_again(ring, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    (ws.root / "features.h5").symlink_to(ring["ws"].features_path)
+    ws.retrieval_path.write_bytes(b"not hdf5")
+    features = match._read_features(ws.features_path)
+    info: dict = {}
+    opts = _options(pairs="retrieval", num_neighbors=2).match
+    first = select_pairs(features.names, opts,
+                         index=lambda: match._global_index(ws, features, match.Timer(), info))
+    assert info["index"] == "built"
+    second = select_pairs(features.names, opts,
+                          index=lambda: match._global_index(ws, features, match.Timer(), info))
+    assert info["index"] == "reused" and second == first
+
+
+def test_the_index_is_reproducible(ring):
+    with FeatureFile(ring["ws"].features_path) as ff:
+        names = sorted(ff.names())[:20]
+        descriptors = {n: ff.image(n).descriptors for n in names}
+    a, b = (build_index(names, descriptors.__getitem__) for _ in range(2))
+    assert np.array_equal(a.vocabulary, b.vocabulary) and np.array_equal(a.vectors, b.vectors)
+    assert np.allclose(np.linalg.norm(a.vectors, axis=1), 1, atol=1e-5)
+
+
+def test_loop_closure_proposes_the_pairs_that_close_the_loop(ring):
+    ws, names, true = ring["ws"], ring["names"], ring["true"]
+    first, last = names[0], names[-1]
+    assert (first, last) in true  # the path returns to its start
+    plain = match.run(ws, _options(pairs="sequential", overlap=3))
+    plain_pairs = {tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()}
+    assert plain["counts"]["pairs"] == len(plain_pairs) and (first, last) not in plain_pairs
+    looped = match.run(ws, _options(pairs="sequential", overlap=3, loop_closure=True,
+                                    loop_closure_period=10, num_neighbors=5))
+    pairs = {tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()}
+    assert looped["counts"]["pairs"] == len(pairs) and plain_pairs < pairs
+    assert (first, last) in pairs
+    added = pairs - plain_pairs
+    assert len(added) <= 5 * len(range(0, VIEWS, 10))  # K per query at most
+    index = {n: i for i, n in enumerate(names)}
+    assert all(abs(index[a] - index[b]) > 3 for a, b in added)  # beyond the overlap only
+    # the query at the seam (frame 0) finds every frame at the loop's end it overlaps
+    seam = {(a, b) for a, b in true if a == first and index[b] > VIEWS // 2}
+    assert len(seam) >= 2 and seam <= added
+
+
+def test_quadratic_overlap_and_auto():
+    linear = set(sequential_pairs(40, 3))
+    assert linear == {(i, j) for i in range(40) for j in range(i + 1, min(40, i + 4))}
+    quadratic = set(sequential_pairs(40, 3, quadratic=True))
+    assert quadratic - linear == {(i, i + 4) for i in range(36)}  # 2^k, k < 3: 1, 2, 4
+    wide = set(sequential_pairs(40, 6, quadratic=True))
+    assert {(0, 8), (0, 16), (0, 32)} <= wide and (0, 31) not in wide
+    opts = MatchOptions()
+    assert opts.pairs == "auto"
+    assert pair_mode(opts.exhaustive_max_images, opts) == "exhaustive"
+    assert pair_mode(opts.exhaustive_max_images + 1, opts) == "retrieval"
+    names = [f"{i:03d}.jpg" for i in range(30)]
+    assert select_pairs(names, opts) == select_pairs(names, MatchOptions(pairs="exhaustive"))
+    with pytest.raises(ValueError, match="global descriptors"):
+        select_pairs(names, MatchOptions(pairs="retrieval"))
+
+
+def test_pairs_options_are_checked(tmp_path):
+    for bad in ({"num_neighbors": 0}, {"loop_closure_period": 0}, {"exhaustive_max_images": 1},
+                {"pairs": str(tmp_path / "missing.txt")}):
+        with pytest.raises(SfmError, match="num_neighbors|missing.txt"):
+            MatchOptions(**bad).check()
