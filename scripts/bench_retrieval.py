@@ -1,0 +1,193 @@
+"""Recall of retrieval pairs against exhaustive matching, and the time retrieval takes.
+
+    python scripts/bench_retrieval.py --work DIR [--ring 80] [IMAGES ...]
+
+For each image folder (and, with ``--ring N``, the synthetic loop of make_ring_views.py,
+rendered into DIR/ring-data), the workspace DIR/<set name> (DIR/ring for the loop) gets
+`sfm detect` and `sfm match --pairs exhaustive` unless it already has an exhaustive
+matches.h5. The true pairs are those that exhaustive matching verifies with >= 100 inliers.
+For K = 5, 10, 20 it prints the share of them that `--pairs retrieval --num-neighbors K`
+proposes, with and without query expansion, the pairs proposed (and their share of all
+pairs), and the recall of ranking each image's partners by their true inlier counts (what a
+perfect similarity would give: an image with more than K good partners loses some at any
+ranking). Then the seconds of the index (reading the descriptors, the
+vocabulary, VLAD) and of the search, and exhaustive matching's seconds per pair (from its
+report), which say where retrieval's pairs become cheaper than exhaustive ones.
+
+The last row, ``all sets``, retrieves over the images of every set at once: each set's images
+are distractors for the others' (a pair across sets is never true), which a set alone cannot
+show; ``cross`` is the share of the proposed pairs that join two sets.
+"""
+
+from __future__ import annotations
+
+import os
+
+# single-threaded BLAS and OpenMP, as the `sfm` command runs (cli.py); set before numpy loads
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from make_ring_views import render_ring  # noqa: E402
+
+from sfm_cli.features import retrieval  # noqa: E402
+from sfm_cli.io.features import FeatureFile  # noqa: E402
+from sfm_cli.io.matches import MatchFile, read_matches  # noqa: E402
+
+KS = (5, 10, 20)
+MIN_INLIERS = 100
+
+
+def sfm(*args: object) -> None:
+    subprocess.run([sys.executable, "-m", "sfm_cli", *map(str, args), "-q"], cwd=ROOT,
+                   check=True)
+
+
+def prepare(images: Path, ws: Path) -> None:
+    """features.h5 and an exhaustive matches.h5 in ``ws`` (kept when already there)."""
+    if (ws / "matches.h5").exists():
+        with MatchFile(ws / "matches.h5") as mf:
+            if str(mf.attrs.get("pairs_mode", "")) == "exhaustive":
+                return
+    sfm("detect", images, "-w", ws)
+    sfm("match", "-w", ws, "--pairs", "exhaustive")
+
+
+def union(neighbors: np.ndarray, k: int) -> set[tuple[int, int]]:
+    return {(min(i, int(j)), max(i, int(j))) for i, row in enumerate(neighbors)
+            for j in row[:k] if j >= 0 and j != i}
+
+
+def verified_inliers(ws: Path, row: dict[str, int]) -> dict[tuple[int, int], int]:
+    """The inliers of the verified pairs of ``ws``'s matches.h5, by rows of ``row``."""
+    return {(row[a], row[b]): pm.num_inliers for (a, b), pm in
+            read_matches(ws / "matches.h5").items() if pm.verified}
+
+
+def measure(ws: Path) -> dict:
+    with FeatureFile(ws / "features.h5") as ff:
+        names = sorted(ff.names())
+        t0 = time.perf_counter()
+        index = retrieval.build_index(names, lambda n: ff.image(n).descriptors)
+        t_index = time.perf_counter() - t0
+    inliers = verified_inliers(ws, {n: i for i, n in enumerate(names)})
+    true = {p for p, v in inliers.items() if v >= MIN_INLIERS}
+    n = len(names)
+    scores = np.full((n, n), -1.0)
+    for (i, j), v in inliers.items():
+        scores[i, j] = scores[j, i] = v
+    np.fill_diagonal(scores, -np.inf)
+    oracle = np.argsort(-scores, axis=1, kind="stable")[:, :max(KS)]
+    t0 = time.perf_counter()
+    with_qe = index.neighbors(max(KS))
+    t_search = time.perf_counter() - t0
+    expansion, retrieval.QUERY_EXPANSION = retrieval.QUERY_EXPANSION, 0
+    try:
+        without_qe = index.neighbors(max(KS))
+    finally:
+        retrieval.QUERY_EXPANSION = expansion
+    report = json.loads((ws / "reports" / "match.json").read_text())
+    result = {"name": ws.name, "images": n, "true": len(true), "all": n * (n - 1) // 2,
+              "index_s": t_index, "search_s": t_search,
+              "match_s_per_pair": report["seconds_total"] / report["counts"]["pairs"]}
+    for k in KS:
+        proposed = union(with_qe, k)
+        result[k] = {"qe": len(proposed & true) / len(true),
+                     "plain": len(union(without_qe, k) & true) / len(true),
+                     "oracle": len(union(oracle, k) & true) / len(true),
+                     "pairs": len(proposed)}
+    return result
+
+
+def measure_together(workspaces: list[Path]) -> dict:
+    """Retrieval over the images of all ``workspaces`` at once (named ``set/image``)."""
+    files = {ws.name: FeatureFile(ws / "features.h5") for ws in workspaces}
+    try:
+        names = sorted(f"{s}/{n}" for s, ff in files.items() for n in ff.names())
+        t0 = time.perf_counter()
+        index = retrieval.build_index(
+            names, lambda n: files[n.split("/", 1)[0]].image(n.split("/", 1)[1]).descriptors)
+        t_index = time.perf_counter() - t0
+    finally:
+        for ff in files.values():
+            ff.close()
+    row = {n: i for i, n in enumerate(names)}
+    true: set[tuple[int, int]] = set()
+    for ws in workspaces:
+        local = {n.split("/", 1)[1]: i for n, i in row.items() if n.startswith(ws.name + "/")}
+        true |= {p for p, v in verified_inliers(ws, local).items() if v >= MIN_INLIERS}
+    t0 = time.perf_counter()
+    neighbors = index.neighbors(max(KS))
+    t_search = time.perf_counter() - t0
+    n = len(names)
+    result = {"name": "all sets", "images": n, "true": len(true), "all": n * (n - 1) // 2,
+              "index_s": t_index, "search_s": t_search}
+    for k in KS:
+        proposed = union(neighbors, k)
+        cross = sum(names[i].split("/")[0] != names[j].split("/")[0] for i, j in proposed)
+        result[k] = {"qe": len(proposed & true) / len(true), "pairs": len(proposed),
+                     "cross": cross / len(proposed)}
+    return result
+
+
+def table(results: list[dict]) -> str:
+    head = ["set", "images", "pairs >= 100 inliers"]
+    for k in KS:
+        head += [f"K={k}: recall (no QE; by inliers)", f"K={k}: pairs (share)"]
+    head += ["index s", "search s", "exhaustive match s/pair"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        cells = [r["name"], str(r["images"]), f"{r['true']} of {r['all']}"]
+        for k in KS:
+            m = r[k]
+            if "plain" in m:
+                cells += [f"{m['qe']:.3f} ({m['plain']:.3f}; {m['oracle']:.3f})",
+                          f"{m['pairs']} ({m['pairs'] / r['all']:.1%})"]
+            else:
+                cells += [f"{m['qe']:.3f}", f"{m['pairs']} ({m['pairs'] / r['all']:.1%}; "
+                                            f"cross {m['cross']:.1%})"]
+        per_pair = r.get("match_s_per_pair")
+        cells += [f"{r['index_s']:.1f}", f"{r['search_s']:.2f}",
+                  f"{per_pair:.3f}" if per_pair is not None else ""]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("images", nargs="*", type=Path, help="image folders")
+    parser.add_argument("--work", type=Path, required=True, help="folder of the workspaces")
+    parser.add_argument("--ring", type=int, default=0, help="also a synthetic loop of N views")
+    args = parser.parse_args()
+    # a data set's folder of images is often `<set>/images`: name the workspace after the set
+    folders = [(p.resolve(), args.work / (p.resolve().parent.name if p.resolve().name == "images"
+                                          else p.resolve().name)) for p in args.images]
+    if args.ring:
+        data = args.work / "ring-data"
+        if not (data / "images").exists():
+            render_ring(data, args.ring)
+        folders.insert(0, (data / "images", args.work / "ring"))
+    results = []
+    for images, ws in folders:
+        prepare(images, ws)
+        results.append(measure(ws))
+        print(json.dumps(results[-1], default=str), flush=True)
+    if len(folders) > 1:
+        results.append(measure_together([ws for _, ws in folders]))
+    print(table(results))
+
+
+if __name__ == "__main__":
+    main()
