@@ -17,6 +17,10 @@ report), which say where retrieval's pairs become cheaper than exhaustive ones.
 The last row, ``all sets``, retrieves over the images of every set at once: each set's images
 are distractors for the others' (a pair across sets is never true), which a set alone cannot
 show; ``cross`` is the share of the proposed pairs that join two sets.
+
+With ``--variants`` it also prints, per set, the recall of the alternatives that were tried
+and left out (docs/DECISIONS.md): other vocabulary sizes and samples, PCA whitening learnt on
+the set, and a re-ranking of the 2K best by the mutual nearest neighbours of 512 descriptors.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 from make_ring_views import render_ring  # noqa: E402
 
 from sfm_cli.features import retrieval  # noqa: E402
+from sfm_cli.features.matching import match_descriptors, normalized_descriptors  # noqa: E402
 from sfm_cli.io.features import FeatureFile  # noqa: E402
 from sfm_cli.io.matches import MatchFile, read_matches  # noqa: E402
 
@@ -142,6 +147,57 @@ def measure_together(workspaces: list[Path]) -> dict:
     return result
 
 
+def recall_line(label: str, neighbors: np.ndarray, true: set[tuple[int, int]]) -> str:
+    cells = [f"K={k}: {len(union(neighbors, k) & true) / len(true):.3f}" for k in KS]
+    return f"  {label:28s} " + "  ".join(cells)
+
+
+def variants(ws: Path) -> None:
+    """Recall of the alternatives to the chosen descriptor and ranking."""
+    with FeatureFile(ws / "features.h5") as ff:
+        names = sorted(ff.names())
+        descriptors = {n: ff.image(n).descriptors for n in names}
+    true = {p for p, v in verified_inliers(ws, {n: i for i, n in enumerate(names)}).items()
+            if v >= MIN_INLIERS}
+    print(ws.name, flush=True)
+    for size, sample in ((16, 20_000), (64, 20_000), (256, 20_000), (64, 100_000)):
+        kept, retrieval.SAMPLE_DESCRIPTORS = retrieval.SAMPLE_DESCRIPTORS, sample
+        try:
+            t0 = time.perf_counter()
+            index = retrieval.build_index(names, descriptors.__getitem__, size)
+            seconds = time.perf_counter() - t0
+        finally:
+            retrieval.SAMPLE_DESCRIPTORS = kept
+        print(recall_line(f"{size} words, {sample} sampled, {seconds:.1f} s",
+                          index.neighbors(max(KS)), true), flush=True)
+    index = retrieval.build_index(names, descriptors.__getitem__)
+    centred = index.vectors - index.vectors.mean(axis=0)
+    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+    dims = min(len(names) - 1, 256)
+    for power in (0.5, 1.0):
+        projected = centred @ (vt[:dims] / sv[:dims, None] ** power).T
+        whitened = retrieval.GlobalIndex(names, index.vocabulary,
+                                         retrieval._unit_rows(projected).astype(np.float32))
+        print(recall_line(f"PCA {dims} dims, whitening^{power}", whitened.neighbors(max(KS)),
+                          true), flush=True)
+    candidates = index.neighbors(2 * max(KS))
+    strongest = {i: normalized_descriptors(descriptors[n][:512]) for i, n in enumerate(names)}
+    counts: dict[tuple[int, int], int] = {}
+    reranked = np.full_like(candidates, -1)
+    t0 = time.perf_counter()
+    for i, row in enumerate(candidates):
+        row = row[row >= 0]
+        for j in row:
+            key = (min(i, int(j)), max(i, int(j)))
+            if key not in counts:
+                counts[key] = len(match_descriptors(strongest[key[0]], strongest[key[1]]))
+        order = np.argsort([-counts[(min(i, int(j)), max(i, int(j)))] for j in row],
+                           kind="stable")
+        reranked[i, :len(row)] = row[order]
+    print(recall_line(f"re-ranked by 512 mutual NN, {time.perf_counter() - t0:.1f} s",
+                      reranked, true), flush=True)
+
+
 def table(results: list[dict]) -> str:
     head = ["set", "images", "pairs >= 100 inliers"]
     for k in KS:
@@ -170,6 +226,8 @@ def main() -> None:
     parser.add_argument("images", nargs="*", type=Path, help="image folders")
     parser.add_argument("--work", type=Path, required=True, help="folder of the workspaces")
     parser.add_argument("--ring", type=int, default=0, help="also a synthetic loop of N views")
+    parser.add_argument("--variants", action="store_true",
+                        help="also the recall of the alternatives that were left out")
     args = parser.parse_args()
     # a data set's folder of images is often `<set>/images`: name the workspace after the set
     folders = [(p.resolve(), args.work / (p.resolve().parent.name if p.resolve().name == "images"
@@ -184,6 +242,8 @@ def main() -> None:
         prepare(images, ws)
         results.append(measure(ws))
         print(json.dumps(results[-1], default=str), flush=True)
+        if args.variants:
+            variants(ws)
     if len(folders) > 1:
         results.append(measure_together([ws for _, ws in folders]))
     print(table(results))

@@ -12,7 +12,7 @@ from conftest import ROOT, sfm
 
 from sfm_cli.errors import SfmError
 from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs
-from sfm_cli.features.retrieval import build_index
+from sfm_cli.features.retrieval import GlobalIndex, build_index
 from sfm_cli.io.features import FeatureFile
 from sfm_cli.io.matches import read_matches
 from sfm_cli.options import MatchOptions, Options
@@ -152,3 +152,18 @@ def test_pairs_options_are_checked(tmp_path):
                 {"pairs": str(tmp_path / "missing.txt")}):
         with pytest.raises(SfmError, match="num_neighbors|missing.txt"):
             MatchOptions(**bad).check()
+
+
+def test_neighbors_leave_out_the_query_and_the_excluded_rows():
+    rng = np.random.default_rng(0)
+    vectors = rng.normal(size=(6, 128)).astype(np.float32)
+    vectors[1] = vectors[0] + 0.1 * vectors[1]  # row 1 is row 0's nearest
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    index = GlobalIndex([f"{i}.jpg" for i in range(6)], np.zeros((1, 128), np.float32), vectors)
+    nn = index.neighbors(8)
+    assert nn.shape == (6, 8) and (nn[:, 5:] == -1).all()  # 5 others at most
+    assert all(i not in row for i, row in enumerate(nn)) and nn[0, 0] == 1
+    assert sorted(nn[0, :5]) == [1, 2, 3, 4, 5]
+    far = index.neighbors(3, queries=[0, 5], exclude=[(0, 2), (3, 6)])
+    assert set(far[0]) <= {2, 3, 4, 5} and -1 not in far[0]
+    assert sorted(far[1]) == [0, 1, 2]
