@@ -1,16 +1,18 @@
 """Recall of retrieval pairs against exhaustive matching, and the time retrieval takes.
 
-    python scripts/bench_retrieval.py --work DIR [--ring 80] [IMAGES ...]
+    python scripts/bench_retrieval.py --work DIR [--ring 80] [--grid 800] [IMAGES ...]
 
-For each image folder (and, with ``--ring N``, the synthetic loop of make_ring_views.py,
-rendered into DIR/ring-data), the workspace DIR/<set name> (DIR/ring for the loop) gets
-`sfm detect` and `sfm match --pairs exhaustive` unless it already has an exhaustive
-matches.h5. The true pairs are those that exhaustive matching verifies with >= 100 inliers.
-For K = 5, 10, 20 it prints the share of them that `--pairs retrieval --num-neighbors K`
-proposes, with and without query expansion, the pairs proposed (and their share of all
-pairs), and the recall of ranking each image's partners by their true inlier counts (what a
-perfect similarity would give: an image with more than K good partners loses some at any
-ranking). Then the seconds of the index (reading the descriptors, the
+For each image folder (and, with ``--ring N``, the synthetic loop of make_plane_views.py,
+rendered into DIR/ringN-data), the workspace DIR/<set name> (DIR/ringN for the loop) gets `sfm
+detect` and `sfm match --pairs exhaustive` unless it already has an exhaustive matches.h5.
+``--grid N`` adds make_plane_views.py's survey of N views, matched on the pairs whose
+footprints overlap only: exhaustive matching of a ring and of a 100-view grid verified no
+inlier on any other pair, and it costs n^2. The true pairs are those that exhaustive matching
+verifies with >= 100 inliers. For K = 5, 10, 20 it prints the share of them that `--pairs
+retrieval --num-neighbors K` proposes, with and without query expansion, the pairs proposed
+(and their share of all pairs), and the recall of ranking each image's partners by their true
+inlier counts (what a perfect similarity would give: an image with more than K good partners
+loses some at any ranking). Then the seconds of the index (reading the descriptors, the
 vocabulary, VLAD) and of the search, and exhaustive matching's seconds per pair (from its
 report), which say where retrieval's pairs become cheaper than exhaustive ones.
 
@@ -18,9 +20,9 @@ The last row, ``all sets``, retrieves over the images of every set at once: each
 are distractors for the others' (a pair across sets is never true), which a set alone cannot
 show; ``cross`` is the share of the proposed pairs that join two sets.
 
-With ``--variants`` it also prints, per set, the recall of the alternatives that were tried
-and left out (docs/DECISIONS.md): other vocabulary sizes and samples, PCA whitening learnt on
-the set, and a re-ranking of the 2K best by the mutual nearest neighbours of 512 descriptors.
+With ``--variants`` it also prints, per set, the recall of the alternatives that were tried and
+left out (docs/DECISIONS.md): other vocabulary sizes and samples, PCA whitening learnt on the
+set, and a re-ranking of the 2K best by the mutual nearest neighbours of 512 descriptors.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from make_ring_views import render_ring  # noqa: E402
+from make_plane_views import overlap_fraction, render_views  # noqa: E402
 
 from sfm_cli.features import retrieval  # noqa: E402
 from sfm_cli.features.matching import match_descriptors, normalized_descriptors  # noqa: E402
@@ -60,14 +62,27 @@ def sfm(*args: object) -> None:
                    check=True)
 
 
-def prepare(images: Path, ws: Path) -> None:
-    """features.h5 and an exhaustive matches.h5 in ``ws`` (kept when already there)."""
+def prepare(images: Path, ws: Path, pairs: str = "exhaustive") -> None:
+    """features.h5 and a matches.h5 of ``pairs`` in ``ws`` (kept when already there)."""
     if (ws / "matches.h5").exists():
         with MatchFile(ws / "matches.h5") as mf:
-            if str(mf.attrs.get("pairs_mode", "")) == "exhaustive":
+            if str(mf.attrs.get("pairs_mode", "")) == pairs:
                 return
     sfm("detect", images, "-w", ws)
-    sfm("match", "-w", ws, "--pairs", "exhaustive")
+    sfm("match", "-w", ws, "--pairs", pairs)
+
+
+def overlapping_pairs(data: Path) -> Path:
+    """A pairs file of the views of ``data/footprints.txt`` whose footprints overlap."""
+    footprints = {}
+    for line in (data / "footprints.txt").read_text().splitlines():
+        name, *corners = line.split()
+        footprints[name] = np.array([float(c) for c in corners]).reshape(4, 2)
+    names = sorted(footprints)
+    path = data / "overlapping-pairs.txt"
+    path.write_text("".join(f"{a} {b}\n" for i, a in enumerate(names) for b in names[i + 1:]
+                            if overlap_fraction(footprints[a], footprints[b]) > 0))
+    return path
 
 
 def union(neighbors: np.ndarray, k: int) -> set[tuple[int, int]]:
@@ -226,26 +241,32 @@ def main() -> None:
     parser.add_argument("images", nargs="*", type=Path, help="image folders")
     parser.add_argument("--work", type=Path, required=True, help="folder of the workspaces")
     parser.add_argument("--ring", type=int, default=0, help="also a synthetic loop of N views")
+    parser.add_argument("--grid", type=int, default=0,
+                        help="also a synthetic survey of N views, matched on the pairs whose "
+                        "footprints overlap only (no other pair shares texture)")
     parser.add_argument("--variants", action="store_true",
                         help="also the recall of the alternatives that were left out")
     args = parser.parse_args()
     # a data set's folder of images is often `<set>/images`: name the workspace after the set
     folders = [(p.resolve(), args.work / (p.resolve().parent.name if p.resolve().name == "images"
-                                          else p.resolve().name)) for p in args.images]
-    if args.ring:
-        data = args.work / "ring-data"
-        if not (data / "images").exists():
-            render_ring(data, args.ring)
-        folders.insert(0, (data / "images", args.work / "ring"))
+                                          else p.resolve().name), "exhaustive")
+               for p in args.images]
+    for path, n in (("grid", args.grid), ("ring", args.ring)):
+        if n:
+            data = args.work / f"{path}{n}-data"
+            if not (data / "images").exists():
+                render_views(data, n, path)
+            pairs = "exhaustive" if path == "ring" else str(overlapping_pairs(data).resolve())
+            folders.insert(0, (data / "images", args.work / f"{path}{n}", pairs))
     results = []
-    for images, ws in folders:
-        prepare(images, ws)
+    for images, ws, pairs in folders:
+        prepare(images, ws, pairs)
         results.append(measure(ws))
         print(json.dumps(results[-1], default=str), flush=True)
         if args.variants:
             variants(ws)
     if len(folders) > 1:
-        results.append(measure_together([ws for _, ws in folders]))
+        results.append(measure_together([ws for _, ws, _ in folders]))
     print(table(results))
 
 

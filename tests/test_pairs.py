@@ -23,8 +23,8 @@ VIEWS = 80
 
 
 def _ring_module():
-    spec = importlib.util.spec_from_file_location("make_ring_views",
-                                                  ROOT / "scripts" / "make_ring_views.py")
+    spec = importlib.util.spec_from_file_location("make_plane_views",
+                                                  ROOT / "scripts" / "make_plane_views.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclass looks its module up
     spec.loader.exec_module(module)
@@ -46,7 +46,7 @@ def ring(tmp_path_factory):
     verified no inlier on any of them)."""
     root = tmp_path_factory.mktemp("ring")
     module = _ring_module()
-    views = module.render_ring(root / "data", VIEWS)
+    views = module.render_views(root / "data", VIEWS)
     ws = Workspace(root / "ws")
     # detect and the matching of the overlapping pairs run as `sfm`, whose BLAS is single
     # threaded (cli.py): in this process a threaded BLAS would stall on a busy machine

@@ -6,15 +6,16 @@ RootSIFT descriptors, and the most similar images by inner product.
     nn = index.neighbors(5, queries=[90], exclude=[(80, 101)])  # not rows 80..100
 
 The descriptor is VLAD (Jegou et al., CVPR 2010): every local descriptor is assigned to its
-nearest visual word, the residuals to the word are summed per word, each word's sum is
-L2-normalised ("intra-normalisation", Arandjelovic and Zisserman, CVPR 2013: no single burst of
-repeated texture dominates), signed-square-rooted, and the whole vector L2-normalised, so that
-an inner product is a cosine. The vocabulary is learnt by k-means (faiss, seeded, so a run is
-reproducible) on a sample of the images' own descriptors: no training data ships with the
-package, and the words fit the scene at hand. Neighbours are an exact inner-product search
-(faiss ``IndexFlatIP``), refined by average query expansion (Chum et al., ICCV 2007): each
-image's vector is averaged with those of its best neighbours and the search is run again,
-which finds the images that share the view of its neighbours but less of its own.
+nearest visual word, the residuals to the word are summed per word, signed-square-rooted (a
+power law that damps large components), L2-normalised per word ("intra-normalisation",
+Arandjelovic and Zisserman, CVPR 2013: no single burst of repeated texture dominates), and the
+whole vector L2-normalised, so that an inner product is a cosine. The vocabulary is learnt by
+k-means (faiss, seeded, so a run is reproducible) on a sample of the images' own descriptors:
+no training data ships with the package, and the words fit the scene at hand. Neighbours are an
+exact inner-product search (faiss ``IndexFlatIP``), refined by average query expansion (Chum et
+al., ICCV 2007): each image's vector is averaged with those of its best neighbours and the
+search is run again, which finds the images that share the view of its neighbours but less of
+its own.
 docs/DECISIONS.md has the measurements behind the constants.
 """
 

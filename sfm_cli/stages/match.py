@@ -171,6 +171,8 @@ def _pairs(ws: Workspace, features: _Features, mopts: MatchOptions, timer: Timer
     info: dict[str, Any] = {"mode": pair_mode(n, mopts), "index": None}
     pairs = select_pairs(features.names, mopts,
                          index=lambda: _global_index(ws, features, timer, info))
+    if not pairs:
+        raise SfmError(f"no image pairs to match ({mopts.pairs})")
     with atomic_path(ws.pairs_path) as tmp:
         write_pairs_file(tmp, pairs)
     info["fraction_of_all"] = len(pairs) / (n * (n - 1) // 2)
@@ -377,8 +379,6 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         features = _read_features(ws.features_path)
     with timer("pairs"):
         pairs, pairs_info = _pairs(ws, features, mopts, timer)
-    if not pairs:
-        raise SfmError(f"no image pairs to match ({mopts.pairs})")
     with timer("reuse"):
         plan = _plan(ws, features, pairs, mopts, match_opts)
     num_computed, num_reused = len(plan.tasks), len(plan.reused)
