@@ -22,6 +22,8 @@ import logging
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import SfmError
 from ..options import PAIR_MODES, MatchOptions
 from .retrieval import GlobalIndex
@@ -63,7 +65,8 @@ def loop_closure_pairs(index: GlobalIndex, num_neighbors: int, period: int, over
     return _merged(index.neighbors(num_neighbors, queries=queries, exclude=near), queries)
 
 
-def _merged(neighbors, queries: Iterable[int] | None = None) -> list[IndexPair]:
+def _merged(neighbors: np.ndarray, queries: Iterable[int] | None = None) -> list[IndexPair]:
+    """The pairs (min, max) of each query row (0, 1, ... by default) and its neighbours."""
     rows = range(len(neighbors)) if queries is None else queries
     pairs = {(min(q, int(j)), max(q, int(j))) for q, row in zip(rows, neighbors)
              for j in row if j >= 0 and j != q}
