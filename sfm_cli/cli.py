@@ -10,6 +10,7 @@ options are saved to ``WS/config.yaml``. The other commands live in ``commands/`
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import logging
@@ -33,7 +34,16 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import __version__  # noqa: E402
-from .errors import SfmError  # noqa: E402
+from .commands import EXPORT_FORMATS  # noqa: E402
+from .errors import (  # noqa: E402
+    EXIT_ERROR,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    SfmError,
+    Terminated,
+    sigterm_raises,
+    user_message,
+)
 from .options import SECTIONS, Options, load_config, save_config  # noqa: E402
 from .stages.common import StageContext  # noqa: E402
 from .stages.registry import STAGES, Stage  # noqa: E402
@@ -86,9 +96,14 @@ def _flag(name: str, flag: str, help: str) -> inspect.Parameter:
 
 
 _IMAGES = _path_param("images", "the image folder (searched recursively)", argument=True)
+_IMAGES_OR_VIDEO = _path_param("images", "the image folder (searched recursively, the frames of "
+                                         "a sequence in name order), or a video file",
+                               argument=True)
 _TEXT = _flag("text", "--text", "write COLMAP's text format")
 _JSON = _flag("as_json", "--json", "print the result as JSON on stdout")
 _MODEL = _path_param("model", "model folder (default WS/sparse/0)")
+_WAIT = _flag("wait", "--wait", "if another process is writing the workspace, wait for it to "
+                                "finish instead of exiting")
 _COMMON = [
     _option("workspace", Path, ..., "-w", "--workspace", help="the workspace folder"),
     _option("config", Path | None, None, "--config",
@@ -124,35 +139,65 @@ def make_progress(quiet: bool) -> Progress:
 
 
 def _command(name: str, body: Callable[..., dict[str, Any] | None],
-             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = ()) -> None:
+             extra: list[inspect.Parameter], help: str, sections: Sequence[str] = (),
+             locks: bool = False, workspace: bool = True) -> None:
     """Register a command whose signature is ``extra`` + common flags + option flags. ``body``
-    gets the workspace, the options (None without sections) and every parameter by name."""
+    gets the workspace (None for a command without ``-w``), the options (None without
+    sections) and every parameter by name.
+    A command that ``locks`` writes the workspace: it holds the workspace's lock (``--wait``
+    waits for another holder) and, with sections, creates the workspace."""
 
     def wrapper(**kwargs: Any) -> None:
         _setup_logging(kwargs["quiet"], kwargs["verbose"])
-        ws = Workspace(kwargs["workspace"])
-        try:
-            opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
-            if opts is not None:
-                ws.root.mkdir(parents=True, exist_ok=True)
-                save_config(opts, ws.config_path)
-            start = time.perf_counter()
-            report = body(ws=ws, opts=opts, **kwargs)
-            if report is not None and not kwargs["quiet"]:
-                _print_summary(name, report, time.perf_counter() - start)
-        except SfmError as err:
-            console.print(f"[bold red]error:[/] {escape(str(err))}", highlight=False,
-                          soft_wrap=True)
-            raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            console.print("[bold red]interrupted[/]: outputs of the unfinished stage were "
-                          "not written; run the command again to resume")
-            raise typer.Exit(130) from None
+        ws = Workspace(kwargs["workspace"]) if workspace else None
+        with sigterm_raises():
+            try:
+                opts = _options_from(kwargs, sections, kwargs["config"]) if sections else None
+                # A command that only writes beside existing files needs no lock (and creates
+                # no folder) where there is no workspace: it fails on its missing inputs.
+                locked = ws is not None and locks and (opts is not None or ws.root.is_dir())
+                with ws.lock(wait=kwargs["wait"]) if locked else contextlib.nullcontext():
+                    if opts is not None and ws is not None:
+                        save_config(opts, ws.config_path)
+                    start = time.perf_counter()
+                    report = body(ws=ws, opts=opts, **kwargs)
+                if report is not None and not kwargs["quiet"]:
+                    _print_summary(name, report, time.perf_counter() - start)
+            except (SfmError, OSError) as err:
+                log.debug("the error's traceback:", exc_info=True)
+                console.print(f"[bold red]error:[/] {escape(user_message(err) or str(err))}",
+                              highlight=False, soft_wrap=True)
+                if isinstance(err, OSError):
+                    _exit_if_hdf5_is_stuck(EXIT_ERROR)
+                raise typer.Exit(EXIT_ERROR) from None
+            except Terminated:
+                console.print("[bold red]terminated[/] (SIGTERM): outputs of the unfinished "
+                              "stage were not written, what it finished is kept in "
+                              "checkpoints; run the command again to resume", soft_wrap=True)
+                raise typer.Exit(EXIT_TERMINATED) from None
+            except KeyboardInterrupt:
+                console.print("[bold red]interrupted[/]: outputs of the unfinished stage were "
+                              "not written; run the command again to resume", soft_wrap=True)
+                raise typer.Exit(EXIT_INTERRUPTED) from None
 
-    params = extra + _COMMON + _flag_parameters(sections)
+    common = _COMMON if workspace else _COMMON[1:]
+    params = extra + common + ([_WAIT] if locks and workspace else []) + _flag_parameters(sections)
     wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     wrapper.__doc__ = help
     app.command(name, help=help)(wrapper)
+
+
+def _exit_if_hdf5_is_stuck(code: int) -> None:
+    """Leave at once when an HDF5 file is still open for writing after an OS error: the
+    library could not close a file whose write failed, and would crash the interpreter's exit
+    (see ``io.files.hdf5_files_open_for_writing``). The temporary files and the lock are
+    released by now."""
+    from .io.files import hdf5_files_open_for_writing
+
+    if hdf5_files_open_for_writing():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def _print_summary(name: str, report: dict[str, Any], seconds: float) -> None:
@@ -176,7 +221,8 @@ def _print_summary(name: str, report: dict[str, Any], seconds: float) -> None:
 
 # --- the stages, from the stage table ---------------------------------------------------------
 def _stage_parameters(stage: Stage) -> list[inspect.Parameter]:
-    params = [_IMAGES] if stage.reads_images else []
+    params = [_IMAGES_OR_VIDEO if stage.tracker == "klt" else _IMAGES] if stage.reads_images \
+        else []
     if stage.input_flag:
         params.append(_path_param(stage.input_flag, stage.input_help))
     if stage.output_help:
@@ -205,7 +251,7 @@ def _stage_body(stage: Stage) -> Callable[..., dict[str, Any]]:
 
 for _stage in STAGES:
     _command(_stage.name, _stage_body(_stage), _stage_parameters(_stage), _stage.help,
-             _stage.sections)
+             _stage.sections, locks=True)
 
 
 def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, quiet: bool,
@@ -218,9 +264,43 @@ def _run(ws: Workspace, opts: Options, images: Path, force: bool, text: bool, qu
 
 
 _command("run", _run,
-         [_IMAGES, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
-         "Run every stage in order, skipping those whose outputs are up to date.",
-         list(SECTIONS))
+         [_IMAGES_OR_VIDEO, _flag("force", "--force", "redo stages that are up to date"), _TEXT],
+         "Run every stage in order, skipping those whose outputs are up to date. A video is "
+         "first cut into frames (WS/frames/, as `sfm frames`); --tracker klt tracks them "
+         "(`sfm track`) instead of detect and match.",
+         list(SECTIONS), locks=True)
+
+
+def _frames(opts: Options, video: Path, output: Path, **_: Any) -> dict[str, Any]:
+    from .stages import frames
+
+    return frames.run(video, output, opts.frames)
+
+
+_command("frames", _frames,
+         [_path_param("video", "the video file", argument=True),
+          _option("output", Path, ..., "-o", "--output", help="folder to write the frames to")],
+         "Write the frames of a video as numbered PNG images (<frame index>.png), every frame "
+         "or --fps / --num-frames of them chosen by index, blurred ones dropped (--max-blur).",
+         ["frames"], workspace=False)
+
+
+def _factorize(ws: Workspace, opts: Options, frames: str, output: Path, text: bool,
+               **_: Any) -> dict[str, Any]:
+    from .commands import factorize
+
+    return factorize.run(ws, opts, frames, output, text=text)
+
+
+_command("factorize", _factorize,
+         [_option("frames", str, "", "--frames",
+                  help="A:B: the images A..B-1 of features.h5 in name order (default: from the "
+                       "first, as many as share enough complete tracks)"),
+          _option("output", Path, ..., "-o", "--output", help="model folder to write"), _TEXT],
+         "Tomasi-Kanade factorization of the tracks seen in every image of a window, upgraded "
+         "to the perspective camera by bundle adjustment: a COLMAP model that `sfm register "
+         "--input MODEL` continues from.",
+         ["bundle_adjust"], locks=True)
 
 
 # --- inspection -------------------------------------------------------------------------------
@@ -230,18 +310,25 @@ def _info(ws: Workspace, model: Path | None, **_: Any) -> None:
     info.print_table(info.run(ws, model), Console())
 
 
-def _export(ws: Workspace, model: Path | None, format: str, output: Path, **_: Any) -> None:
+def _export(ws: Workspace, model: Path | None, format: str, output: Path,
+            images: Path | None, **_: Any) -> None:
     from .commands import export
 
-    export.run(ws, model, format, output)
+    export.run(ws, model, format, output, images)
     console.print(f"wrote {output}")
 
 
-def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any) -> None:
+def _doctor(ws: Workspace, as_json: bool, quiet: bool, clean: bool, wait: bool, **_: Any
+            ) -> None:
     import json
 
+    from .commands import doctor
     from .commands.doctor import print_report, run
 
+    if clean:  # the one case doctor writes: it holds the lock, so no stage is writing
+        with ws.lock(wait=wait, create=False):
+            for path in doctor.clean(ws):
+                console.print(f"removed {path}", highlight=False, soft_wrap=True)
     report = run(ws)
     if as_json:
         print(json.dumps(report, indent=2))
@@ -253,9 +340,12 @@ def _doctor(ws: Workspace, as_json: bool, quiet: bool, **_: Any) -> None:
 
 _command("info", _info, [_MODEL], "Summary table of a model and of the stage times.")
 _command("doctor", _doctor,
-         [_flag("as_json", "--json", "print the findings as JSON on stdout")],
+         [_flag("as_json", "--json", "print the findings as JSON on stdout"),
+          _flag("clean", "--clean", "first remove the leftovers of interrupted writes "
+                                    "(.tmp-*, .old-*) and stale checkpoints"), _WAIT],
          "Check the workspace's files against each other (versions, corruption, counts, "
-         "stale outputs, leftovers) and say which stage to re-run. Writes nothing.")
+         "stale outputs, leftovers) and say which stage to re-run. Writes nothing, unless "
+         "--clean.")
 
 
 # --- report and viewer ------------------------------------------------------------------------
@@ -275,14 +365,57 @@ _command("report", _report,
          [_MODEL, _option("output", Path | None, None, "-o", "--output",
                           help="HTML file to write (default WS/report.html)")],
          "A self-contained HTML report (figures embedded): cameras and points, error and "
-         "track-length histograms, stage times, per-image errors: WS/report.html.")
+         "track-length histograms, stage times, per-image errors: WS/report.html.",
+         locks=True)
 _command("view", _view, [_MODEL],
          "Open an interactive open3d window with the points and camera frusta (needs a "
          "display and the `viewer` extra).")
 _command("export", _export,
-         [_MODEL, _option("format", str, ..., "--format", help="colmap-text, colmap-bin or ply"),
-          _option("output", Path, ..., "-o", "--output", help="path to write")],
-         "Convert the final model: COLMAP text or binary, or PLY points.")
+         [_MODEL, _option("format", str, ..., "--format", help=", ".join(EXPORT_FORMATS)),
+          _option("output", Path, ..., "-o", "--output", help="path to write"),
+          _path_param("images", "nerfstudio: the image folder to copy from (default: the one "
+                                "`sfm detect` recorded)")],
+         "Convert the final model: COLMAP text or binary, PLY points, nerfstudio's "
+         "transforms.json, Bundler, NVM, or a COLMAP database.db of the features and matches.")
+
+
+# --- into the tools people use next -----------------------------------------------------------
+def _undistort(ws: Workspace, model: Path | None, output: Path, images: Path | None,
+               max_image_size: int, blank_pixels: float, **_: Any) -> dict[str, Any]:
+    from .commands import undistort
+    from .geometry.undistortion import UndistortOptions
+
+    report = undistort.run(ws, output, model, UndistortOptions(
+        blank_pixels=blank_pixels, max_image_size=max_image_size), images)
+    console.print(f"wrote {output}/images, {output}/sparse (and sparse/0), {output}/stereo")
+    return report
+
+
+def _import(ws: Workspace, colmap_db: Path, images: Path | None, **_: Any) -> dict[str, Any]:
+    from .commands import import_colmap
+
+    return import_colmap.run(ws, colmap_db, images)
+
+
+_IMAGES_OPTION = _path_param("images", "the image folder (default: the one `sfm detect` "
+                                       "recorded)")
+_command("undistort", _undistort,
+         [_MODEL, _option("output", Path, ..., "-o", "--output",
+                          help="the dense workspace to write"), _IMAGES_OPTION,
+          _option("max_image_size", int, -1, "--max-image-size",
+                  help="largest side of the undistorted images (-1: no limit)"),
+          _option("blank_pixels", float, 0.0, "--blank-pixels",
+                  help="0: crop to the valid region (no black border); 1: keep every pixel")],
+         "Undistort the images to PINHOLE cameras in COLMAP's dense workspace layout "
+         "(OUT/images, OUT/sparse and OUT/sparse/0, OUT/stereo): for COLMAP's MVS, OpenMVS "
+         "and Gaussian splatting.")
+_command("import", _import,
+         [_option("colmap_db", Path, ..., "--colmap-db",
+                  help="a COLMAP database.db to take the features and verified matches from"),
+          _path_param("images", "the image folder (optional: content hashes and keypoint "
+                                "colours)")],
+         "Keypoints, descriptors and verified matches from a COLMAP database into WS/features.h5 "
+         "and WS/matches.h5, for `sfm bootstrap` and the stages after it.", locks=True)
 
 
 # --- against pycolmap and ground truth --------------------------------------------------------
@@ -329,21 +462,21 @@ _command("reference", _reference,
                            help="pycolmap's mapper: incremental or global (GLOMAP)")],
          "Run pycolmap's pipeline on the same images with the same camera settings, as the "
          "yardstick: WS/reference/ (cached while images and settings are unchanged).",
-         ["camera", "detect"])
+         ["camera", "detect"], locks=True)
 _command("compare", _compare,
          [_path_param("reference", "COLMAP model to compare with, text or binary (default "
                                    "WS/reference/sparse/0)")],
          "Our final model side by side with the reference, after a robust similarity "
-         "alignment: WS/compare.json.")
+         "alignment: WS/compare.json.", locks=True)
 _command("evaluate", _evaluate,
          [_path_param("gt", "ground truth: a file or folder", required=True),
           _option("gt_format", str, "auto", "--gt-format",
-                  help="auto, colmap, strecha, middlebury or bundler"),
+                  help="auto, colmap, strecha, middlebury, bundler or kitti"),
           _path_param("model", "model folder to evaluate (default WS/sparse/0), e.g. "
                                "WS/reference/sparse/0"),
           _path_param("output", "JSON file to write (default WS/evaluation.json)"), _JSON],
          "Accuracy against ground truth: pose errors after similarity alignment and "
-         "relative-pose AUC@1/3/5/10: WS/evaluation.json.")
+         "relative-pose AUC@1/3/5/10: WS/evaluation.json.", locks=True)
 
 
 @app.command("version")

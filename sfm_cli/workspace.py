@@ -12,6 +12,7 @@ one place (and in the README's table of files).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 from . import WORKSPACE_FORMAT_VERSION, __version__
 from .errors import MissingInputError, SfmError
 from .io.files import write_json
+from .lock import LOCK_NAME, workspace_lock
 from .stages.registry import STAGES, command_for_report
 
 
@@ -29,6 +31,11 @@ class Workspace:
 
     # --- the layout ---------------------------------------------------------------------
     @property
+    def frames_dir(self) -> Path:
+        """The frames of a video given as the images (`sfm run VIDEO`, `sfm track VIDEO`)."""
+        return self.root / "frames"
+
+    @property
     def features_path(self) -> Path:
         return self.root / "features.h5"
 
@@ -36,7 +43,7 @@ class Workspace:
     def detect_checkpoint_dir(self) -> Path:
         """One file per image detected by an unfinished `sfm detect` (removed once
         features.h5 is complete), so that an interrupted run resumes."""
-        return self.root / "checkpoints" / "detect"
+        return self.checkpoints_root / "detect"
 
     @property
     def matches_path(self) -> Path:
@@ -89,6 +96,30 @@ class Workspace:
     def config_path(self) -> Path:
         return self.root / "config.yaml"
 
+    @property
+    def checkpoints_root(self) -> Path:
+        """Where unfinished stages keep what they finished (``checkpoints/<stage>/``)."""
+        return self.root / "checkpoints"
+
+    @property
+    def match_checkpoint_dir(self) -> Path:
+        """Batches of pairs matched by an unfinished `sfm match` (removed once matches.h5 is
+        complete), so that an interrupted run resumes."""
+        return self.checkpoints_root / "match"
+
+    @property
+    def lock_path(self) -> Path:
+        """The lock held by a command that writes the workspace (see ``lock.py``)."""
+        return self.root / LOCK_NAME
+
+    def lock(self, wait: bool = False, timeout: float | None = None,
+             command: str | None = None, create: bool = True
+             ) -> contextlib.AbstractContextManager:
+        """``with ws.lock():`` the workspace to this process while it writes (lock.py's
+        ``workspace_lock``): WorkspaceBusy names the holder, ``wait`` waits for it."""
+        return workspace_lock(self.root, wait=wait, timeout=timeout, command=command,
+                              create=create)
+
     # --- beside the pipeline: the yardstick, comparisons, evaluation, the report -------------
     @property
     def reference_dir(self) -> Path:
@@ -130,6 +161,26 @@ class Workspace:
                 return models[0]
         raise SfmError(f"{self.sparse_dir(0)} does not exist: run `sfm run` or "
                        "`sfm bundle-adjust`")
+
+    def image_folder(self, override: Path | None = None) -> Path:
+        """The image folder of the run (``override`` if given, else the one `sfm detect` or
+        `sfm import` recorded in its report), which must still exist: the commands that write images
+        (`sfm undistort`, `sfm export --format nerfstudio`) read the originals."""
+        if override is not None:
+            folder, origin = Path(override), "given with --images"
+        else:
+            # `sfm detect` records the folder, `sfm import --images` too.
+            stage = next((s for s in ("detect", "import")
+                          if (self.read_report(s) or {}).get("images_dir")), None)
+            if stage is None:
+                raise SfmError(f"{self.report_path('detect')} records no image folder: pass "
+                               "--images DIR")
+            folder = Path(self.read_report(stage)["images_dir"])
+            origin = f"recorded in {self.report_path(stage)}"
+        if not folder.is_dir():
+            raise SfmError(f"{folder}: the image folder ({origin}) does not exist: the images "
+                           "were moved or deleted; pass --images DIR")
+        return folder
 
     def require(self, path: Path, producer: str) -> Path:
         """Return ``path`` if it exists, else raise an error naming the stage that makes it.

@@ -13,6 +13,8 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import shutil
+import signal
 import time
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -94,12 +96,32 @@ def worker_pool(jobs: int, threads: bool) -> Executor:
     the usual ``if __name__ == "__main__":`` guard)."""
     if threads:
         return ThreadPoolExecutor(max_workers=jobs)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_leave_interrupts_to_the_parent)
+
+
+def _leave_interrupts_to_the_parent() -> None:
+    """In a worker process: ignore SIGINT and SIGTERM, which a terminal's Ctrl-C and a batch
+    scheduler send to every process of the job. The parent handles them (cancels the queued
+    tasks, waits for the running ones, removes its temporary files); a worker killed by them
+    instead would break the pool under it. A worker whose parent is gone exits by itself (its
+    task queue closes)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+def remove_checkpoints(folder: Path) -> None:
+    """Remove a stage's checkpoint folder once its output is in place, and the checkpoints
+    folder above it when nothing else is in it."""
+    shutil.rmtree(folder, ignore_errors=True)
+    with contextlib.suppress(OSError):  # not empty (another stage's) or already gone
+        folder.parent.rmdir()
 
 
 # --- progress -------------------------------------------------------------------------------
 class _NoProgress:
-    def advance(self, n: int = 1) -> None:
+    def advance(self, n: int = 1, description: str | None = None) -> None:
         pass
 
 
@@ -107,12 +129,14 @@ class _RichTask:
     def __init__(self, progress: Any, task: Any):
         self.progress, self.task = progress, task
 
-    def advance(self, n: int = 1) -> None:
+    def advance(self, n: int = 1, description: str | None = None) -> None:
+        if description is not None:
+            self.progress.update(self.task, description=description)
         self.progress.advance(self.task, n)
 
 
 def progress_task(progress: Any, description: str, total: int | None) -> Any:
-    """An object with ``.advance(n=1)``.
+    """An object with ``.advance(n=1, description=None)`` (a new description if given).
 
     ``progress`` is None, a ``rich.progress.Progress`` (a task is added to it), or a callable
     ``progress(description, total)`` returning such an object.

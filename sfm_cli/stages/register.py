@@ -8,11 +8,12 @@ model, further models ``1/``, ``2/``, ... seeded with the bootstrap and triangul
 
 from __future__ import annotations
 
-import shutil
+import time
 from pathlib import Path
 from typing import Any
 
 from ..io.colmap_model import read_model, write_model
+from ..io.files import atomic_path
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
 from ..sfm.incremental_pipeline import load_model, reconstruct_all
@@ -24,20 +25,31 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     timer = Timer()
     model = ctx.input or ws.triangulated_dir
     output_root = ctx.output or ws.registered_root
-    task = progress_task(ctx.progress, "registering images", None)
     with timer("load"):
         rec_in = read_model(ws.require(model, "triangulate"))
         graph = load_correspondence_graph(ws, ctx.graphs, opts.mapper.max_rotation_error)
         mapper = load_model(graph, opts, rec_in)
+    # Images registered of all, with the mean time per image so far: at scale the rate tells
+    # whether a run will finish tonight.
+    task = progress_task(ctx.progress, "registering images", graph.num_images)
+    task.advance(mapper.num_registered)
+    start, count = time.perf_counter(), [0]
+
+    def on_register(_: int) -> None:
+        count[0] += 1
+        rate = (time.perf_counter() - start) / count[0]
+        task.advance(description=f"registering images ({rate:.2f} s per image)")
+
     with timer("register"):
-        result = reconstruct_all(mapper, opts, lambda _: task.advance())
-    with timer("write"):
-        if output_root.exists():
-            shutil.rmtree(output_root)
+        result = reconstruct_all(mapper, opts, on_register)
+    # The folder of models replaced in one rename: an interrupted write never leaves some of
+    # the models beside the previous run's others.
+    with timer("write"), atomic_path(output_root) as tmp:
+        tmp.mkdir()
         models = []
         for k, m in enumerate(result.mappers):
             rec = m.to_reconstruction()
-            write_model(rec, output_root / str(k), text=ctx.text)
+            write_model(rec, tmp / str(k), text=ctx.text)
             models.append({"images": len(rec.images), "points": rec.num_points,
                            "observations": rec.num_observations,
                            "initial_pair": list(m.stats.initial_pair or ()),
