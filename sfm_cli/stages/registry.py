@@ -88,7 +88,8 @@ STAGES: tuple[Stage, ...] = (
           tracker="sift"),
     Stage("match", "match", "matching",
           "Match features between image pairs and verify them geometrically: WS/matches.h5.",
-          ("match",), "matches_path", ("features_path",), shows_progress=True, tracker="sift"),
+          ("match",), "matches_path", ("features_path",), extra_outputs=("pairs_path",),
+          shows_progress=True, tracker="sift"),
     Stage("track", "track", "features",
           "Track corners through a sequence (frames in name order, or a video) with "
           "Lucas-Kanade, keep keyframes and verify the keyframe pairs: WS/features.h5 and "
