@@ -9,6 +9,7 @@ camera:
   camera_params: ''  # known intrinsics, comma-separated in COLMAP's order
   intrinsics: ''  # file with a 3x3 K (rows on lines) or a COLMAP cameras.txt
   single_camera: null  # share one camera between all images (default: when sizes and EXIF agree)
+  camera_per_folder: false  # one camera per sub-folder of the images (COLMAP's single_camera_per_folder)
   default_focal_factor: 1.2  # focal prior as a factor of the larger image side
 
 detect:
@@ -18,10 +19,16 @@ detect:
   peak_threshold: 0.0066  # SIFT contrast threshold (COLMAP's peak threshold)
   edge_threshold: 10.0  # SIFT edge threshold
   jobs: 0  # parallel workers for detection (0: the number of cores)
+  mask_path: ''  # folder of masks, COLMAP's convention: <image name>.png of the image's size, black (0) = no keypoints there; an image without one is not masked
 
 match:
-  pairs: exhaustive  # exhaustive, sequential, or a text file of 'name0 name1' lines
+  pairs: auto  # auto (exhaustive up to exhaustive_max_images, retrieval above), exhaustive, sequential, retrieval, spatial (nearest by EXIF GPS), or a file of 'name0 name1' lines
   overlap: 10  # sequential pairs: match each image with the next N
+  quadratic_overlap: false  # sequential pairs: also match each image with the images 2^k after it (k < overlap), as COLMAP's sequential matcher
+  loop_closure: false  # sequential pairs: also match every loop_closure_period-th image with its num_neighbors most similar images more than overlap frames away (retrieval)
+  loop_closure_period: 10  # sequential pairs with loop_closure: query every N-th image
+  num_neighbors: 20  # retrieval pairs: match each image with its N most similar images; spatial pairs: with its N nearest by GPS
+  exhaustive_max_images: 100  # auto pairs: exhaustive up to this many images, retrieval above
   ratio: 0.8  # Lowe's ratio test threshold
   mutual: true  # keep only mutual nearest neighbours
   max_error: 4.0  # RANSAC inlier threshold in pixels

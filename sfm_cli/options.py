@@ -35,6 +35,8 @@ class CameraOptions:
     intrinsics: str = opt("", "file with a 3x3 K (rows on lines) or a COLMAP cameras.txt")
     single_camera: bool | None = opt(
         None, "share one camera between all images (default: when sizes and EXIF agree)")
+    camera_per_folder: bool = opt(
+        False, "one camera per sub-folder of the images (COLMAP's single_camera_per_folder)")
     default_focal_factor: float = opt(1.2, "focal prior as a factor of the larger image side")
 
     def check(self) -> None:
@@ -59,6 +61,9 @@ class CameraOptions:
             raise SfmError(f"--intrinsics {self.intrinsics}: no such file")
         if self.default_focal_factor <= 0:
             raise SfmError("default_focal_factor must be positive")
+        if self.camera_per_folder and self.single_camera is not None:
+            raise SfmError("--camera-per-folder and --single-camera/--no-single-camera exclude "
+                           "each other: give one")
 
 
 def parse_camera_params(text: str) -> list[float]:
@@ -78,8 +83,13 @@ class DetectOptions:
     peak_threshold: float = opt(0.0066, "SIFT contrast threshold (COLMAP's peak threshold)")
     edge_threshold: float = opt(10.0, "SIFT edge threshold")
     jobs: int = opt(0, "parallel workers for detection (0: the number of cores)")
+    mask_path: str = opt(
+        "", "folder of masks, COLMAP's convention: <image name>.png of the image's size, "
+        "black (0) = no keypoints there; an image without one is not masked")
 
     def check(self) -> None:
+        if self.mask_path and not Path(self.mask_path).is_dir():
+            raise SfmError(f"--mask-path {self.mask_path}: no such folder")
         if self.max_image_size < 16:
             raise SfmError("max_image_size must be at least 16")
         if self.max_num_features < 8:
@@ -88,10 +98,28 @@ class DetectOptions:
             raise SfmError("jobs must be >= 0")
 
 
+# The pair modes of MatchOptions.pairs besides a pairs file (features/pairs.py).
+PAIR_MODES = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
+
+
 @dataclass
 class MatchOptions:
-    pairs: str = opt("exhaustive", "exhaustive, sequential, or a text file of 'name0 name1' lines")
+    pairs: str = opt("auto", "auto (exhaustive up to exhaustive_max_images, retrieval above), "
+                     "exhaustive, sequential, retrieval, spatial (nearest by EXIF GPS), or a "
+                     "file of 'name0 name1' lines")
     overlap: int = opt(10, "sequential pairs: match each image with the next N")
+    quadratic_overlap: bool = opt(
+        False, "sequential pairs: also match each image with the images 2^k after it "
+        "(k < overlap), as COLMAP's sequential matcher")
+    loop_closure: bool = opt(
+        False, "sequential pairs: also match every loop_closure_period-th image with its "
+        "num_neighbors most similar images more than overlap frames away (retrieval)")
+    loop_closure_period: int = opt(10, "sequential pairs with loop_closure: query every N-th image")
+    num_neighbors: int = opt(
+        20, "retrieval pairs: match each image with its N most similar images; spatial "
+        "pairs: with its N nearest by GPS")
+    exhaustive_max_images: int = opt(
+        100, "auto pairs: exhaustive up to this many images, retrieval above")
     ratio: float = opt(0.8, "Lowe's ratio test threshold")
     mutual: bool = opt(True, "keep only mutual nearest neighbours")
     max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
@@ -102,10 +130,14 @@ class MatchOptions:
     def check(self) -> None:
         if not 0 < self.ratio <= 1:
             raise SfmError("ratio must be in (0, 1]")
-        if self.pairs not in ("exhaustive", "sequential") and not Path(self.pairs).is_file():
-            raise SfmError(f"--pairs {self.pairs}: neither exhaustive, sequential nor a file")
+        if self.pairs not in PAIR_MODES and not Path(self.pairs).is_file():
+            raise SfmError(f"--pairs {self.pairs}: neither {', '.join(PAIR_MODES)} nor a file")
         if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
             raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
+        if self.num_neighbors < 1 or self.loop_closure_period < 1 \
+                or self.exhaustive_max_images < 2:
+            raise SfmError("num_neighbors >= 1, loop_closure_period >= 1 and "
+                           "exhaustive_max_images >= 2 are required")
 
 
 @dataclass

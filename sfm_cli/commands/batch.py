@@ -50,7 +50,7 @@ from rich.table import Table
 from .. import __version__
 from ..errors import SfmError
 from ..io.files import atomic_path, write_json
-from ..options import Options, save_config
+from ..options import PAIR_MODES, Options, save_config
 from ..stages.common import progress_task
 from ..stages.executor import LocalExecutor, open_executor
 from ..stages.pipeline import stages_to_run
@@ -258,13 +258,15 @@ def _write_table(out: Path, rows: list[dict[str, Any]], settings: BatchSettings)
 
 
 def _absolute_paths(opts: Options) -> Options:
-    """A copy of ``opts`` whose files (intrinsics, a pairs list) are absolute paths: every job
-    reads them, from whichever folder or machine it runs in."""
+    """A copy of ``opts`` whose files (intrinsics, a pairs list, the masks) are absolute
+    paths: every job reads them, from whichever folder or machine it runs in."""
     opts = copy.deepcopy(opts)
     if opts.camera.intrinsics:
         opts.camera.intrinsics = str(Path(opts.camera.intrinsics).resolve())
-    if opts.match.pairs not in ("exhaustive", "sequential"):
+    if opts.match.pairs not in PAIR_MODES:
         opts.match.pairs = str(Path(opts.match.pairs).resolve())
+    if opts.detect.mask_path:
+        opts.detect.mask_path = str(Path(opts.detect.mask_path).resolve())
     return opts
 
 

@@ -60,11 +60,14 @@ def _overwritten(ws: Workspace, stage: Stage) -> bool:
     return False
 
 
-def stage_inputs(ws: Workspace, stage: Stage, images: Path, image_files: list[Path]
-                 ) -> list[Path]:
-    """What ``stage``'s output must be newer than: its inputs, and the images for the stage
-    that reads them."""
-    return stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
+def stage_inputs(ws: Workspace, stage: Stage, images: Path, image_files: list[Path],
+                 opts: Options) -> list[Path]:
+    """What ``stage``'s output must be newer than: its inputs, the images for the stage that
+    reads them, and detect's mask folder (a mask edited in place redoes it)."""
+    inputs = stage.input_paths(ws) + ([images, *image_files] if stage.reads_images else [])
+    if stage.name == "detect" and opts.detect.mask_path:
+        inputs.append(Path(opts.detect.mask_path))
+    return inputs
 
 
 def stages_to_run(ws: Workspace, opts: Options, images: Path) -> list[str]:
@@ -72,7 +75,8 @@ def stages_to_run(ws: Workspace, opts: Options, images: Path) -> list[str]:
     is up to date). Reads only reports and modification times, so it costs next to nothing."""
     image_files = [images / name for name in list_images(images)]
     return [stage.name for stage in pipeline_stages(opts.pipeline.tracker)
-            if not is_up_to_date(ws, stage, stage_inputs(ws, stage, images, image_files), opts)]
+            if not is_up_to_date(ws, stage, stage_inputs(ws, stage, images, image_files, opts),
+                                 opts)]
 
 
 def _process_age() -> float | None:
@@ -128,8 +132,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     ran, skipped = [], []
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
     for stage in stages:
-        if not force and is_up_to_date(ws, stage, stage_inputs(ws, stage, images, image_files),
-                                       opts):
+        inputs = stage_inputs(ws, stage, images, image_files, opts)
+        if not force and is_up_to_date(ws, stage, inputs, opts):
             log.info("%s is up to date: skipped", stage.name)
             skipped.append(stage.report)
         else:
