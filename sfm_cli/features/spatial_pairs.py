@@ -8,7 +8,6 @@ no pairs (COLMAP skips them too); the stage warns about them.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 Pair = tuple[str, str]
 
@@ -22,6 +21,9 @@ def spatial_pairs(names: list[str], positions: np.ndarray, num_neighbors: int) -
     known = np.flatnonzero(np.isfinite(positions).all(axis=1))
     if len(known) < 2:
         return []
+    # Imported here: at the top it cost every match stage 0.3-0.5 s of start-up.
+    from scipy.spatial import cKDTree
+
     k = min(num_neighbors, len(known) - 1) + 1  # the image itself comes first
     _, nearest = cKDTree(positions[known]).query(positions[known], k=k)
     pairs = {(min(a, b), max(a, b)) for row, a in zip(nearest, known)
