@@ -184,6 +184,7 @@ class _Layout:
     intr_cols: np.ndarray  # (C, Kr) column of each refined intrinsic
     refine_index: np.ndarray  # (C, Kr) its index into the camera's params
     image_cols: np.ndarray  # (I, 6 + Kr): pose_cols, then intr_cols of the image's camera
+    obs_cols: np.ndarray  # (M, 6 + Kr): image_cols of each observation's image
     free_point_ids: np.ndarray  # (Pf,) point index of each free point
     obs_free_point: np.ndarray  # (M,) free point of each observation, Pf for fixed ones
     fixed_point_obs: np.ndarray | None  # (M,) bool, None when every point is free
@@ -341,7 +342,7 @@ def _build_layout(problem: BAProblem) -> _Layout:
         obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
         model_groups=_model_groups(list(problem.camera_models), obs_camera),
         image_start=image_start, num_cols=num_cols, pose_cols=pose_cols, intr_cols=intr_cols,
-        refine_index=refine_index, image_cols=image_cols,
+        refine_index=refine_index, image_cols=image_cols, obs_cols=image_cols[obs_image],
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
         fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
         pair_first=pair_first, pair_second=pair_second, group_start=group_start,
@@ -632,8 +633,7 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     E = _coupling_blocks(lin, lay, L)
     # B (L^T g_p): per observation E_o^T h_p, summed into the image's columns.
     E_h = np.einsum("obw,bo->ow", E, h[:, lay.obs_free_point])
-    B_h = np.bincount(lay.image_cols[lay.obs_image].ravel(), E_h.ravel(),
-                      minlength=n_cols + 1)[:-1]
+    B_h = np.bincount(lay.obs_cols.ravel(), E_h.ravel(), minlength=n_cols + 1)[:-1]
     rhs = B_h - lin.g_cams
     blocks = _coupling_product(E, lay).ravel()
     U = lin.U
@@ -667,7 +667,7 @@ def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, n
         return np.zeros(0), -_times_upper(L, h)
     delta_cams = _solve_spd(S, rhs)
     # B^T dc per point: its observations' E_o dc_(image), summed.
-    E_dc = np.einsum("obw,ow->bo", E, np.append(delta_cams, 0.0)[lay.image_cols[lay.obs_image]])
+    E_dc = np.einsum("obw,ow->bo", E, np.append(delta_cams, 0.0)[lay.obs_cols])
     B_dc = np.stack([np.bincount(lay.obs_free_point, row, minlength=lay.num_free_points + 1)
                      for row in E_dc])
     return delta_cams, -_times_upper(L, h + B_dc)
