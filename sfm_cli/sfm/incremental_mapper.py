@@ -169,10 +169,13 @@ class IncrementalMapper:
         self._normalize_elements()
 
     # --- state helpers --------------------------------------------------------------------
-    def _normalize_elements(self) -> None:
-        """Normalised (undistorted) coordinates of every element under current intrinsics."""
-        self.elem_y = np.zeros_like(self.elem_xy)
-        for cid, cam in self.cameras.items():
+    def _normalize_elements(self, cameras: list[int] | None = None) -> None:
+        """Normalised (undistorted) coordinates of the elements of ``cameras`` (default: every
+        camera) under their current intrinsics."""
+        if cameras is None:
+            self.elem_y = np.zeros_like(self.elem_xy)
+        for cid in self.cameras if cameras is None else cameras:
+            cam = self.cameras[cid]
             sel = self.elem_camera == cid
             if sel.any():
                 self.elem_y[sel] = camera_models.pixel_to_normalized(
@@ -183,9 +186,7 @@ class IncrementalMapper:
         cam = self.cameras[camera]
         cam.params = np.asarray(cam.params, np.float64).copy()
         cam.params[list(camera_models.focal_indices(cam.model))] *= scale
-        sel = self.elem_camera == camera
-        self.elem_y[sel] = camera_models.pixel_to_normalized(cam.model, cam.params,
-                                                             self.elem_xy[sel])
+        self._normalize_elements([camera])
 
     def observations(self) -> np.ndarray:
         """Indices of the elements that are observations of triangulated points."""
