@@ -63,12 +63,15 @@ def estimate_pose_and_focal_ransac(X: np.ndarray, y: np.ndarray, threshold: floa
         result = estimate_pose_ransac(X, y / scale, threshold / scale, seed)
         return (0, scale, None) if result is None else (int(result[2].sum()), scale, result)
 
+    def most_inliers():  # of equal counts, the scale nearest the prior
+        return max(tried.values(), key=lambda a: (a[0], -abs(np.log(a[1]))))
+
     tried = {float(s): attempt(float(s)) for s in FOCAL_SCALES}
-    best = max(tried.values(), key=lambda a: (a[0], -abs(np.log(a[1]))))
     for step in FOCAL_REFINEMENTS:
-        for scale in (best[1] / step, best[1] * step):
+        centre = most_inliers()[1]
+        for scale in (centre / step, centre * step):
             tried[scale] = attempt(scale)
-        best = max(tried.values(), key=lambda a: (a[0], -abs(np.log(a[1]))))
+    best = most_inliers()
     if tried[1.0][0] * FOCAL_MIN_GAIN >= best[0]:
         best = tried[1.0]
     if best[2] is None:
