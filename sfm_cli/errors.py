@@ -82,18 +82,16 @@ def sigterm_raises() -> Iterator[None]:
 
 # --- OS errors -------------------------------------------------------------------------------
 # errno -> (the cause in words, what to do). The others are described by their strerror.
+_FREE_SPACE = "free some space and run the command again: it resumes from what was finished"
+_PERMISSIONS = "check the owner and permissions of the folder"
 _CAUSES: dict[int, tuple[str, str]] = {
-    errno.ENOSPC: ("no space left on the device",
-                   "free some space and run the command again: it resumes from what was "
-                   "finished"),
-    errno.EDQUOT: ("the disk quota is exceeded",
-                   "free some space and run the command again: it resumes from what was "
-                   "finished"),
+    errno.ENOSPC: ("no space left on the device", _FREE_SPACE),
+    errno.EDQUOT: ("the disk quota is exceeded", _FREE_SPACE),
     errno.EROFS: ("the file system is read-only", "give a workspace on a writable disk (-w)"),
     errno.ENOTDIR: ("a part of the path is a file, not a folder",
                     "give a workspace path whose parents are folders (-w)"),
-    errno.EACCES: ("permission denied", "check the owner and permissions of the folder"),
-    errno.EPERM: ("operation not permitted", "check the owner and permissions of the folder"),
+    errno.EACCES: ("permission denied", _PERMISSIONS),
+    errno.EPERM: ("operation not permitted", _PERMISSIONS),
     errno.EMFILE: ("too many open files in this process",
                    "raise the limit (`ulimit -n`) or use fewer --jobs"),
     errno.ENFILE: ("too many open files on this machine",
