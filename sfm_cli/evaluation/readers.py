@@ -111,6 +111,14 @@ def _image_size(path: Path) -> tuple[int, int] | None:
         return im.size
 
 
+def _sorted_images(folder: Path) -> list[Path]:
+    """The image files of a folder (not its sub-folders), sorted: the order in which Bundler
+    and KITTI number their cameras."""
+    from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for these readers
+
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+
+
 def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     """Bundler v0.3 ``bundle.out``, cameras in the order of ``list.txt`` (if present, next to
     it) or of the sorted images (in ``images/`` next to it, or the folder itself), with the
@@ -126,10 +134,7 @@ def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     if list_txt.is_file():
         files = [folder / ln.split()[0] for ln in list_txt.read_text().splitlines() if ln.strip()]
     else:
-        from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for this case
-
-        img_dir = folder / "images" if (folder / "images").is_dir() else folder
-        files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+        files = _sorted_images(folder / "images" if (folder / "images").is_dir() else folder)
     lines = [ln for ln in bundle.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     num_cameras = int(lines[0].split()[0])
     if len(files) < num_cameras:
@@ -160,12 +165,10 @@ def read_kitti_gt(path: Path) -> dict[str, GtPose]:
     if not lines or len(lines[0]) != 12:
         raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
     K = np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
-    from ..io.images import IMAGE_EXTENSIONS  # loads OpenCV: only for this reader
-
     img_dir = next((folder / d for d in ("images", "image_0") if (folder / d).is_dir()), None)
     if img_dir is None:
         raise SfmError(f"no images/ or image_0/ beside {poses}: frames cannot be named")
-    files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+    files = _sorted_images(img_dir)
     rows = _rows(poses.read_text())
     if len(rows) != len(files) or any(len(r) != 12 for r in rows):
         raise SfmError(f"{poses} has {len(rows)} lines of 12 numbers expected for the "
