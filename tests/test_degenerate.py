@@ -856,7 +856,7 @@ def test_refinement_rounds_are_bounded_when_retriangulation_keeps_adding_points(
             self.adds, self.global_ba, self.num_triangulated = adds, 0, 10_000
             self.graph = type("Graph", (), {"num_images": 3})()
 
-        def num_visible_points(self):
+        def num_visible_points(self, images):
             return np.zeros(3)
 
         def find_next_images(self):

@@ -37,7 +37,7 @@ B has the sparsity of W: an observation o of point p in image i contributes a bl
 block by block, as Ceres' Schur complement does: per image pair (i, j) the products E_o^T E_o'
 over the points both see, one BLAS product each; its cost grows with the co-visible pairs of
 observations, not with images x points. The reduced system is solved by dense Cholesky, or
-for many unknowns by sparse SuperLU. The trust region is
+for many unknowns, or few coupled image pairs, by sparse SuperLU. The trust region is
 Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the diagonal of J^T J clamped to
 [1e-6, 1e32], the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and shrunk by
 a doubling factor on failure; termination by Ceres' function, gradient and parameter
@@ -75,8 +75,13 @@ _MAX_DIAGONAL = 1e32
 _MIN_RELATIVE_DECREASE = 1e-3
 
 # The reduced camera system is held dense and factored by Cholesky up to this many unknowns;
-# above, sparse and factored by SuperLU.
+# above, sparse and factored by SuperLU. Sparse too from _SPARSE_SOLVE_MIN_UNKNOWNS when at
+# most _SPARSE_SOLVE_MAX_FILL of the image pairs see common points, as along a street or a
+# drive: there SuperLU's factor is several times faster than the dense one (measured in
+# docs/DECISIONS.md).
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
+_SPARSE_SOLVE_MIN_UNKNOWNS = 600
+_SPARSE_SOLVE_MAX_FILL = 0.15
 # B B^T's co-visible observation pairs are gathered this many at a time (18 doubles each
 # side per pair at most): the memory stays bounded when tracks are long.
 _PAIRS_PER_CHUNK = 200_000
@@ -337,6 +342,9 @@ def _build_layout(problem: BAProblem) -> _Layout:
                            obs_image[pair_first[groups]]])
     n = num_cols + 1
     block_index = (image_cols[rows][:, :, None] * n + image_cols[cols][:, None, :]).ravel()
+    fill = len(rows) / max(len(observed), 1) ** 2  # of the image pairs, those coupled
+    dense = num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS and not (
+        num_cols >= _SPARSE_SOLVE_MIN_UNKNOWNS and fill <= _SPARSE_SOLVE_MAX_FILL)
     return _Layout(
         obs_image=obs_image, obs_point=obs_point, obs_camera=obs_camera,
         obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
@@ -346,7 +354,7 @@ def _build_layout(problem: BAProblem) -> _Layout:
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
         fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
         pair_first=pair_first, pair_second=pair_second, group_start=group_start,
-        block_index=block_index, dense=num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS)
+        block_index=block_index, dense=dense)
 
 
 # --- the parameters being optimised ------------------------------------------------------------
@@ -695,15 +703,15 @@ def _spd_solver(S: np.ndarray | scipy.sparse.csc_matrix) -> Callable[[np.ndarray
             raise np.linalg.LinAlgError(str(err)) from err
         solve = lu.solve
     else:
+        import scipy.linalg  # here, not at the top: most commands never adjust a bundle
+
         S_scaled = S * scale[:, None] * scale[None, :]
         # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
         S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
-        # numpy has no triangular solve: the factor proves S SPD (LinAlgError if not), and
-        # the solve is by LU, whose cost is small beside B B^T's (n^3 against n^2 3 P).
-        np.linalg.cholesky(S_scaled)
+        factor = scipy.linalg.cho_factor(S_scaled, overwrite_a=True, check_finite=False)
 
         def solve(rhs: np.ndarray) -> np.ndarray:
-            return np.linalg.solve(S_scaled, rhs)
+            return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
 
     def scaled_solve(rhs: np.ndarray) -> np.ndarray:
         column = scale.reshape(-1, *([1] * (np.ndim(rhs) - 1)))  # rhs's rows

@@ -137,6 +137,15 @@ class MapperStats:
     global_ba: list[dict[str, Any]] = field(default_factory=list)
 
 
+def concat_ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
+    """The integers of every range [starts[k], stops[k]), concatenated in order."""
+    lengths = np.asarray(stops, np.int64) - starts
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    return np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(total)
+
+
 class IncrementalMapper:
     def __init__(self, graph: CorrespondenceGraph, options: MapperOptions,
                  ba_options: BundleAdjustOptions, allowed_images: np.ndarray | None = None,
@@ -158,6 +167,18 @@ class IncrementalMapper:
             sel = tr.elem_image == i
             self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
         self.elem_camera = graph.image_camera[tr.elem_image]
+        # The elements of each image, as the track table holds those of each track: a step
+        # about one image (or its neighbours) reads only theirs, so that the cost of a
+        # registration does not grow with the model.
+        self.image_elems = np.argsort(tr.elem_image, kind="stable")
+        self.image_elem_start = np.searchsorted(tr.elem_image[self.image_elems],
+                                                np.arange(n + 1))
+        # The images each image shares a verified pair with (find_next_images' frontier).
+        ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
+        ends = np.r_[ij, ij[:, ::-1]]
+        ends = ends[np.argsort(ends[:, 0], kind="stable")]
+        self.neighbours = ends[:, 1]
+        self.neighbour_start = np.searchsorted(ends[:, 0], np.arange(n + 1))
         self.elem_valid = np.ones(len(tr.elem_kp), dtype=bool)
         self.xyz = np.zeros((tr.num_tracks, 3))
         self.triangulated = np.zeros(tr.num_tracks, dtype=bool)
@@ -194,6 +215,24 @@ class IncrementalMapper:
         return np.flatnonzero(self.triangulated[tr.elem_track] & self.registered[tr.elem_image]
                               & self.elem_valid)
 
+    def _observations_among(self, elems: np.ndarray) -> np.ndarray:
+        """Of the elements ``elems``, those that are observations (in their order)."""
+        tr = self.graph.tracks
+        return elems[self.triangulated[tr.elem_track[elems]]
+                     & self.registered[tr.elem_image[elems]] & self.elem_valid[elems]]
+
+    def elems_of_images(self, images: np.ndarray | int) -> np.ndarray:
+        """The elements of the given images, in increasing order per image."""
+        images = np.atleast_1d(images)
+        return self.image_elems[concat_ranges(self.image_elem_start[images],
+                                              self.image_elem_start[images + 1])]
+
+    def elems_of_tracks(self, tracks: np.ndarray) -> np.ndarray:
+        """The elements of the given tracks (increasing when the tracks are)."""
+        start = self.graph.tracks.track_start
+        tracks = np.asarray(tracks, np.int64)
+        return concat_ranges(start[tracks], start[tracks + 1])
+
     def reprojection_errors(self, elems: np.ndarray) -> np.ndarray:
         """Pixel reprojection error of the given elements (their tracks must have xyz)."""
         tr = self.graph.tracks
@@ -227,10 +266,12 @@ class IncrementalMapper:
     def num_triangulated(self) -> int:
         return int(self.triangulated.sum())
 
-    def num_visible_points(self) -> np.ndarray:
-        """Per image, how many triangulated points it observes (registered or not)."""
+    def num_visible_points(self, images: list[int] | np.ndarray) -> np.ndarray:
+        """Per image, how many triangulated points it observes (registered or not); counted
+        for ``images`` only, 0 for the others."""
         tr = self.graph.tracks
-        seen = self.triangulated[tr.elem_track] & self.elem_valid
+        elems = self.elems_of_images(np.asarray(images, np.int64))
+        seen = elems[self.triangulated[tr.elem_track[elems]] & self.elem_valid[elems]]
         return np.bincount(tr.elem_image[seen], minlength=self.graph.num_images)
 
     # --- initial pair ---------------------------------------------------------------------
@@ -322,15 +363,14 @@ class IncrementalMapper:
         to twice."""
         tr = self.graph.tracks
         limits = self.point_filter
-        todo = np.zeros(tr.num_tracks, dtype=bool)
-        todo[tracks] = True
-        todo &= ~self.triangulated
+        tracks = np.unique(tracks)
+        candidates = self.elems_of_tracks(tracks[~self.triangulated[tracks]])
+        candidates = candidates[self.registered[tr.elem_image[candidates]]]
         for _ in range(TRIANGULATION_ROUNDS):
-            elems = np.flatnonzero(todo[tr.elem_track] & self.registered[tr.elem_image]
-                                   & self.elem_valid)
-            counts = np.bincount(tr.elem_track[elems], minlength=tr.num_tracks)
-            todo &= counts >= 2
-            elems = elems[todo[tr.elem_track[elems]]]
+            elems = candidates[self.elem_valid[candidates]]
+            _, local, counts = np.unique(tr.elem_track[elems], return_inverse=True,
+                                         return_counts=True)
+            elems = elems[counts[local] >= 2]
             if len(elems) == 0:
                 return 0
             track_ids, local = np.unique(tr.elem_track[elems], return_inverse=True)
@@ -362,7 +402,8 @@ class IncrementalMapper:
         """Continue the triangulated tracks seen by a new image (keeping its observations
         that reproject well) and triangulate the tracks it makes triangulable."""
         tr = self.graph.tracks
-        mine = np.flatnonzero((tr.elem_image == image) & self.elem_valid)
+        mine = self.elems_of_images(image)
+        mine = mine[self.elem_valid[mine]]
         cont = mine[self.triangulated[tr.elem_track[mine]]]
         err = self.reprojection_errors(cont)
         self.elem_valid[cont[err > self.point_filter.max_reproj_error]] = False
@@ -378,8 +419,7 @@ class IncrementalMapper:
 
     def _track_angles(self, tracks: np.ndarray) -> np.ndarray:
         tr = self.graph.tracks
-        obs = self.observations()
-        obs = obs[np.isin(tr.elem_track[obs], tracks)]
+        obs = self._observations_among(self.elems_of_tracks(tracks))
         track_ids, local = np.unique(tr.elem_track[obs], return_inverse=True)
         angles = np.zeros(len(tracks))
         a = max_triangulation_angle(self.xyz[track_ids], local,
@@ -388,14 +428,25 @@ class IncrementalMapper:
         return angles
 
     # --- next images ----------------------------------------------------------------------
+    def frontier(self) -> np.ndarray:
+        """The unregistered images (allowed to join) that share a verified pair with a
+        registered one: the only ones whose view of the model a registration can change."""
+        reg = np.flatnonzero(self.registered)
+        near = self.neighbours[concat_ranges(self.neighbour_start[reg],
+                                             self.neighbour_start[reg + 1])]
+        near = np.unique(near)
+        return near[~self.registered[near] & self.allowed[near]]
+
     def find_next_images(self) -> list[int]:
-        """Unregistered images by a score of how many triangulated points they see and how
-        well these spread over the image (COLMAP's visibility pyramid), best first."""
+        """Unregistered images of the frontier by a score of how many triangulated points
+        they see and how well these spread over the image (COLMAP's visibility pyramid),
+        best first. (An image linked to the model only through other unregistered images is
+        left for later: it is in the frontier once one of them registers.)"""
         tr = self.graph.tracks
-        sel = (~self.registered[tr.elem_image] & self.allowed[tr.elem_image]
-               & self.triangulated[tr.elem_track] & self.elem_valid)
-        img = tr.elem_image[sel]
-        xy = self.elem_xy[sel]
+        elems = self.elems_of_images(self.frontier())
+        elems = elems[self.triangulated[tr.elem_track[elems]] & self.elem_valid[elems]]
+        img = tr.elem_image[elems]
+        xy = self.elem_xy[elems]
         cams = self.graph.cameras
         size = np.array([[cams[int(c)].width, cams[int(c)].height]
                          for c in self.graph.image_camera], np.float64)[img]
@@ -416,8 +467,8 @@ class IncrementalMapper:
         """PnP-RANSAC on the image's 2D-3D correspondences, then pose refinement."""
         tr = self.graph.tracks
         o = self.options
-        elems = np.flatnonzero((tr.elem_image == image) & self.elem_valid
-                               & self.triangulated[tr.elem_track])
+        elems = self.elems_of_images(image)
+        elems = elems[self.elem_valid[elems] & self.triangulated[tr.elem_track[elems]]]
         X = self.xyz[tr.elem_track[elems]]
         f = self.focal(image)
         seed = o.seed + 7919 * (image + 1)
@@ -494,11 +545,8 @@ class IncrementalMapper:
         """Adjust the new image and its most connected registered neighbours, with the
         points they see; the other images observing those points stay fixed."""
         tr = self.graph.tracks
-        obs = self.observations()
-        mine = obs[tr.elem_image[obs] == image]
-        tracks = np.zeros(tr.num_tracks, bool)
-        tracks[tr.elem_track[mine]] = True
-        shared = obs[tracks[tr.elem_track[obs]]]
+        mine = self._observations_among(self.elems_of_images(image))
+        shared = self._observations_among(self.elems_of_tracks(np.unique(tr.elem_track[mine])))
         counts = np.bincount(tr.elem_image[shared], minlength=self.graph.num_images)
         counts[image] = 0
         neighbours = np.argsort(-counts, kind="stable")[: self.options.local_ba_images - 1]
@@ -507,14 +555,14 @@ class IncrementalMapper:
         if self.gauge is not None:
             free[list(self.gauge)] = False
         free[image] = True  # the new image always moves
-        local_tracks = np.zeros(tr.num_tracks, bool)
-        local_tracks[tr.elem_track[obs[free[tr.elem_image[obs]]]]] = True
-        summary = self._bundle_adjust(obs[local_tracks[tr.elem_track[obs]]],
+        seen = self._observations_among(self.elems_of_images(np.flatnonzero(free)))
+        local_tracks = np.unique(tr.elem_track[seen])
+        summary = self._bundle_adjust(self._observations_among(self.elems_of_tracks(local_tracks)),
                                       AdjustmentConfig(free),
                                       max_iterations=LOCAL_BA_MAX_ITERATIONS,
                                       function_tolerance=LOCAL_BA_FUNCTION_TOLERANCE)
         self.stats.local_ba += 1
-        self.filter_observations(np.flatnonzero(local_tracks))
+        self.filter_observations(local_tracks)
         return summary
 
     def adjust_global_bundle(self) -> dict[str, Any] | None:
@@ -648,8 +696,8 @@ class IncrementalMapper:
         """Reject observations of the given tracks with a large reprojection error or behind
         the camera, then drop points left with < 2 views or too small an angle."""
         tr = self.graph.tracks
-        obs = self.observations()
-        obs = obs[np.isin(tr.elem_track[obs], tracks)]
+        tracks = np.asarray(tracks, np.int64)
+        obs = self._observations_among(self.elems_of_tracks(tracks))
         err = self.reprojection_errors(obs)
         bad = ~(err <= self.point_filter.max_reproj_error)
         self.elem_valid[obs[bad]] = False

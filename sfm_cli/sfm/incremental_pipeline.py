@@ -153,8 +153,9 @@ def _register_until_stuck(mapper: IncrementalMapper,
     failed_at = np.zeros(mapper.graph.num_images)
     registered = 0
     while True:
-        sees = mapper.num_visible_points()
-        for image in mapper.find_next_images():
+        candidates = mapper.find_next_images()
+        sees = mapper.num_visible_points(candidates)
+        for image in candidates:
             if failed_at[image] and sees[image] < RETRY_GROWTH * failed_at[image]:
                 continue
             if mapper.register_next_image(image):

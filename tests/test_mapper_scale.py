@@ -1,0 +1,79 @@
+"""The mapper's per-image steps read only the elements of the images and tracks they are
+about (so that a registration's cost does not grow with the model), and give what the full
+scans gave. Checked on the synthetic street of scripts/bench_mapper.py: a correspondence
+graph with known poses, keypoint noise and wrong matches."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sfm_cli.options import Options
+from sfm_cli.sfm import incremental_pipeline
+from sfm_cli.sfm.incremental_mapper import IncrementalMapper, concat_ranges
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench_mapper():
+    spec = importlib.util.spec_from_file_location("bench_mapper",
+                                                  ROOT / "scripts" / "bench_mapper.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def street(bench_mapper):
+    return bench_mapper.street_graph(24, seed=3)
+
+
+def test_concat_ranges_is_every_range_in_order():
+    starts, stops = np.array([5, 0, 9, 3]), np.array([8, 0, 10, 5])
+    expected = np.concatenate([np.arange(a, b) for a, b in zip(starts, stops)])
+    assert np.array_equal(concat_ranges(starts, stops), expected)
+    assert len(concat_ranges(np.array([2]), np.array([2]))) == 0
+
+
+def test_elements_of_images_and_tracks_match_the_full_scans(street):
+    graph, _ = street
+    mapper = IncrementalMapper(graph, Options().mapper, Options().bundle_adjust)
+    tr = graph.tracks
+    for images in ([0], [7, 3], [23, 0, 12]):
+        expected = np.concatenate([np.flatnonzero(tr.elem_image == i) for i in images])
+        assert np.array_equal(mapper.elems_of_images(np.array(images)), expected)
+    tracks = np.array([0, 5, 6, tr.num_tracks - 1])
+    assert np.array_equal(mapper.elems_of_tracks(tracks),
+                          np.flatnonzero(np.isin(tr.elem_track, tracks)))
+
+
+def test_next_images_are_the_frontier_and_the_street_is_recovered(street, bench_mapper):
+    graph, R_true = street
+    opts = Options()
+    mapper = incremental_pipeline.initialize_model(graph, opts).mapper
+    incremental_pipeline.triangulate_all(mapper)
+    pairs = {frozenset(p.images) for p in graph.pairs}
+    registered = set(np.flatnonzero(mapper.registered))
+    offered = mapper.find_next_images()
+    assert offered, "the initial pair's neighbours see its points"
+    for image in offered:  # only images with a verified pair into the model
+        assert any(frozenset((image, r)) in pairs for r in registered)
+    sees = mapper.num_visible_points(offered)
+    tr = graph.tracks
+    full = np.bincount(tr.elem_image[mapper.triangulated[tr.elem_track] & mapper.elem_valid],
+                       minlength=graph.num_images)
+    assert np.array_equal(sees[offered], full[offered])
+
+    models = incremental_pipeline.reconstruct_all(mapper, opts)
+    model = models.mappers[0]
+    assert model.num_registered == graph.num_images
+    t_true = bench_mapper.street(graph.num_images, 3)[1]
+    errors = bench_mapper.rotation_errors(model.R, R_true, model.centers(),
+                                          -np.einsum("nji,nj->ni", R_true, t_true))
+    assert np.median(errors) < 0.2 and errors.max() < 1.0
