@@ -167,6 +167,9 @@ class IncrementalMapper:
             sel = tr.elem_image == i
             self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
         self.elem_camera = graph.image_camera[tr.elem_image]
+        by_camera = np.argsort(self.elem_camera, kind="stable")
+        bounds = np.searchsorted(self.elem_camera[by_camera], sorted(self.cameras), "right")
+        self.camera_elems = dict(zip(sorted(self.cameras), np.split(by_camera, bounds[:-1])))
         # The elements of each image, as the track table holds those of each track: a step
         # about one image (or its neighbours) reads only theirs, so that the cost of a
         # registration does not grow with the model.
@@ -197,8 +200,8 @@ class IncrementalMapper:
             self.elem_y = np.zeros_like(self.elem_xy)
         for cid in self.cameras if cameras is None else cameras:
             cam = self.cameras[cid]
-            sel = self.elem_camera == cid
-            if sel.any():
+            sel = self.camera_elems[cid]
+            if len(sel):
                 self.elem_y[sel] = camera_models.pixel_to_normalized(
                     cam.model, cam.params, self.elem_xy[sel])
 
@@ -240,8 +243,12 @@ class IncrementalMapper:
         Xc = np.einsum("mij,mj->mi", self.R[img], self.xyz[tr.elem_track[elems]]) + self.t[img]
         err = np.full(len(elems), np.inf)
         front = Xc[:, 2] > 1e-9
-        for cid, cam in self.cameras.items():
-            sel = front & (self.elem_camera[elems] == cid)
+        elem_camera = self.elem_camera[elems]
+        # Per camera among these elements only: with a camera per image, a loop over all
+        # cameras would make every call as slow as the model is large.
+        for cid in np.unique(elem_camera):
+            cam = self.cameras[int(cid)]
+            sel = front & (elem_camera == cid)
             if sel.any():
                 uv = camera_models.project(cam.model, cam.params, Xc[sel])
                 err[sel] = np.linalg.norm(uv - self.elem_xy[elems[sel]], axis=1)
@@ -638,10 +645,11 @@ class IncrementalMapper:
             function_tolerance=function_tolerance))
         self.R[img_ids], self.t[img_ids] = problem.R, problem.t
         self.xyz[trk_ids] = problem.points
-        if any(len(r) for r in problem.refine_params):
+        refined = [c for c, r in zip(cam_ids, problem.refine_params) if len(r)]
+        if refined:
             for c, params in zip(cam_ids, problem.camera_params):
                 self.cameras[c].params = np.asarray(params, np.float64)
-            self._normalize_elements()
+            self._normalize_elements(refined)
         return summary.as_dict()
 
     def _refined_params(self, camera: int, config: AdjustmentConfig) -> np.ndarray:
