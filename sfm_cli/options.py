@@ -223,6 +223,9 @@ class MapperOptions:
         "registered image (rotation within 2 deg, baseline direction within 10 deg)")
     local_ba_images: int = opt(6, "local bundle adjustment: the new image and N-1 neighbours")
     global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
+    global_ba_function_tolerance: float = opt(
+        1e-5, "global bundle adjustments while registering stop when an iteration lowers the "
+        "cost by less than this fraction (the final adjustment keeps 1e-6)")
     min_model_size: int = opt(3, "keep further models with at least this many images")
     max_models: int = opt(10, "stop seeding new models after this many")
 
@@ -230,8 +233,9 @@ class MapperOptions:
         if self.min_tri_angle < 0 or self.max_reproj_error <= 0 or self.abs_pose_max_error <= 0:
             raise SfmError("angles must be >= 0 and errors > 0")
         if min(self.abs_pose_min_inliers, self.abs_pose_min_inliers_confirmed) < 4 \
-                or self.local_ba_images < 2:
-            raise SfmError("abs_pose_min_inliers >= 4 and local_ba_images >= 2 are required")
+                or self.local_ba_images < 2 or not 0 <= self.global_ba_function_tolerance < 1:
+            raise SfmError("abs_pose_min_inliers >= 4, local_ba_images >= 2 and "
+                           "0 <= global_ba_function_tolerance < 1 are required")
 
 
 @dataclass

@@ -77,3 +77,22 @@ def test_next_images_are_the_frontier_and_the_street_is_recovered(street, bench_
     errors = bench_mapper.rotation_errors(model.R, R_true, model.centers(),
                                           -np.einsum("nji,nj->ni", R_true, t_true))
     assert np.median(errors) < 0.2 and errors.max() < 1.0
+
+
+def test_global_adjustments_while_registering_stop_at_the_looser_tolerance(street):
+    """The mapper's global_ba_function_tolerance ends the adjustments of the registration
+    loop sooner; a strict one (the final adjustment's) goes on to 1e-6."""
+    import copy
+    from dataclasses import replace
+
+    graph, _ = street
+    opts = Options()
+    opts.mapper = replace(opts.mapper, global_ba_function_tolerance=1e-2)
+    mapper = incremental_pipeline.initialize_model(graph, opts).mapper
+    incremental_pipeline.triangulate_all(mapper)
+    incremental_pipeline.reconstruct(mapper)
+    mapper.t[mapper.registered] += np.random.default_rng(0).normal(
+        0, 0.02, (mapper.num_registered, 3))
+    loose, strict = copy.deepcopy(mapper), copy.deepcopy(mapper)
+    assert loose.adjust_global_bundle()["iterations"] < \
+        strict.adjust_global_bundle(strict=True)["iterations"]

@@ -337,7 +337,7 @@ class IncrementalMapper:
         self.registered[[i, j]] = True
         self.gauge = (i, j)
         self.triangulate_tracks(np.flatnonzero(self._tracks_in_images([i, j])))
-        self.adjust_global_bundle()
+        self.adjust_global_bundle(strict=True)
         ok = self.triangulated.sum() >= self.options.init_min_inliers // 2
         if ok:
             angles = self._track_angles(np.flatnonzero(self.triangulated))
@@ -572,12 +572,21 @@ class IncrementalMapper:
         self.filter_observations(local_tracks)
         return summary
 
-    def adjust_global_bundle(self) -> dict[str, Any] | None:
-        """Adjust every registered image and point; intrinsics as the options say."""
+    def adjust_global_bundle(self, strict: bool = False) -> dict[str, Any] | None:
+        """Adjust every registered image and point; intrinsics as the options say. While
+        registering, the adjustment stops at the mapper's looser function tolerance (the
+        next one revisits the model); a ``strict`` one (the final adjustment, the initial
+        pair's) at GLOBAL_BA_FUNCTION_TOLERANCE."""
         config = AdjustmentConfig(
             self._free_for_global(),
             refine_intrinsics=self.num_registered >= MIN_IMAGES_TO_REFINE_INTRINSICS)
-        summary = self._bundle_adjust(self.observations(), config)
+        cameras = np.unique(self.graph.image_camera[self.registered])
+        refines = config.refine_intrinsics and any(
+            len(self._refined_params(int(c), config)) for c in cameras)
+        tolerance = GLOBAL_BA_FUNCTION_TOLERANCE if strict or refines else \
+            self.options.global_ba_function_tolerance
+        summary = self._bundle_adjust(self.observations(), config,
+                                      function_tolerance=tolerance)
         self.num_reg_at_last_global_ba = self.num_registered
         if summary is not None:
             self.stats.global_ba.append(summary)

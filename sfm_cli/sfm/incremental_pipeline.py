@@ -263,9 +263,9 @@ def adjust_final(mapper: IncrementalMapper, principal_point_max_std: float) -> F
     principal_points = None
     if principal_point_max_std > 0:
         principal_points = mapper.select_principal_points(principal_point_max_std)
-    first = mapper.adjust_global_bundle()
+    first = mapper.adjust_global_bundle(strict=True)
     mapper.retriangulate()
-    second = mapper.adjust_global_bundle()
+    second = mapper.adjust_global_bundle(strict=True)
     for camera, entry in (principal_points or {}).get("cameras", {}).items():
         if entry["refined"]:
             entry["principal_point"] = mapper.principal_point(camera)
