@@ -173,12 +173,15 @@ def num(x: float) -> str:
     return repr(float(x))
 
 
-def write_gt(folder: Path, names: list[str], poses: list[tuple[np.ndarray, np.ndarray]]) -> None:
+def write_gt(folder: Path, names: list[str], poses: list[tuple[np.ndarray, np.ndarray]],
+             K: np.ndarray = K, width: int = WIDTH, height: int = HEIGHT) -> None:
+    """The poses as a COLMAP text model of one PINHOLE camera ``K`` and no points."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "cameras.txt").write_text(
         "# Camera list with one line of data per camera:\n"
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n"
-        f"1 PINHOLE {WIDTH} {HEIGHT} {num(FOCAL)} {num(FOCAL)} {num(K[0, 2])} {num(K[1, 2])}\n")
+        f"1 PINHOLE {width} {height} {num(K[0, 0])} {num(K[1, 1])} {num(K[0, 2])} "
+        f"{num(K[1, 2])}\n")
     lines = ["# Image list with two lines of data per image:",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
              "#   POINTS2D[] as (X, Y, POINT3D_ID)",

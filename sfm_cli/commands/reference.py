@@ -23,10 +23,12 @@ nothing is a report with ``"failed": true`` and a message, not an exception.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +37,7 @@ from ..io.features import ImageSize, assign_cameras, known_intrinsics
 from ..io.files import atomic_path, write_json
 from ..io.images import file_hash, list_images, read_exif
 from ..options import CameraOptions, DetectOptions, Options
-from ..stages.common import Timer
+from ..stages.common import Timer, cpu_seconds
 from ..workspace import Workspace
 
 STAGE = "reference"
@@ -116,8 +118,18 @@ def _mapping_options(settings: dict[str, Any]) -> Any:
     return options
 
 
+@contextlib.contextmanager
+def _part(timer: Timer, cpu: dict[str, float], name: str) -> Iterator[None]:
+    """Time a part: wall by ``timer``, CPU (pycolmap's threads are this process's) in ``cpu``."""
+    start = cpu_seconds()
+    with timer(name):
+        yield
+    cpu[name] = cpu_seconds() - start
+
+
 def _pycolmap_pipeline(folder: Path, images_dir: Path, names: list[str],
-                       settings: dict[str, Any], timer: Timer) -> list[Any]:
+                       settings: dict[str, Any], timer: Timer, cpu: dict[str, float]
+                       ) -> list[Any]:
     """Extraction, matching and mapping into ``folder``; the models, largest first."""
     import pycolmap
 
@@ -129,15 +141,15 @@ def _pycolmap_pipeline(folder: Path, images_dir: Path, names: list[str],
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = settings["max_image_size"]
     extraction.sift.max_num_features = settings["max_num_features"]
-    with timer("extraction"):
+    with _part(timer, cpu, "extraction"):
         pycolmap.extract_features(db, images_dir, image_names=names,
                                   camera_mode=getattr(pycolmap.CameraMode,
                                                       settings["camera_mode"]),
                                   reader_options=reader, extraction_options=extraction,
                                   device=pycolmap.Device.cpu)
-    with timer("matching"):
+    with _part(timer, cpu, "matching"):
         pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    with timer("mapping"):
+    with _part(timer, cpu, "mapping"):
         scratch = folder / "mapper-output"
         scratch.mkdir()
         mapping = pycolmap.global_mapping if settings["mapper"] == "global" else \
@@ -193,7 +205,7 @@ def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "increment
         write_json(ws.report_path(STAGE), old)
         return old
 
-    timer = Timer()
+    timer, cpu = Timer(), {}
     failed, message, models = False, "", []
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
@@ -201,7 +213,7 @@ def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "increment
         with atomic_path(ws.reference_dir) as tmp:
             tmp.mkdir()
             try:
-                models = _pycolmap_pipeline(tmp, images_dir, names, settings, timer)
+                models = _pycolmap_pipeline(tmp, images_dir, names, settings, timer, cpu)
             except Exception as exc:  # pycolmap's checks raise RuntimeError/ValueError
                 failed, message = True, f"pycolmap failed: {type(exc).__name__}: {exc}"
     finally:
@@ -224,7 +236,7 @@ def run(ws: Workspace, images_dir: Path, opts: Options, mapper: str = "increment
         "failed": failed, "message": message, "inputs_hash": key, "settings": settings,
         "database_path": str(ws.reference_dir / "database.db"),
         "model_path": str(ws.reference_model_dir) if models else None, "counts": counts,
-        "unregistered_images": unregistered, "timings": dict(timer.seconds),
+        "unregistered_images": unregistered, "timings": dict(timer.seconds), "cpu_seconds": cpu,
         "seconds_total": sum(timer.seconds.values()),
     }
     ws.write_report(STAGE, report)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import resource
 import shutil
 import signal
 import time
@@ -82,6 +83,14 @@ class Timer:
             self._open.pop()
             if self._open:
                 self.nested[path] = self.nested.get(path, 0.0) + end - start
+
+
+def cpu_seconds() -> float:
+    """CPU seconds (user + system) of this process, its threads and its child processes that
+    have ended: a stage's worker processes count once its pool is joined."""
+    own, children = (resource.getrusage(who) for who in (resource.RUSAGE_SELF,
+                                                         resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 # --- workers --------------------------------------------------------------------------------

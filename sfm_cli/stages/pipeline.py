@@ -21,7 +21,7 @@ from ..io.images import list_images
 from ..options import Options
 from ..scene.correspondence_graph import GraphCache
 from ..workspace import Workspace
-from .common import StageContext
+from .common import StageContext, cpu_seconds
 from .frames import images_folder
 from .registry import Stage, pipeline_stages, writes_same
 
@@ -130,6 +130,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     # The mapper stages load one correspondence graph: it is read once for all of them.
     graphs = GraphCache()
     ran, skipped = [], []
+    cpu: dict[str, float] = {}  # CPU seconds of each stage that ran (its reports time wall only)
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
     for stage in stages:
         inputs = stage_inputs(ws, stage, images, image_files, opts)
@@ -139,8 +140,10 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
         else:
             log.info("running %s", stage.name)
             progress = ctx.progress if stage.shows_progress else None
+            cpu_start = cpu_seconds()
             stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
                                              graphs=graphs, executor=ctx.executor))
+            cpu[stage.report] = cpu_seconds() - cpu_start
             ran.append(stage.report)
         reports[stage.report] = ws.read_report(stage.report) or {}
     timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}
@@ -155,7 +158,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
               "points": models[0]["points"] if models else 0}
     if models and models[0].get("mean_reprojection_error") is not None:
         counts["mean reprojection error (px)"] = round(models[0]["mean_reprojection_error"], 3)
-    report = {"timings": timings, "counts": counts, "ran": ran, "skipped": skipped,
+    report = {"timings": timings, "cpu_seconds": cpu, "counts": counts, "ran": ran,
+              "skipped": skipped,
               "unregistered_images": unregistered,
               "options": opts.as_dict()}
     ws.write_report("run", report)
