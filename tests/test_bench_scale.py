@@ -87,3 +87,22 @@ def test_retrieval_recall_counts_the_pairs_with_enough_inliers():
     assert result["true_pairs"] == 3
     assert result["recall"] == pytest.approx(2 / 3)
     assert result["share_of_all_pairs"] == pytest.approx(3 / 10)
+
+
+def test_cpu_seconds_count_this_process_and_its_joined_children():
+    """What run.json's per-stage cpu_seconds rest on: the work of a stage's worker processes
+    counts once they have ended."""
+    import subprocess
+    import time
+
+    from sfm_cli.stages.common import cpu_seconds
+
+    start = cpu_seconds()
+    end = time.process_time() + 0.2
+    while time.process_time() < end:
+        pass
+    mine = cpu_seconds() - start
+    assert mine >= 0.19
+    subprocess.run([sys.executable, "-c", "import time\nend = time.process_time() + 0.3\n"
+                    "while time.process_time() < end: pass"], check=True)
+    assert cpu_seconds() - start >= mine + 0.29
