@@ -468,6 +468,8 @@ def main() -> int:
     parser.add_argument("--views", type=int, nargs="*", default=list(VIEWS))
     parser.add_argument("--no-real", action="store_true",
                         help="leave out templeRing and the kitti-vo excerpts")
+    parser.add_argument("--datasets", nargs="+", metavar="NAME",
+                        help="of templeRing and the kitti-vo excerpts, only these")
     parser.add_argument("--pycolmap-max-n", type=int, default=100,
                         help="run pycolmap (exhaustive) on sets of at most this many images")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
@@ -476,7 +478,8 @@ def main() -> int:
     parser.add_argument("--output", type=Path, default=ROOT / "bench")
     args = parser.parse_args()
 
-    entries = [] if args.no_real else real_sets()
+    entries = [] if args.no_real else [e for e in real_sets()
+                                       if not args.datasets or e["name"] in args.datasets]
     rows = []
     for n in sorted(args.views):
         data = args.work / "data" / f"street{n}"
