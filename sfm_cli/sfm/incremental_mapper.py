@@ -162,20 +162,20 @@ class IncrementalMapper:
         self.cameras = {cid: Camera(c.camera_id, c.model, c.width, c.height, c.params.copy())
                         for cid, c in graph.cameras.items()}
         tr = graph.tracks
-        self.elem_xy = np.zeros((len(tr.elem_kp), 2))
-        for i in range(n):
-            sel = tr.elem_image == i
-            self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
-        self.elem_camera = graph.image_camera[tr.elem_image]
-        by_camera = np.argsort(self.elem_camera, kind="stable")
-        bounds = np.searchsorted(self.elem_camera[by_camera], sorted(self.cameras), "right")
-        self.camera_elems = dict(zip(sorted(self.cameras), np.split(by_camera, bounds[:-1])))
         # The elements of each image, as the track table holds those of each track: a step
         # about one image (or its neighbours) reads only theirs, so that the cost of a
         # registration does not grow with the model.
         self.image_elems = np.argsort(tr.elem_image, kind="stable")
         self.image_elem_start = np.searchsorted(tr.elem_image[self.image_elems],
                                                 np.arange(n + 1))
+        self.elem_xy = np.zeros((len(tr.elem_kp), 2))
+        for i in range(n):
+            sel = self.elems_of_images(i)
+            self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
+        self.elem_camera = graph.image_camera[tr.elem_image]
+        by_camera = np.argsort(self.elem_camera, kind="stable")
+        bounds = np.searchsorted(self.elem_camera[by_camera], sorted(self.cameras), "right")
+        self.camera_elems = dict(zip(sorted(self.cameras), np.split(by_camera, bounds[:-1])))
         # The images each image shares a verified pair with (find_next_images' frontier).
         ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
         ends = np.r_[ij, ij[:, ::-1]]
