@@ -35,6 +35,7 @@ _IMAGE_HEAD = struct.Struct("<I4d3dI")
 _POINT2D = np.dtype([("xy", "<f8", 2), ("point3D_id", "<i8")])  # -1 <=> 2**64 - 1 as u64
 _POINT_HEAD = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"),
                         ("track_length", "<u8")])  # packed: 51 bytes, as in the file
+_NO_OBSERVATIONS = np.zeros(0, np.int64)  # of an image that observes no point
 _TRACK_EL = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])
 
 
@@ -89,13 +90,14 @@ def _cameras_binary(rec: Reconstruction) -> bytes:
 
 def _images_binary(rec: Reconstruction) -> bytes:
     out = [struct.pack("<Q", len(rec.images))]
+    by_image = rec.observations_by_image()
     for iid in sorted(rec.images):
         img = rec.images[iid]
         out.append(_IMAGE_HEAD.pack(iid, *rotmat_to_quaternion(img.R), *img.t, img.camera_id))
         out.append(img.name.encode() + b"\0")
         points2d = np.empty(len(img.keypoints), _POINT2D)
         points2d["xy"] = img.keypoints
-        points2d["point3D_id"] = rec.point3d_ids_of(iid)
+        points2d["point3D_id"] = rec.point3d_ids_of(iid, by_image.get(iid, _NO_OBSERVATIONS))
         out.append(struct.pack("<Q", len(points2d)) + points2d.tobytes())
     return b"".join(out)
 
@@ -152,12 +154,13 @@ def _images_text(rec: Reconstruction) -> str:
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
              "#   POINTS2D[] as (X, Y, POINT3D_ID)",
              f"# Number of images: {len(rec.images)}, mean observations per image: {mean_obs}"]
+    by_image = rec.observations_by_image()
     for iid in sorted(rec.images):
         img = rec.images[iid]
         pose = _fmt(np.concatenate([rotmat_to_quaternion(img.R), img.t]))
         lines.append(f"{iid} {pose} {img.camera_id} {img.name}")
         xy = img.keypoints.tolist()
-        ids = rec.point3d_ids_of(iid).tolist()
+        ids = rec.point3d_ids_of(iid, by_image.get(iid, _NO_OBSERVATIONS)).tolist()
         lines.append(" ".join(f"{x!r} {y!r} {p}" for (x, y), p in zip(xy, ids, strict=True)))
     return "\n".join(lines) + "\n"
 

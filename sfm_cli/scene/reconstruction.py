@@ -117,9 +117,17 @@ class Reconstruction:
         self.obs_image = self.obs_image[obs_keep]
         self.obs_keypoint = self.obs_keypoint[obs_keep]
 
-    def point3d_ids_of(self, image_id: int) -> np.ndarray:
-        """Per keypoint of the image, the id of the 3D point it observes, or -1."""
+    def observations_by_image(self) -> dict[int, np.ndarray]:
+        """Per image id, the indices of its observations: one sort for a loop over the images
+        (a scan of every observation per image would grow as images x observations)."""
+        order = np.argsort(self.obs_image, kind="stable")
+        ids, starts = np.unique(self.obs_image[order], return_index=True)
+        return dict(zip(ids.tolist(), np.split(order, starts[1:])))
+
+    def point3d_ids_of(self, image_id: int, obs: np.ndarray | None = None) -> np.ndarray:
+        """Per keypoint of the image, the id of the 3D point it observes, or -1; ``obs``: the
+        image's observations if known (``observations_by_image``)."""
         ids = np.full(len(self.images[image_id].keypoints), -1, dtype=np.int64)
-        sel = self.obs_image == image_id
+        sel = np.flatnonzero(self.obs_image == image_id) if obs is None else obs
         ids[self.obs_keypoint[sel]] = self.point_ids[self.obs_point[sel]]
         return ids

@@ -13,9 +13,10 @@ from .reconstruction import Reconstruction
 def observation_errors(rec: Reconstruction) -> np.ndarray:
     """Pixel reprojection error of every observation (inf behind the camera)."""
     err = np.full(rec.num_observations, np.inf)
+    by_image = rec.observations_by_image()
     for image_id, im in rec.images.items():
-        sel = np.flatnonzero(rec.obs_image == image_id)
-        if len(sel) == 0:
+        sel = by_image.get(image_id)
+        if sel is None:
             continue
         Xc = rec.xyz[rec.obs_point[sel]] @ im.R.T + im.t
         front = Xc[:, 2] > 0

@@ -813,8 +813,11 @@ class IncrementalMapper:
         n = len(track_ids)
         counts = np.bincount(obs_point, minlength=n)
         colors = np.zeros((len(obs), 3))
-        for i in np.unique(tr.elem_image[obs]):
-            sel = tr.elem_image[obs] == i
+        obs_image = tr.elem_image[obs]
+        by_image = np.argsort(obs_image, kind="stable")
+        starts = np.searchsorted(obs_image[by_image], np.arange(self.graph.num_images + 1))
+        for i in np.unique(obs_image):
+            sel = by_image[starts[i]:starts[i + 1]]
             colors[sel] = self.graph.colors[i][tr.elem_kp[obs[sel]]]
         rgb = np.stack([np.bincount(obs_point, weights=colors[:, k], minlength=n)
                         for k in range(3)], axis=1) / np.maximum(counts, 1)[:, None]
