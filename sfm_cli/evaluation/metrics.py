@@ -9,7 +9,6 @@ Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package.
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -66,22 +65,37 @@ def _pose(v: Sequence[np.ndarray]) -> Pose:
 
 
 def relative_pose_errors(est: Mapping[str, Pose], gt: Mapping[str, Pose]) -> list[float]:
-    """Per pair of gt images: max(relative rotation error, relative translation angle), in
-    degrees; inf where an image of the pair is not in ``est``."""
+    """Per pair of gt images (in the order of itertools.combinations over the sorted names):
+    max(relative rotation error, relative translation angle), in degrees; inf where an image
+    of the pair is not in ``est``. Vectorised a row of pairs at a time: 1,600 images are
+    1.3 M pairs, and the memory stays that of one row."""
     names = sorted(gt)
-    errors = []
-    for a, b in itertools.combinations(names, 2):
-        if a not in est or b not in est:
-            errors.append(float("inf"))
-            continue
-        (Ra, ta), (Rb, tb) = _pose(est[a]), _pose(est[b])
-        (Ga, ga), (Gb, gb) = _pose(gt[a]), _pose(gt[b])
-        R_rel, G_rel = Rb @ Ra.T, Gb @ Ga.T
-        t_rel, g_rel = tb - R_rel @ ta, gb - G_rel @ ga
+    found = np.array([name in est for name in names], bool)
+    R, t = _stack([_pose(est[n]) if n in est else (np.eye(3), np.zeros(3)) for n in names])
+    G, g = _stack([_pose(gt[n]) for n in names])
+    rows = []
+    for a in range(len(names) - 1):
+        b = np.arange(a + 1, len(names))
+        R_rel, G_rel = R[b] @ R[a].T, G[b] @ G[a].T
+        t_rel, g_rel = t[b] - R_rel @ t[a], g[b] - G_rel @ g[a]
         # rotation_angle_deg(A, B) is the angle of A @ B.T: here of R_rel.T @ G_rel.
-        errors.append(max(float(rotation_angle_deg(R_rel.T, G_rel.T)),
-                          vector_angle_deg(t_rel, g_rel)))
-    return errors
+        rotation = rotation_angle_deg(np.swapaxes(R_rel, 1, 2), np.swapaxes(G_rel, 1, 2))
+        error = np.maximum(rotation, _vector_angles_deg(t_rel, g_rel))
+        error[~(found[a] & found[b])] = np.inf
+        rows.append(error)
+    return np.concatenate(rows).tolist() if rows else []
+
+
+def _stack(poses: list[Pose]) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array([p[0] for p in poses], np.float64).reshape(-1, 3, 3),
+            np.array([p[1] for p in poses], np.float64).reshape(-1, 3))
+
+
+def _vector_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row by row, vector_angle_deg of (k, 3) arrays (0 where either vector is zero)."""
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    cos = np.sum(a * b, axis=1) / np.where(norms > 0, norms, 1.0)
+    return np.where(norms > 0, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), 0.0)
 
 
 def path_length(gt: Mapping[str, Sequence[np.ndarray]]) -> float:
