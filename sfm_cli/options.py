@@ -182,6 +182,9 @@ class TrackOptions:
     flow_levels: int = opt(3, "klt: pyramid levels above the image")
     max_fb_error: float = opt(1.0, "klt: forward-backward check, largest distance (px)")
     max_track_error: float = opt(1.5, "klt: RANSAC threshold of each frame pair (px)")
+    anchor_max_shift: float = opt(
+        2.0, "klt: at each keyframe a track is tracked again from its first keyframe; it "
+        "ends if that moves it more than this (px; 0: off)")
     keyframe_parallax: float = opt(
         20.0, "klt: a new keyframe once the median displacement since the last one reaches "
         "this (px)")

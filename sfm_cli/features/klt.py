@@ -3,9 +3,8 @@ and the keyframes of a sequence chosen by how far the tracked points moved.
 
     tracker = KltTracker(opts.track, camera)           # TrackOptions, the CameraPrior
     for gray in frames:                                # (H, W) uint8, in time order
-        keyframe = tracker.add(gray)                   # Keyframe or None
-        if keyframe is not None:
-            keyframe.track_ids, keyframe.xy             # the tracks it sees, OpenCV pixels
+        frame = tracker.add(gray)                      # a TrackedFrame
+        frame.track_ids, frame.xy, frame.keyframe      # the tracks it sees, OpenCV pixels
 
 Each new frame:
 
@@ -46,15 +45,17 @@ MIN_RANSAC_POINTS = 8  # fewer survivors of a frame pair are kept unverified
 RANSAC_CONFIDENCE = 0.999
 RANSAC_ITERATIONS = 1000  # frame pairs have few outliers: USAC stops far earlier
 LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+ANCHOR_LEVELS = 1  # the chain's position is close: a small pyramid suffices
 
 
 @dataclass
-class Keyframe:
-    """A keyframe: the index of its frame, and the tracks it sees with their positions."""
+class TrackedFrame:
+    """A frame: its index, the tracks it sees with their positions, whether a keyframe."""
 
     frame: int
     track_ids: np.ndarray  # (N,) int64, increasing
     xy: np.ndarray  # (N, 2) float64, OpenCV pixels
+    keyframe: bool = True
 
 
 @dataclass
@@ -66,6 +67,7 @@ class TrackStats:
     lost_flow: int = 0  # no convergence, or out of the image
     lost_forward_backward: int = 0
     lost_ransac: int = 0
+    lost_anchor: int = 0  # too far from where Lucas-Kanade from the first keyframe puts it
     ransac_pairs: dict[str, int] = field(default_factory=lambda: {"E": 0, "F": 0, "none": 0})
 
 
@@ -77,24 +79,30 @@ class KltTracker:
         self.stats = TrackStats()
         self.ids = np.zeros(0, np.int64)  # the tracks alive, increasing ids
         self.xy = np.zeros((0, 2), np.float32)  # their positions in the last frame
+        self.anchor = np.zeros(0, np.int64)  # the first keyframe of each (-1: none yet)
+        self.anchor_xy = np.zeros((0, 2), np.float32)  # its position there
+        self.anchor_images: dict[int, np.ndarray] = {}  # keyframe -> its frame
         self.next_id = 0
         self.previous: np.ndarray | None = None  # the last frame
-        self.last_keyframe: Keyframe | None = None
+        self.last_keyframe: TrackedFrame | None = None
 
     # --- the steps ----------------------------------------------------------------------
-    def add(self, gray: np.ndarray) -> Keyframe | None:
-        """Track into the next frame; its keyframe if it is one."""
+    def add(self, gray: np.ndarray) -> TrackedFrame:
+        """Track into the next frame: the tracks it sees (with the corners new in it)."""
         frame = self.stats.frames
         self.stats.frames += 1
         if self.previous is not None and len(self.ids):
             self._follow(self.previous, gray, frame)
         self.previous = gray
         is_keyframe = self.last_keyframe is None or self._needs_keyframe()
+        if is_keyframe and self.opts.anchor_max_shift > 0:
+            self._refine_at_anchors(gray)
         self._spawn(gray)
-        if not is_keyframe:
-            return None
-        self.last_keyframe = Keyframe(frame, self.ids.copy(), self.xy.astype(np.float64))
-        return self.last_keyframe
+        tracked = TrackedFrame(frame, self.ids.copy(), self.xy.astype(np.float64), is_keyframe)
+        if is_keyframe:
+            self._set_anchors(gray, frame)
+            self.last_keyframe = tracked
+        return tracked
 
     def _follow(self, before: np.ndarray, after: np.ndarray, frame: int) -> None:
         """Lucas-Kanade forward and back, then RANSAC: keep the tracks that pass both."""
@@ -119,7 +127,50 @@ class KltTracker:
         inliers = self._verify(self.xy[keep], p1[keep], frame)
         self.stats.lost_ransac += int((~inliers).sum())
         keep = keep[inliers]
-        self.ids, self.xy = self.ids[keep], p1[keep].astype(np.float32)
+        self._keep(keep, p1[keep])
+
+    def _keep(self, keep: np.ndarray, xy: np.ndarray) -> None:
+        """Only the tracks ``keep``, now at ``xy``."""
+        self.ids, self.xy = self.ids[keep], xy.astype(np.float32)
+        self.anchor, self.anchor_xy = self.anchor[keep], self.anchor_xy[keep]
+
+    def _refine_at_anchors(self, gray: np.ndarray) -> None:
+        """Lucas-Kanade again from each track's first keyframe, started where the frame-to-
+        frame chain put it: the chain's errors add up along a track (on a drive the
+        reprojection error grew from 0.36 px at one keyframe of age to 0.65 px at 20), the
+        direct step from the first keyframe does not. Where the two disagree by more than
+        ``anchor_max_shift`` px the view has changed too much (or the chain slipped): the
+        track ends."""
+        opts = self.opts
+        window = (opts.flow_window, opts.flow_window)
+        refined = self.xy.copy()
+        good = np.ones(len(self.ids), bool)
+        for key in np.unique(self.anchor[self.anchor >= 0]):
+            sel = np.flatnonzero(self.anchor == key)
+            p1, ok, _ = cv2.calcOpticalFlowPyrLK(
+                self.anchor_images[int(key)], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
+                self.xy[sel].reshape(-1, 1, 2).copy(), winSize=window,
+                maxLevel=ANCHOR_LEVELS, criteria=LK_CRITERIA,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            p1 = p1.reshape(-1, 2)
+            shift = np.linalg.norm(p1 - self.xy[sel], axis=1)
+            ok = (ok.reshape(-1) == 1) & (shift <= opts.anchor_max_shift)
+            refined[sel] = np.where(ok[:, None], p1, self.xy[sel])
+            good[sel] = ok
+        self.stats.lost_anchor += int((~good).sum())
+        keep = np.flatnonzero(good)
+        self._keep(keep, refined[keep])
+
+    def _set_anchors(self, gray: np.ndarray, frame: int) -> None:
+        """The tracks without a keyframe yet take this one; frames no track needs go."""
+        new = self.anchor < 0
+        self.anchor[new] = frame
+        self.anchor_xy[new] = self.xy[new]
+        if self.opts.anchor_max_shift > 0:
+            self.anchor_images[frame] = gray
+        alive = set(np.unique(self.anchor).tolist())
+        for key in [k for k in self.anchor_images if k not in alive]:
+            del self.anchor_images[key]
 
     def _verify(self, x0: np.ndarray, x1: np.ndarray, frame: int) -> np.ndarray:
         """The inlier mask of a frame pair's tracks under E (known K) or F."""
@@ -194,6 +245,8 @@ class KltTracker:
         self.stats.tracks_started += len(new)
         self.ids = np.concatenate([self.ids, ids])
         self.xy = np.concatenate([self.xy, new]).astype(np.float32)
+        self.anchor = np.concatenate([self.anchor, np.full(len(new), -1, np.int64)])
+        self.anchor_xy = np.concatenate([self.anchor_xy, new]).astype(np.float32)
 
     def _cells(self, xy: np.ndarray, w: int, h: int) -> np.ndarray:
         cells = self.opts.grid_cells

@@ -86,6 +86,10 @@ class ImageFeatures:
     mask_hash: str = ""  # sha256 of the mask file the keypoints were filtered by, "" if none
     masked_keypoints: int = 0  # keypoints the mask removed
     gps: tuple[float, float, float] | None = None  # EXIF latitude, longitude (deg), altitude
+    # `sfm track` only: the track of each keypoint, and whether the frame is a keyframe
+    # (the frames between keyframes have no pairs; bundle-adjust localizes them by tracks)
+    track_ids: np.ndarray | None = None  # (N,) int64
+    keyframe: bool = True
 
     @property
     def num_keypoints(self) -> int:
@@ -166,6 +170,9 @@ class FeatureWriter(_H5Handle):
         g.create_dataset("keypoints", data=np.asarray(im.keypoints, np.float32).reshape(-1, 4))
         g.create_dataset("descriptors", data=np.asarray(im.descriptors, np.uint8).reshape(-1, 128))
         g.create_dataset("colors", data=np.asarray(im.colors, np.uint8).reshape(-1, 3))
+        if im.track_ids is not None:
+            g.create_dataset("track_ids", data=np.asarray(im.track_ids, np.int64).reshape(-1))
+            g.attrs["keyframe"] = bool(im.keyframe)
         g.attrs["name"] = im.name
         g.attrs["width"] = int(im.width)
         g.attrs["height"] = int(im.height)
@@ -397,6 +404,9 @@ class FeatureFile(StageFile):
                 raise ValueError(f"descriptors of {name} have shape {desc.shape}")
             if len(colors) != len(kp):
                 raise ValueError(f"colors of {name} have {len(colors)} rows")
+            track_ids = np.asarray(g["track_ids"][()], np.int64) if "track_ids" in g else None
+            if track_ids is not None and track_ids.shape != (len(kp),):
+                raise ValueError(f"track_ids of {name} have shape {track_ids.shape}")
             return ImageFeatures(
                 name=name, width=int(a["width"]), height=int(a["height"]),
                 content_hash=_text(a["content_hash"]), camera_id=int(a["camera_id"]),
@@ -406,7 +416,16 @@ class FeatureFile(StageFile):
                 exif_orientation=int(a.get("exif_orientation", 1)),
                 mask_hash=_text(a.get("mask_hash", "")),
                 masked_keypoints=int(a.get("masked_keypoints", 0)),
-                gps=_gps(a.get("gps")))
+                gps=_gps(a.get("gps")), track_ids=track_ids,
+                keyframe=bool(a.get("keyframe", True)))
+        except (KeyError, ValueError, OSError, TypeError) as err:
+            raise self._corrupted(err) from err
+
+    def between_keyframes(self) -> list[str]:
+        """The tracked frames that are not keyframes (only their attributes are read)."""
+        try:
+            return sorted(n for n, key in self._index.items()
+                          if not bool(self._images[key].attrs.get("keyframe", True)))
         except (KeyError, ValueError, OSError, TypeError) as err:
             raise self._corrupted(err) from err
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io.colmap_model import read_model, write_model
+from ..io.features import FeatureFile
 from ..io.files import atomic_path
 from ..options import Options
 from ..scene.correspondence_graph import load_correspondence_graph
@@ -64,6 +65,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         "models": models,
         "unregistered_images": [n for n, r in zip(graph.names, registered) if not r],
         "unregistered_reasons": result.unregistered_reasons,
+        "between_keyframes": between_keyframes(ws),
         "pnp_failures": result.pnp_failures,
         "confirmed_by_two_view": [n for m in result.mappers
                                   for n in m.stats.confirmed_registrations],
@@ -77,13 +79,22 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
 
 def unregistered_message(report: dict[str, Any], report_path: Path) -> str | None:
     """One line for the user about the images in no model, or None if every image is in one."""
-    names = report.get("unregistered_images") or []
+    # The frames between keyframes have no pairs on purpose: bundle-adjust localizes them.
+    between = set(report.get("between_keyframes") or ())
+    names = [n for n in report.get("unregistered_images") or [] if n not in between]
     if not names:
         return None
     shown = ", ".join(names[:10]) + (f", ... ({len(names) - 10} more)" if len(names) > 10
                                      else "")
-    return (f"{len(names)} of {report['counts']['images']} images were not registered (they "
+    return (f"{len(names)} of {report['counts']['images'] - len(between)} images were not "
+            f"registered (they "
             f"are in no model): {shown}; the list and the reasons are in {report_path}")
+
+
+def between_keyframes(ws: Workspace) -> list[str]:
+    """The frames `sfm track` did not make keyframes (none for detect's features.h5)."""
+    with FeatureFile(ws.features_path) as ff:
+        return ff.between_keyframes()
 
 
 def notice(ws: Workspace, report: dict[str, Any]) -> str | None:

@@ -10,18 +10,21 @@ The phases (each a part of the report's ``timings``):
   name order being the sequence.
 - hash, decode: content hashes of the frames (features.h5 records them, as detect does) and
   their decoding.
-- track: :class:`sfm_cli.features.klt.KltTracker`, frame by frame; only keyframes are kept.
-- descriptors: RootSIFT at each keyframe's tracked positions (``cv2.SIFT.compute`` on
+- track: :class:`sfm_cli.features.klt.KltTracker`, frame by frame.
+- descriptors: RootSIFT at each frame's tracked positions (``cv2.SIFT.compute`` on
   keypoints of size ``descriptor_size``, upright: orientation 0; on the frame halved), so
-  that a later retrieval or loop closure can match keyframes that no track links.
+  that a later retrieval or loop closure can match frames that no track links.
 - verification: each pair of keyframes at most ``keyframe_window`` keyframes apart whose
   shared tracks number at least the match stage's ``min_inliers`` is verified as `sfm match`
   verifies a pair (:func:`sfm_cli.features.verification.verify_pair`, the match stage's
   default thresholds): its putative matches are the shared tracks, its inliers those E/F/H
   keeps, with the relative pose and triangulation angle bootstrap reads.
-- write: features.h5 (the keyframes only; keypoints in track order) and matches.h5, in the
-  layouts of detect and match, renamed into place together, so bootstrap, triangulate,
-  register and bundle-adjust read them unchanged. ``detect_options`` of features.h5 are the
+- write: features.h5 (every frame; keypoints in track order, with their ``track_ids`` and
+  whether the frame is a keyframe) and matches.h5 (keyframe pairs only), in the layouts of
+  detect and match, renamed into place together, so bootstrap, triangulate and register read
+  them unchanged and map the keyframes (the frames between them have no pairs);
+  bundle-adjust then localizes the other frames through their tracks
+  (:mod:`sfm_cli.sfm.localization`). ``detect_options`` of features.h5 are the
   tracker's options (with ``"tracker": "klt"``), so its features_hash differs from any
   SIFT run's.
 """
@@ -41,7 +44,7 @@ import cv2
 import numpy as np
 
 from ..errors import SfmError
-from ..features.klt import RANSAC_CONFIDENCE, RANSAC_ITERATIONS, Keyframe, KltTracker
+from ..features.klt import RANSAC_CONFIDENCE, RANSAC_ITERATIONS, KltTracker, TrackedFrame
 from ..features.sift import root_sift
 from ..features.verification import VerifyOptions, verify_pair
 from ..io.features import (
@@ -91,9 +94,9 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-def keyframe_features(keyframe: Keyframe, img: np.ndarray, size: float
+def keyframe_features(keyframe: TrackedFrame, img: np.ndarray, size: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A keyframe's keypoints (N, 4) in COLMAP's convention, RootSIFT (N, 128) at them and
+    """A frame's keypoints (N, 4) in COLMAP's convention, RootSIFT (N, 128) at them and
     the colours (N, 3) under them."""
     # On the frame halved, where the keypoint's size is halved too: the same descriptor up
     # to the resampling (as SIFT computes a keypoint of octave 1), at a quarter of the cost
@@ -118,7 +121,7 @@ def keyframe_features(keyframe: Keyframe, img: np.ndarray, size: float
     return kp, root_sift(desc), np.ascontiguousarray(colors, np.uint8)
 
 
-def keyframe_pairs(keyframes: list[Keyframe], window: int, min_shared: int
+def keyframe_pairs(keyframes: list[TrackedFrame], window: int, min_shared: int
                    ) -> list[tuple[int, int, np.ndarray]]:
     """(a, b, putative (L, 2) keypoint indices) of the keyframes at most ``window`` apart
     that share at least ``min_shared`` tracks."""
@@ -156,8 +159,9 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     h, w = first.shape[:2]
     camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names[:1]], opts.camera)
     tracker = KltTracker(opts.track, cameras[camera_of[names[0]]])
-    keyframes: list[Keyframe] = []
-    features: list[ImageFeatures] = []
+    keyframes: list[TrackedFrame] = []
+    features: list[ImageFeatures] = []  # of every frame
+    key_features: list[ImageFeatures] = []  # of the keyframes
     bar = progress_task(ctx.progress, "track", len(names))
     for k, name in enumerate(names):
         with timer("decode"):
@@ -166,20 +170,21 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             raise SfmError(f"{images_dir / name}: {img.shape[1]}x{img.shape[0]}, the frames "
                            f"before it are {w}x{h}: a sequence has one frame size")
         with timer("track"):
-            keyframe = tracker.add(_gray(img))
-        if keyframe is not None:
-            with timer("descriptors"):
-                kp, desc, colors = keyframe_features(keyframe, img,
-                                                     opts.track.descriptor_size)
-            keyframes.append(keyframe)
-            features.append(ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc,
-                                          colors))
+            tracked = tracker.add(_gray(img))
+        with timer("descriptors"):
+            kp, desc, colors = keyframe_features(tracked, img, opts.track.descriptor_size)
+        features.append(ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc,
+                                      colors, track_ids=tracked.track_ids,
+                                      keyframe=tracked.keyframe))
+        if tracked.keyframe:
+            keyframes.append(tracked)
+            key_features.append(features[-1])
         bar.advance()
     if len(keyframes) < 2:
         raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
                        f"frames (the camera hardly moves?): lower --keyframe-parallax")
-    key_names = [f.name for f in features]
-    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in key_names], opts.camera)
+    key_names = [f.name for f in key_features]
+    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names], opts.camera)
     features_hash = _features_hash(features, params)
     verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
     pairs: list[PairMatches] = []
@@ -187,7 +192,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         for a, b, putative in keyframe_pairs(keyframes, opts.track.keyframe_window,
                                              verify.min_inliers):
             n0, n1 = key_names[a], key_names[b]
-            pm = verify_pair(features[a].keypoints, features[b].keypoints, putative,
+            pm = verify_pair(key_features[a].keypoints, key_features[b].keypoints, putative,
                              cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
                              pair_seed(n0, n1, PAIR_SEED), n0, n1)
             pm.key = _pair_key(features_hash, n0, n1)
@@ -201,8 +206,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
                     writer.add(im)
                 written_hash = writer.finish(cameras, camera_of)
             write_matches(m_tmp, pairs, params, written_hash, attrs={"pairs_mode": "klt"})
-    report = _report(ws, opts, images_dir, names, keyframes, features, pairs, tracker,
-                     written_hash, cameras)
+    report = _report(ws, opts, images_dir, names, keyframes, features, key_features, pairs,
+                     tracker, written_hash, cameras)
     report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
     report["seconds_total"] = time.perf_counter() - t_start
     ws.write_report(STAGE, report)
@@ -214,8 +219,9 @@ def _features_hash(features: list[ImageFeatures], params: dict[str, Any]) -> str
 
 
 def _report(ws: Workspace, opts: Options, images_dir: Path, names: list[str],
-            keyframes: list[Keyframe], features: list[ImageFeatures],
-            pairs: list[PairMatches], tracker: KltTracker, features_hash: str,
+            keyframes: list[TrackedFrame], features: list[ImageFeatures],
+            key_features: list[ImageFeatures], pairs: list[PairMatches],
+            tracker: KltTracker, features_hash: str,
             cameras: dict) -> dict[str, Any]:
     """The stage's report but its times."""
     ids = np.concatenate([k.track_ids for k in keyframes])
@@ -233,8 +239,8 @@ def _report(ws: Workspace, opts: Options, images_dir: Path, names: list[str],
         "detector": TRACKER,
         "counts": {
             "frames": len(names),
-            "images": len(features),  # the keyframes: the images of features.h5
-            "keyframes": len(features),
+            "images": len(features),  # every frame: the images of features.h5
+            "keyframes": len(key_features),
             "tracks_started": stats.tracks_started,
             "tracks_in_two_keyframes": int(len(seen_twice)),
             "track_length_mean_keyframes": float(seen_twice.mean()) if len(seen_twice) else 0.0,
@@ -243,6 +249,7 @@ def _report(ws: Workspace, opts: Options, images_dir: Path, names: list[str],
             "lost_flow": stats.lost_flow,
             "lost_forward_backward": stats.lost_forward_backward,
             "lost_ransac": stats.lost_ransac,
+            "lost_anchor": stats.lost_anchor,
             "cameras": len(cameras),
             "pairs": len(pairs),
             "verified_pairs": len(verified),
@@ -251,6 +258,6 @@ def _report(ws: Workspace, opts: Options, images_dir: Path, names: list[str],
         },
         "frame_pair_models": stats.ransac_pairs,
         "frames": names,
-        "keyframes": [f.name for f in features],
+        "keyframes": [f.name for f in key_features],
         "keypoints_per_image": num_kp,
     }
