@@ -185,6 +185,12 @@ class TrackOptions:
     anchor_max_shift: float = opt(
         2.0, "klt: at each keyframe a track is tracked again from its first keyframe; it "
         "ends if that moves it more than this (px; 0: off)")
+    anchor_affine: bool = opt(True, "klt: affine")
+    anchor_min_zncc: float = opt(0.8, "klt: zncc")
+    predict_motion: bool = opt(True, "klt: predict")
+    subpix_window: int = opt(0, "klt: cornerSubPix half window at keyframes (0 off)")
+    subpix_max_shift: float = opt(1.0, "klt: cornerSubPix largest move")
+    subpix_drop: bool = opt(False, "klt: drop")
     keyframe_parallax: float = opt(
         20.0, "klt: a new keyframe once the median displacement since the last one reaches "
         "this (px)")

@@ -44,7 +44,8 @@ from .verification import USAC_E, USAC_F, normalized_points
 MIN_RANSAC_POINTS = 8  # fewer survivors of a frame pair are kept unverified
 RANSAC_CONFIDENCE = 0.999
 RANSAC_ITERATIONS = 1000  # frame pairs have few outliers: USAC stops far earlier
-LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001)
+SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 0.001)
 ANCHOR_LEVELS = 1  # the chain's position is close: a small pyramid suffices
 
 
@@ -67,6 +68,7 @@ class TrackStats:
     lost_flow: int = 0  # no convergence, or out of the image
     lost_forward_backward: int = 0
     lost_ransac: int = 0
+    subpix_rejected: int = 0
     lost_anchor: int = 0  # too far from where Lucas-Kanade from the first keyframe puts it
     ransac_pairs: dict[str, int] = field(default_factory=lambda: {"E": 0, "F": 0, "none": 0})
 
@@ -79,9 +81,12 @@ class KltTracker:
         self.stats = TrackStats()
         self.ids = np.zeros(0, np.int64)  # the tracks alive, increasing ids
         self.xy = np.zeros((0, 2), np.float32)  # their positions in the last frame
+        self.motion = np.zeros((0, 2), np.float32)  # since the frame before (NaN: new)
         self.anchor = np.zeros(0, np.int64)  # the first keyframe of each (-1: none yet)
         self.anchor_xy = np.zeros((0, 2), np.float32)  # its position there
         self.anchor_images: dict[int, np.ndarray] = {}  # keyframe -> its frame
+        self.affine = np.zeros((0, 2, 2), np.float32)  # warp from the first keyframe
+        self.templates = Templates.empty()  # of the tracks with a first keyframe
         self.next_id = 0
         self.previous: np.ndarray | None = None  # the last frame
         self.last_keyframe: TrackedFrame | None = None
@@ -96,8 +101,14 @@ class KltTracker:
         self.previous = gray
         is_keyframe = self.last_keyframe is None or self._needs_keyframe()
         if is_keyframe and self.opts.anchor_max_shift > 0:
-            self._refine_at_anchors(gray)
+            if self.opts.anchor_affine:
+                self._refine_affine(gray)
+            else:
+                self._refine_at_anchors(gray)
+        n_old = len(self.ids)
         self._spawn(gray)
+        if is_keyframe and self.opts.subpix_window > 0:
+            self._refine_corners(gray, n_old)
         tracked = TrackedFrame(frame, self.ids.copy(), self.xy.astype(np.float64), is_keyframe)
         if is_keyframe:
             self._set_anchors(gray, frame)
@@ -109,11 +120,14 @@ class KltTracker:
         opts = self.opts
         window = (opts.flow_window, opts.flow_window)
         p0 = self.xy.reshape(-1, 1, 2)
-        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(before, after, p0, None, winSize=window,
-                                              maxLevel=opts.flow_levels, criteria=LK_CRITERIA)
-        back, ok2, _ = cv2.calcOpticalFlowPyrLK(after, before, p1, None, winSize=window,
-                                                maxLevel=opts.flow_levels,
-                                                criteria=LK_CRITERIA)
+        guess = self._predicted_motion() if opts.predict_motion else np.zeros_like(self.xy)
+        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(before, after, p0, (self.xy + guess).reshape(
+            -1, 1, 2), winSize=window, maxLevel=opts.flow_levels, criteria=LK_CRITERIA,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back, ok2, _ = cv2.calcOpticalFlowPyrLK(after, before, p1, p1 - guess.reshape(-1, 1, 2),
+                                                winSize=window, maxLevel=opts.flow_levels,
+                                                criteria=LK_CRITERIA,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         p1 = p1.reshape(-1, 2)
         h, w = after.shape[:2]
         flowed = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1) \
@@ -127,12 +141,41 @@ class KltTracker:
         inliers = self._verify(self.xy[keep], p1[keep], frame)
         self.stats.lost_ransac += int((~inliers).sum())
         keep = keep[inliers]
+        motion = p1[keep] - self.xy[keep]
         self._keep(keep, p1[keep])
+        self.motion = motion.astype(np.float32)
+
+    def _predicted_motion(self) -> np.ndarray:
+        """Each track's motion into the next frame if the last one repeats (constant image
+        velocity); a new track takes the median motion of the tracks of its grid cell."""
+        motion = self.motion.copy()
+        new = np.isnan(motion[:, 0])
+        if new.any() and (~new).any():
+            h, w = self.previous.shape[:2]
+            cell = self._cells(self.xy, w, h)
+            for c in np.unique(cell[new]):
+                known = ~new & (cell == c)
+                if known.any():
+                    motion[new & (cell == c)] = np.median(motion[known], axis=0)
+        return np.nan_to_num(motion).astype(np.float32)
 
     def _keep(self, keep: np.ndarray, xy: np.ndarray) -> None:
         """Only the tracks ``keep``, now at ``xy``."""
         self.ids, self.xy = self.ids[keep], xy.astype(np.float32)
+        self.motion = self.motion[keep]
         self.anchor, self.anchor_xy = self.anchor[keep], self.anchor_xy[keep]
+        self.affine = self.affine[keep]
+        if self.opts.anchor_affine:
+            self.templates = self.templates.take(keep[keep < len(self.templates.std)]) \
+                if False else self._take_templates(keep)
+
+    def _take_templates(self, keep: np.ndarray) -> Templates:
+        # templates exist for the anchored tracks only, which come first
+        n = len(self.templates.std)
+        return self.templates.take(keep[keep < n])
+
+    def templates_old_concat(self, tpl: Templates, order: np.ndarray) -> Templates:
+        return self.templates.concat(tpl)
 
     def _refine_at_anchors(self, gray: np.ndarray) -> None:
         """Lucas-Kanade again from each track's first keyframe, started where the frame-to-
@@ -154,12 +197,62 @@ class KltTracker:
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             p1 = p1.reshape(-1, 2)
             shift = np.linalg.norm(p1 - self.xy[sel], axis=1)
-            ok = (ok.reshape(-1) == 1) & (shift <= opts.anchor_max_shift)
+            h, w = gray.shape[:2]
+            ok = (ok.reshape(-1) == 1) & (shift <= opts.anchor_max_shift) \
+                & np.all(np.isfinite(p1), axis=1) & np.all(p1 >= 0, axis=1) \
+                & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
             refined[sel] = np.where(ok[:, None], p1, self.xy[sel])
             good[sel] = ok
         self.stats.lost_anchor += int((~good).sum())
         keep = np.flatnonzero(good)
         self._keep(keep, refined[keep])
+
+    def _refine_affine(self, gray: np.ndarray) -> None:
+        """Each track aligned to its patch in its first keyframe under an affine warp (the
+        warp of the last keyframe the start), from where the frame-to-frame chain put it:
+        the chain's errors add up along a track and a translation cannot follow a patch
+        that the forward motion enlarges and shears; the affine step from the first
+        keyframe does neither. A track whose patch no longer matches (ZNCC below
+        ``anchor_min_zncc``) or that moved more than ``anchor_max_shift`` px ends."""
+        has = np.flatnonzero(self.anchor >= 0)
+        if not len(has):
+            return
+        img = gray.astype(np.float32)
+        A, d, zncc = align_affine(img, self.templates.take(has), self.affine[has],
+                                  self.xy[has])
+        h, w = gray.shape[:2]
+        corners = A @ (np.array([[-1, 1, -1, 1], [-1, -1, 1, 1]], np.float32)
+                       * PATCH_RADIUS)[None] + d[:, :, None]
+        det = np.linalg.det(A)
+        ok = (zncc >= self.opts.anchor_min_zncc) \
+            & (np.linalg.norm(d - self.xy[has], axis=1) <= self.opts.anchor_max_shift) \
+            & np.all(np.isfinite(d), axis=1) & (det > 0.25) & (det < 4.0) \
+            & np.all(corners[:, 0] >= 0, axis=1) & np.all(corners[:, 1] >= 0, axis=1) \
+            & np.all(corners[:, 0] <= w - 1, axis=1) & np.all(corners[:, 1] <= h - 1, axis=1)
+        good = np.ones(len(self.ids), bool)
+        good[has[~ok]] = False
+        self.xy[has[ok]] = d[ok]
+        self.affine[has[ok]] = A[ok]
+        self.stats.lost_anchor += int((~good).sum())
+        keep = np.flatnonzero(good)
+        self._keep(keep, self.xy[keep])
+
+    def _refine_corners(self, gray: np.ndarray, n_old: int) -> None:
+        """Each track's corner located again in this frame alone (cv2.cornerSubPix)."""
+        if not len(self.xy):
+            return
+        w = self.opts.subpix_window
+        p = cv2.cornerSubPix(gray, self.xy.reshape(-1, 1, 2).copy(), (w, w), (-1, -1),
+                             SUBPIX_CRITERIA).reshape(-1, 2)
+        shift = np.linalg.norm(p - self.xy, axis=1)
+        ok = shift <= self.opts.subpix_max_shift
+        ok[n_old:] = True  # new corners: refined whatever the shift
+        self.xy = np.where(ok[:, None], p, self.xy).astype(np.float32)
+        self.stats.subpix_rejected += int((~ok).sum())
+        if self.opts.subpix_drop:
+            keep = np.flatnonzero(ok)
+            self.stats.lost_anchor += int((~ok).sum())
+            self._keep(keep, self.xy[keep])
 
     def _set_anchors(self, gray: np.ndarray, frame: int) -> None:
         """The tracks without a keyframe yet take this one; frames no track needs go."""
@@ -168,6 +261,13 @@ class KltTracker:
         self.anchor_xy[new] = self.xy[new]
         if self.opts.anchor_max_shift > 0:
             self.anchor_images[frame] = gray
+            if self.opts.anchor_affine:
+                self.anchor_images.clear()
+                idx = np.flatnonzero(new)
+                # new tracks' templates appended, in the order of the track arrays
+                tpl = make_templates(gray.astype(np.float32), self.xy[idx])
+                order = np.argsort(np.concatenate([np.flatnonzero(~new), idx]))
+                self.templates = self.templates_old_concat(tpl, order)
         alive = set(np.unique(self.anchor).tolist())
         for key in [k for k in self.anchor_images if k not in alive]:
             del self.anchor_images[key]
@@ -246,6 +346,9 @@ class KltTracker:
         self.ids = np.concatenate([self.ids, ids])
         self.xy = np.concatenate([self.xy, new]).astype(np.float32)
         self.anchor = np.concatenate([self.anchor, np.full(len(new), -1, np.int64)])
+        self.motion = np.concatenate([self.motion, np.full((len(new), 2), np.nan, np.float32)])
+        self.affine = np.concatenate([self.affine, np.tile(np.eye(2, dtype=np.float32),
+                                                           (len(new), 1, 1))])
         self.anchor_xy = np.concatenate([self.anchor_xy, new]).astype(np.float32)
 
     def _cells(self, xy: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -253,3 +356,83 @@ class KltTracker:
         cx = np.clip((xy[:, 0] * cells / w).astype(np.int64), 0, cells - 1)
         cy = np.clip((xy[:, 1] * cells / h).astype(np.int64), 0, cells - 1)
         return cy * cells + cx
+
+
+# --- affine alignment against the first keyframe (Shi and Tomasi's monitoring step) ------------
+PATCH_RADIUS = 6  # templates of 13 x 13 px
+AFFINE_ITERATIONS = 8
+_U = np.stack(np.meshgrid(np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1),
+                          np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1)), -1
+              ).reshape(-1, 2).astype(np.float32)  # (P, 2) template offsets (x, y)
+
+
+@dataclass
+class Templates:
+    """Per track: its zero-mean patch in its first keyframe (N, P), the patch's standard
+    deviation, the inverse compositional steepest-descent images (N, P, 6) and inverse
+    Hessians (N, 6, 6)."""
+
+    patch: np.ndarray
+    std: np.ndarray
+    sd: np.ndarray
+    h_inv: np.ndarray
+
+    @staticmethod
+    def empty() -> Templates:
+        p = len(_U)
+        return Templates(np.zeros((0, p), np.float32), np.zeros(0, np.float32),
+                         np.zeros((0, p, 6), np.float32), np.zeros((0, 6, 6), np.float32))
+
+    def take(self, keep: np.ndarray) -> Templates:
+        return Templates(self.patch[keep], self.std[keep], self.sd[keep], self.h_inv[keep])
+
+    def concat(self, other: Templates) -> Templates:
+        return Templates(*(np.concatenate([a, b]) for a, b in
+                           ((self.patch, other.patch), (self.std, other.std),
+                            (self.sd, other.sd), (self.h_inv, other.h_inv))))
+
+
+def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at (N, P) OpenCV pixel coordinates."""
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def make_templates(img: np.ndarray, xy: np.ndarray) -> Templates:
+    """The templates of corners at ``xy`` (N, 2) of a float32 frame."""
+    gx = cv2.Scharr(img, cv2.CV_32F, 1, 0, scale=1 / 32)
+    gy = cv2.Scharr(img, cv2.CV_32F, 0, 1, scale=1 / 32)
+    mx, my = xy[:, :1] + _U[None, :, 0], xy[:, 1:] + _U[None, :, 1]
+    patch, tx, ty = _sample(img, mx, my), _sample(gx, mx, my), _sample(gy, mx, my)
+    u, v = _U[None, :, 0], _U[None, :, 1]
+    sd = np.stack([tx * u, tx * v, ty * u, ty * v, tx, ty], axis=2)
+    sd -= sd.mean(axis=1, keepdims=True)  # the brightness offset is removed from each patch
+    patch = patch - patch.mean(axis=1, keepdims=True)
+    h = np.einsum("npi,npj->nij", sd, sd) + 1e-3 * np.eye(6, dtype=np.float32)
+    return Templates(patch, patch.std(axis=1), sd, np.linalg.inv(h).astype(np.float32))
+
+
+def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse compositional Lucas-Kanade of each template under an affine warp
+    ``x = A u + d`` (brightness offset and gain normalised away): (A, d, zncc) after
+    AFFINE_ITERATIONS steps from the given A (N, 2, 2) and d (N, 2)."""
+    u = _U.T[None]  # (1, 2, P)
+    eye = np.eye(2, dtype=np.float32)
+    for _ in range(AFFINE_ITERATIONS + 1):
+        w = A @ u + d[:, :, None]  # (N, 2, P)
+        warped = _sample(img, w[:, 0], w[:, 1])
+        warped -= warped.mean(axis=1, keepdims=True)
+        std = warped.std(axis=1)
+        warped *= (templates.std / np.maximum(std, 1e-6))[:, None]
+        err = warped - templates.patch
+        if _ == AFFINE_ITERATIONS:
+            break
+        dp = np.einsum("nij,nj->ni", templates.h_inv,
+                       np.einsum("npk,np->nk", templates.sd, err))
+        M = np.linalg.inv(eye + dp[:, :4].reshape(-1, 2, 2))
+        A = A @ M
+        d = d - (A @ dp[:, 4:, None])[:, :, 0]
+    denom = np.maximum(templates.std, 1e-6) ** 2
+    zncc = (warped * templates.patch).mean(axis=1) / denom
+    return A, d, zncc
