@@ -178,19 +178,16 @@ class TrackOptions:
     grid_cells: int = opt(8, "klt: new corners are spread over a grid of N x N cells")
     corner_quality: float = opt(0.01, "klt: Shi-Tomasi quality level (of the best corner)")
     corner_distance: float = opt(10.0, "klt: minimum distance between corners (px)")
-    flow_window: int = opt(21, "klt: Lucas-Kanade window side (px)")
+    flow_window: int = opt(15, "klt: Lucas-Kanade window side (px)")
     flow_levels: int = opt(3, "klt: pyramid levels above the image")
-    max_fb_error: float = opt(1.0, "klt: forward-backward check, largest distance (px)")
+    max_fb_error: float = opt(3.0, "klt: forward-backward check, largest distance (px)")
     max_track_error: float = opt(1.5, "klt: RANSAC threshold of each frame pair (px)")
     anchor_max_shift: float = opt(
-        2.0, "klt: at each keyframe a track is tracked again from its first keyframe; it "
-        "ends if that moves it more than this (px; 0: off)")
-    anchor_affine: bool = opt(True, "klt: affine")
-    anchor_min_zncc: float = opt(0.8, "klt: zncc")
-    predict_motion: bool = opt(True, "klt: predict")
-    subpix_window: int = opt(0, "klt: cornerSubPix half window at keyframes (0 off)")
-    subpix_max_shift: float = opt(1.0, "klt: cornerSubPix largest move")
-    subpix_drop: bool = opt(False, "klt: drop")
+        3.0, "klt: at each keyframe a track is aligned (affine) to its patch in the keyframe "
+        "it was anchored in; it ends if that moves it more than this from where the frame-to-"
+        "frame tracking put it (px; 0: no alignment)")
+    anchor_min_zncc: float = opt(
+        0.8, "klt: below this correlation with its anchor patch a track is anchored anew")
     keyframe_parallax: float = opt(
         20.0, "klt: a new keyframe once the median displacement since the last one reaches "
         "this (px)")
@@ -206,6 +203,8 @@ class TrackOptions:
                            "flow_levels >= 0 are required")
         if not 0 < self.corner_quality < 1 or self.corner_distance <= 0:
             raise SfmError("corner_quality in (0, 1) and corner_distance > 0 are required")
+        if not -1 <= self.anchor_min_zncc <= 1 or self.anchor_max_shift < 0:
+            raise SfmError("anchor_min_zncc in [-1, 1] and anchor_max_shift >= 0 are required")
         if min(self.max_fb_error, self.max_track_error, self.descriptor_size) <= 0 \
                 or self.keyframe_parallax < 0 or not 0 <= self.keyframe_tracked <= 1 \
                 or self.keyframe_window < 1:

@@ -45,8 +45,7 @@ MIN_RANSAC_POINTS = 8  # fewer survivors of a frame pair are kept unverified
 RANSAC_CONFIDENCE = 0.999
 RANSAC_ITERATIONS = 1000  # frame pairs have few outliers: USAC stops far earlier
 LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001)
-SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 0.001)
-ANCHOR_LEVELS = 1  # the chain's position is close: a small pyramid suffices
+RENEW_MAX_SHIFT = 1.0  # px: a changed patch is anchored anew where chain and alignment agree
 
 
 @dataclass
@@ -68,8 +67,8 @@ class TrackStats:
     lost_flow: int = 0  # no convergence, or out of the image
     lost_forward_backward: int = 0
     lost_ransac: int = 0
-    subpix_rejected: int = 0
-    lost_anchor: int = 0  # too far from where Lucas-Kanade from the first keyframe puts it
+    lost_anchor: int = 0  # the affine alignment to the first keyframe failed
+    renewed: int = 0  # anchored anew in a later keyframe (the patch had changed)
     ransac_pairs: dict[str, int] = field(default_factory=lambda: {"E": 0, "F": 0, "none": 0})
 
 
@@ -82,14 +81,17 @@ class KltTracker:
         self.ids = np.zeros(0, np.int64)  # the tracks alive, increasing ids
         self.xy = np.zeros((0, 2), np.float32)  # their positions in the last frame
         self.motion = np.zeros((0, 2), np.float32)  # since the frame before (NaN: new)
-        self.anchor = np.zeros(0, np.int64)  # the first keyframe of each (-1: none yet)
-        self.anchor_xy = np.zeros((0, 2), np.float32)  # its position there
-        self.anchor_images: dict[int, np.ndarray] = {}  # keyframe -> its frame
-        self.affine = np.zeros((0, 2, 2), np.float32)  # warp from the first keyframe
-        self.templates = Templates.empty()  # of the tracks with a first keyframe
+        self.affine = np.zeros((0, 2, 2), np.float32)  # the warp from their anchor
+        # The templates of the anchored tracks, which come first in the arrays above: a track
+        # is anchored at the first keyframe that sees it and new tracks are appended.
+        self.templates = Templates.empty()
         self.next_id = 0
         self.previous: np.ndarray | None = None  # the last frame
         self.last_keyframe: TrackedFrame | None = None
+
+    @property
+    def anchoring(self) -> bool:
+        return self.opts.anchor_max_shift > 0
 
     # --- the steps ----------------------------------------------------------------------
     def add(self, gray: np.ndarray) -> TrackedFrame:
@@ -100,18 +102,14 @@ class KltTracker:
             self._follow(self.previous, gray, frame)
         self.previous = gray
         is_keyframe = self.last_keyframe is None or self._needs_keyframe()
-        if is_keyframe and self.opts.anchor_max_shift > 0:
-            if self.opts.anchor_affine:
-                self._refine_affine(gray)
-            else:
-                self._refine_at_anchors(gray)
-        n_old = len(self.ids)
+        image = gray.astype(np.float32) if is_keyframe and self.anchoring else None
+        if image is not None:
+            self._align_to_anchors(image)
         self._spawn(gray)
-        if is_keyframe and self.opts.subpix_window > 0:
-            self._refine_corners(gray, n_old)
         tracked = TrackedFrame(frame, self.ids.copy(), self.xy.astype(np.float64), is_keyframe)
         if is_keyframe:
-            self._set_anchors(gray, frame)
+            if image is not None:
+                self._anchor_new(image)
             self.last_keyframe = tracked
         return tracked
 
@@ -119,15 +117,14 @@ class KltTracker:
         """Lucas-Kanade forward and back, then RANSAC: keep the tracks that pass both."""
         opts = self.opts
         window = (opts.flow_window, opts.flow_window)
-        p0 = self.xy.reshape(-1, 1, 2)
-        guess = self._predicted_motion() if opts.predict_motion else np.zeros_like(self.xy)
-        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(before, after, p0, (self.xy + guess).reshape(
-            -1, 1, 2), winSize=window, maxLevel=opts.flow_levels, criteria=LK_CRITERIA,
+        guess = self._predicted_motion()
+        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(
+            before, after, self.xy.reshape(-1, 1, 2), (self.xy + guess).reshape(-1, 1, 2),
+            winSize=window, maxLevel=opts.flow_levels, criteria=LK_CRITERIA,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        back, ok2, _ = cv2.calcOpticalFlowPyrLK(after, before, p1, p1 - guess.reshape(-1, 1, 2),
-                                                winSize=window, maxLevel=opts.flow_levels,
-                                                criteria=LK_CRITERIA,
-                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back, ok2, _ = cv2.calcOpticalFlowPyrLK(
+            after, before, p1, p1 - guess.reshape(-1, 1, 2), winSize=window,
+            maxLevel=opts.flow_levels, criteria=LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         p1 = p1.reshape(-1, 2)
         h, w = after.shape[:2]
         flowed = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1) \
@@ -146,11 +143,13 @@ class KltTracker:
         self.motion = motion.astype(np.float32)
 
     def _predicted_motion(self) -> np.ndarray:
-        """Each track's motion into the next frame if the last one repeats (constant image
-        velocity); a new track takes the median motion of the tracks of its grid cell."""
+        """Each track's motion into the next frame if its last one repeats (constant image
+        velocity: on a drive the points near the edges move tens of pixels a frame, more
+        than the pyramid reaches from a guess of zero); a new track takes the median
+        motion of the tracks of its grid cell."""
         motion = self.motion.copy()
         new = np.isnan(motion[:, 0])
-        if new.any() and (~new).any():
+        if new.any() and (~new).any() and self.previous is not None:
             h, w = self.previous.shape[:2]
             cell = self._cells(self.xy, w, h)
             for c in np.unique(cell[new]):
@@ -160,117 +159,52 @@ class KltTracker:
         return np.nan_to_num(motion).astype(np.float32)
 
     def _keep(self, keep: np.ndarray, xy: np.ndarray) -> None:
-        """Only the tracks ``keep``, now at ``xy``."""
+        """Only the tracks ``keep`` (increasing indices), now at ``xy``."""
         self.ids, self.xy = self.ids[keep], xy.astype(np.float32)
-        self.motion = self.motion[keep]
-        self.anchor, self.anchor_xy = self.anchor[keep], self.anchor_xy[keep]
-        self.affine = self.affine[keep]
-        if self.opts.anchor_affine:
-            self.templates = self.templates.take(keep[keep < len(self.templates.std)]) \
-                if False else self._take_templates(keep)
+        self.motion, self.affine = self.motion[keep], self.affine[keep]
+        self.templates = self.templates.take(keep[keep < len(self.templates)])
 
-    def _take_templates(self, keep: np.ndarray) -> Templates:
-        # templates exist for the anchored tracks only, which come first
-        n = len(self.templates.std)
-        return self.templates.take(keep[keep < n])
-
-    def templates_old_concat(self, tpl: Templates, order: np.ndarray) -> Templates:
-        return self.templates.concat(tpl)
-
-    def _refine_at_anchors(self, gray: np.ndarray) -> None:
-        """Lucas-Kanade again from each track's first keyframe, started where the frame-to-
-        frame chain put it: the chain's errors add up along a track (on a drive the
-        reprojection error grew from 0.36 px at one keyframe of age to 0.65 px at 20), the
-        direct step from the first keyframe does not. Where the two disagree by more than
-        ``anchor_max_shift`` px the view has changed too much (or the chain slipped): the
-        track ends."""
-        opts = self.opts
-        window = (opts.flow_window, opts.flow_window)
-        refined = self.xy.copy()
-        good = np.ones(len(self.ids), bool)
-        for key in np.unique(self.anchor[self.anchor >= 0]):
-            sel = np.flatnonzero(self.anchor == key)
-            p1, ok, _ = cv2.calcOpticalFlowPyrLK(
-                self.anchor_images[int(key)], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
-                self.xy[sel].reshape(-1, 1, 2).copy(), winSize=window,
-                maxLevel=ANCHOR_LEVELS, criteria=LK_CRITERIA,
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-            p1 = p1.reshape(-1, 2)
-            shift = np.linalg.norm(p1 - self.xy[sel], axis=1)
-            h, w = gray.shape[:2]
-            ok = (ok.reshape(-1) == 1) & (shift <= opts.anchor_max_shift) \
-                & np.all(np.isfinite(p1), axis=1) & np.all(p1 >= 0, axis=1) \
-                & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
-            refined[sel] = np.where(ok[:, None], p1, self.xy[sel])
-            good[sel] = ok
-        self.stats.lost_anchor += int((~good).sum())
-        keep = np.flatnonzero(good)
-        self._keep(keep, refined[keep])
-
-    def _refine_affine(self, gray: np.ndarray) -> None:
-        """Each track aligned to its patch in its first keyframe under an affine warp (the
-        warp of the last keyframe the start), from where the frame-to-frame chain put it:
-        the chain's errors add up along a track and a translation cannot follow a patch
-        that the forward motion enlarges and shears; the affine step from the first
-        keyframe does neither. A track whose patch no longer matches (ZNCC below
-        ``anchor_min_zncc``) or that moved more than ``anchor_max_shift`` px ends."""
-        has = np.flatnonzero(self.anchor >= 0)
-        if not len(has):
+    def _align_to_anchors(self, image: np.ndarray) -> None:
+        """Each anchored track aligned to its patch in its anchor keyframe under an affine
+        warp, from where the frame-to-frame chain put it (Shi and Tomasi's affine
+        monitoring, used to correct): the chain's errors add up along a track, and a
+        translation cannot follow a patch that the forward motion enlarges and shears.
+        A track that lands more than ``anchor_max_shift`` px from the chain, or whose
+        warp degenerates or leaves the image, ends; one whose patch no longer matches
+        (ZNCC below ``anchor_min_zncc``) where chain and alignment agree goes on, anchored
+        anew here."""
+        n = len(self.templates)
+        if not n:
             return
-        img = gray.astype(np.float32)
-        A, d, zncc = align_affine(img, self.templates.take(has), self.affine[has],
-                                  self.xy[has])
-        h, w = gray.shape[:2]
-        corners = A @ (np.array([[-1, 1, -1, 1], [-1, -1, 1, 1]], np.float32)
-                       * PATCH_RADIUS)[None] + d[:, :, None]
+        chain = self.xy[:n]
+        A, d, zncc = align_affine(image, self.templates, self.affine[:n], chain)
+        h, w = image.shape[:2]
+        corners = A @ (PATCH_RADIUS * np.array([[-1, 1, -1, 1], [-1, -1, 1, 1]],
+                                               np.float32))[None] + d[:, :, None]
         det = np.linalg.det(A)
-        ok = (zncc >= self.opts.anchor_min_zncc) \
-            & (np.linalg.norm(d - self.xy[has], axis=1) <= self.opts.anchor_max_shift) \
-            & np.all(np.isfinite(d), axis=1) & (det > 0.25) & (det < 4.0) \
-            & np.all(corners[:, 0] >= 0, axis=1) & np.all(corners[:, 1] >= 0, axis=1) \
+        shift = np.linalg.norm(d - chain, axis=1)
+        valid = (shift <= self.opts.anchor_max_shift) & np.all(np.isfinite(d), axis=1) \
+            & (det > 0.25) & (det < 4.0) & np.all(corners >= 0, axis=(1, 2)) \
             & np.all(corners[:, 0] <= w - 1, axis=1) & np.all(corners[:, 1] <= h - 1, axis=1)
+        aligned = valid & (zncc >= self.opts.anchor_min_zncc)
+        renew = valid & ~aligned & (shift <= RENEW_MAX_SHIFT)
+        self.xy[:n][aligned] = d[aligned]
+        self.affine[:n][aligned] = A[aligned]
+        if renew.any():
+            rows = np.flatnonzero(renew)
+            self.affine[rows] = np.eye(2, dtype=np.float32)
+            self.templates.replace(rows, make_templates(image, self.xy[rows]))
+            self.stats.renewed += len(rows)
         good = np.ones(len(self.ids), bool)
-        good[has[~ok]] = False
-        self.xy[has[ok]] = d[ok]
-        self.affine[has[ok]] = A[ok]
+        good[:n] = aligned | renew
         self.stats.lost_anchor += int((~good).sum())
         keep = np.flatnonzero(good)
         self._keep(keep, self.xy[keep])
 
-    def _refine_corners(self, gray: np.ndarray, n_old: int) -> None:
-        """Each track's corner located again in this frame alone (cv2.cornerSubPix)."""
-        if not len(self.xy):
-            return
-        w = self.opts.subpix_window
-        p = cv2.cornerSubPix(gray, self.xy.reshape(-1, 1, 2).copy(), (w, w), (-1, -1),
-                             SUBPIX_CRITERIA).reshape(-1, 2)
-        shift = np.linalg.norm(p - self.xy, axis=1)
-        ok = shift <= self.opts.subpix_max_shift
-        ok[n_old:] = True  # new corners: refined whatever the shift
-        self.xy = np.where(ok[:, None], p, self.xy).astype(np.float32)
-        self.stats.subpix_rejected += int((~ok).sum())
-        if self.opts.subpix_drop:
-            keep = np.flatnonzero(ok)
-            self.stats.lost_anchor += int((~ok).sum())
-            self._keep(keep, self.xy[keep])
-
-    def _set_anchors(self, gray: np.ndarray, frame: int) -> None:
-        """The tracks without a keyframe yet take this one; frames no track needs go."""
-        new = self.anchor < 0
-        self.anchor[new] = frame
-        self.anchor_xy[new] = self.xy[new]
-        if self.opts.anchor_max_shift > 0:
-            self.anchor_images[frame] = gray
-            if self.opts.anchor_affine:
-                self.anchor_images.clear()
-                idx = np.flatnonzero(new)
-                # new tracks' templates appended, in the order of the track arrays
-                tpl = make_templates(gray.astype(np.float32), self.xy[idx])
-                order = np.argsort(np.concatenate([np.flatnonzero(~new), idx]))
-                self.templates = self.templates_old_concat(tpl, order)
-        alive = set(np.unique(self.anchor).tolist())
-        for key in [k for k in self.anchor_images if k not in alive]:
-            del self.anchor_images[key]
+    def _anchor_new(self, image: np.ndarray) -> None:
+        """The tracks new since the last keyframe (the last rows) are anchored in this one."""
+        n = len(self.templates)
+        self.templates = self.templates.concat(make_templates(image, self.xy[n:]))
 
     def _verify(self, x0: np.ndarray, x1: np.ndarray, frame: int) -> np.ndarray:
         """The inlier mask of a frame pair's tracks under E (known K) or F."""
@@ -345,11 +279,9 @@ class KltTracker:
         self.stats.tracks_started += len(new)
         self.ids = np.concatenate([self.ids, ids])
         self.xy = np.concatenate([self.xy, new]).astype(np.float32)
-        self.anchor = np.concatenate([self.anchor, np.full(len(new), -1, np.int64)])
         self.motion = np.concatenate([self.motion, np.full((len(new), 2), np.nan, np.float32)])
         self.affine = np.concatenate([self.affine, np.tile(np.eye(2, dtype=np.float32),
                                                            (len(new), 1, 1))])
-        self.anchor_xy = np.concatenate([self.anchor_xy, new]).astype(np.float32)
 
     def _cells(self, xy: np.ndarray, w: int, h: int) -> np.ndarray:
         cells = self.opts.grid_cells
@@ -358,7 +290,7 @@ class KltTracker:
         return cy * cells + cx
 
 
-# --- affine alignment against the first keyframe (Shi and Tomasi's monitoring step) ------------
+# --- affine alignment to the anchor keyframe (Shi and Tomasi's monitoring step) ---------------
 PATCH_RADIUS = 6  # templates of 13 x 13 px
 AFFINE_ITERATIONS = 8
 _U = np.stack(np.meshgrid(np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1),
@@ -368,7 +300,7 @@ _U = np.stack(np.meshgrid(np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1),
 
 @dataclass
 class Templates:
-    """Per track: its zero-mean patch in its first keyframe (N, P), the patch's standard
+    """Per track: its zero-mean patch in its anchor keyframe (N, P), the patch's standard
     deviation, the inverse compositional steepest-descent images (N, P, 6) and inverse
     Hessians (N, 6, 6)."""
 
@@ -383,8 +315,15 @@ class Templates:
         return Templates(np.zeros((0, p), np.float32), np.zeros(0, np.float32),
                          np.zeros((0, p, 6), np.float32), np.zeros((0, 6, 6), np.float32))
 
+    def __len__(self) -> int:
+        return len(self.std)
+
     def take(self, keep: np.ndarray) -> Templates:
         return Templates(self.patch[keep], self.std[keep], self.sd[keep], self.h_inv[keep])
+
+    def replace(self, rows: np.ndarray, other: Templates) -> None:
+        self.patch[rows], self.std[rows] = other.patch, other.std
+        self.sd[rows], self.h_inv[rows] = other.sd, other.h_inv
 
     def concat(self, other: Templates) -> Templates:
         return Templates(*(np.concatenate([a, b]) for a, b in
@@ -400,6 +339,8 @@ def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def make_templates(img: np.ndarray, xy: np.ndarray) -> Templates:
     """The templates of corners at ``xy`` (N, 2) of a float32 frame."""
+    if not len(xy):
+        return Templates.empty()
     gx = cv2.Scharr(img, cv2.CV_32F, 1, 0, scale=1 / 32)
     gy = cv2.Scharr(img, cv2.CV_32F, 0, 1, scale=1 / 32)
     mx, my = xy[:, :1] + _U[None, :, 0], xy[:, 1:] + _U[None, :, 1]
@@ -419,14 +360,14 @@ def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.nda
     AFFINE_ITERATIONS steps from the given A (N, 2, 2) and d (N, 2)."""
     u = _U.T[None]  # (1, 2, P)
     eye = np.eye(2, dtype=np.float32)
-    for _ in range(AFFINE_ITERATIONS + 1):
+    for step in range(AFFINE_ITERATIONS + 1):
         w = A @ u + d[:, :, None]  # (N, 2, P)
         warped = _sample(img, w[:, 0], w[:, 1])
         warped -= warped.mean(axis=1, keepdims=True)
         std = warped.std(axis=1)
         warped *= (templates.std / np.maximum(std, 1e-6))[:, None]
         err = warped - templates.patch
-        if _ == AFFINE_ITERATIONS:
+        if step == AFFINE_ITERATIONS:
             break
         dp = np.einsum("nij,nj->ni", templates.h_inv,
                        np.einsum("npk,np->nk", templates.sd, err))
