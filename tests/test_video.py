@@ -13,6 +13,7 @@ import pytest
 from conftest import detect_images, sfm
 from synthetic_video import poses, render_sequence, write_frames, write_k, write_video
 
+from sfm_cli.commands import doctor
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.metrics import trajectory_error
 from sfm_cli.features.frames import blur_scores, frame_indices
@@ -118,6 +119,38 @@ def test_tracks_return_to_where_they_started(sequence):
     assert np.median(drift) < 0.1 and np.percentile(drift, 90) < 0.5
 
 
+def test_tracks_under_zoom_stay_on_their_corner_through_the_affine_alignment():
+    """Forward motion enlarges the patches: 5 % per frame over 11 frames (1.7 x). The frame-
+    to-frame translation chain slides off the corners (1.3 px median in this test when
+    written); aligned to their anchor patch under an affine warp, the tracks stay within
+    0.05 px."""
+    from synthetic_video import texture
+
+    img = cv2.cvtColor(texture(400, 300, np.random.default_rng(3)), cv2.COLOR_BGR2GRAY)
+    centre = np.array([230.0, 140.0])
+
+    def warp(k: int) -> np.ndarray:  # zoom about the centre, and a drift of 1.6 px a frame
+        s = 1.05 ** k
+        return np.array([[s, 0, (1 - s) * centre[0] + 1.5 * k],
+                         [0, s, (1 - s) * centre[1] + 0.7 * k]])
+
+    frames = [cv2.warpAffine(img, warp(k), (400, 300), flags=cv2.INTER_CUBIC)
+              for k in range(12)]
+    camera = CameraPrior(1, "PINHOLE", 400, 300, [300.0, 300.0, 200.0, 150.0], "x", False)
+    errors = {}
+    for shift in (3.0, 0.0):  # aligned to the anchors, and not
+        tracker = KltTracker(TrackOptions(keyframe_parallax=0.0, anchor_max_shift=shift),
+                             camera)
+        first = tracker.add(frames[0])
+        for f in frames[1:]:
+            last = tracker.add(f)
+        _, i0, i1 = np.intersect1d(first.track_ids, last.track_ids, return_indices=True)
+        assert len(i0) > 100
+        truth = first.xy[i0] @ warp(11)[:, :2].T + warp(11)[:, 2]
+        errors[shift] = np.median(np.linalg.norm(last.xy[i1] - truth, axis=1))
+    assert errors[3.0] < 0.05 and errors[0.0] > 0.5
+
+
 def test_forward_backward_check_ends_tracks_on_an_unrelated_frame(sequence):
     gray = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in sequence[0][:2]]
     tracker = KltTracker(TrackOptions(), _camera())
@@ -139,17 +172,34 @@ def test_run_with_the_klt_tracker_reconstructs_the_keyframes(tmp_path, sequence)
     keyframes = ws.read_report("track")["keyframes"]
     assert keyframes[0] == "000000.png" and 3 <= len(keyframes) < 20
     fs = read_features(ws.features_path)
-    assert sorted(fs.images) == keyframes and fs.detect_options["tracker"] == "klt"
+    # every frame, keyframe or not, with the track of each keypoint; pairs of keyframes only
+    assert len(fs.images) == 20 and fs.detect_options["tracker"] == "klt"
+    assert sorted(n for n, im in fs.images.items() if im.keyframe) == keyframes
     im = fs.images[keyframes[1]]
     assert im.descriptors.shape == (im.num_keypoints, 128)
+    assert im.track_ids.shape == (im.num_keypoints,) and np.all(np.diff(im.track_ids) > 0)
     pairs = read_matches(ws.matches_path)
     assert pairs and all(pm.verified and pm.has_pose for pm in pairs.values())
-    assert report["counts"]["registered"] == len(keyframes)
+    assert {n for pair in pairs for n in pair} <= set(keyframes)
+    # the mapper registers the keyframes, bundle-adjust localizes the frames between them
+    assert ws.read_report("register")["counts"]["registered"] == len(keyframes)
+    assert report["counts"]["registered"] == 20 and report["counts"]["unregistered"] == 0
+    assert sorted(ws.read_report("bundle_adjust")["localized"]) == sorted(
+        set(fs.images) - set(keyframes))
     assert max(relative_rotation_errors(ws.sparse_dir(0), 20)) < 0.2
+    # sfm doctor: consistent, without the notes of a SIFT workspace (detect's and match's
+    # reports missing), and track is the stage it names when features.h5 is gone
+    checked = doctor.run(ws)
+    assert checked["consistent"], checked["findings"]
+    assert not [f for f in checked["findings"] if f["status"] != "ok"]
+    assert pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))["ran"] == []
+    ws.features_path.rename(tmp_path / "features.h5")
+    broken = doctor.run(ws)
+    assert broken["rerun"] == "track" and "--tracker klt" in broken["command"]
+    assert "detect" not in " ".join(f["message"] for f in broken["findings"])
+    (tmp_path / "features.h5").rename(ws.features_path)
     # up to date: nothing runs again; once detect rewrote features.h5 (`--tracker sift`),
     # track is not up to date any more, and detect not once track ran again
-    again = pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))
-    assert again["ran"] == []
     inputs = [tmp_path / "frames"]
     assert pipeline.is_up_to_date(ws, BY_NAME["track"], inputs, opts)
     detect_images(ws, tmp_path / "frames", opts)
@@ -166,7 +216,8 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     report = pipeline.run(ws, opts, StageContext(images=video))
     assert sorted(p.name for p in ws.frames_dir.iterdir()) == [f"{k:06d}.png"
                                                                for k in range(12)]
-    assert report["counts"]["registered"] == len(ws.read_report("track")["keyframes"]) >= 2
+    assert len(ws.read_report("track")["keyframes"]) >= 2
+    assert report["counts"]["registered"] == 12
     assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
 
 
@@ -177,3 +228,14 @@ def test_trajectory_error_is_relative_to_the_path_length():
     assert err["path_length"] == pytest.approx(6.0)
     assert err["rmse"] == pytest.approx(0.3)
     assert err["relative_to_path_length"] == pytest.approx(0.05)
+
+
+def test_frames_between_keyframes_are_no_unregistered_images_to_warn_about(tmp_path):
+    from sfm_cli.stages.register import unregistered_message
+
+    report = {"counts": {"images": 5}, "unregistered_images": ["b.png", "d.png"],
+              "between_keyframes": ["b.png", "c.png"]}
+    message = unregistered_message(report, tmp_path / "register.json")
+    assert message.startswith("1 of 3 images were not registered") and "b.png" not in message
+    report["unregistered_images"] = ["b.png"]
+    assert unregistered_message(report, tmp_path / "register.json") is None

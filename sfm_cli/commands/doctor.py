@@ -3,7 +3,9 @@
     report = run(Workspace(Path("ws")))    # {"findings": [...], "rerun": "match", ...}
     print_report(report, Console())         # one line per check, then the verdict
 
-Checks, stage by stage (detect, match, bootstrap, triangulate, register, bundle-adjust):
+Checks, stage by stage (detect, match, bootstrap, triangulate, register, bundle-adjust; on a
+workspace of `sfm track`, track in place of detect and match: its report and its name in
+the advice):
 each output opens with this code's layout version (``WORKSPACE_FORMAT_VERSION``, also in
 the reports); the inputs of every output that exists are present; ``matches.h5`` was made
 from this ``features.h5`` (its ``features_hash``), its pairs name images of ``features.h5``
@@ -95,6 +97,9 @@ class _Checker:
 
     ws: Workspace
     findings: list[Finding] = field(default_factory=list)
+    # the stages that wrote features.h5 and matches.h5: detect and match, or track for both
+    features_stage: str = "detect"
+    matches_stage: str = "match"
 
     # --- recording ----------------------------------------------------------------------
     def rel(self, path: Path) -> str:
@@ -361,12 +366,12 @@ def check_features(c: _Checker) -> _Features | None:
     """features.h5: present if needed, every image readable, hash and report agree."""
     path = c.ws.features_path
     if not path.exists():
-        c.absent(path, "detect")
+        c.absent(path, c.features_stage)
         return None
     try:
         ff = FeatureFile(path)
     except SfmError as err:
-        c.unreadable(path, err, "detect", opened=False)
+        c.unreadable(path, err, c.features_stage, opened=False)
         return None
     try:
         with ff:
@@ -386,29 +391,29 @@ def check_features(c: _Checker) -> _Features | None:
                     no_camera.append(name)
             stored_hash, detect_options = ff.features_hash, ff.detect_options
     except SfmError as err:
-        c.unreadable(path, err, "detect", opened=True)
+        c.unreadable(path, err, c.features_stage, opened=True)
         return None
     if no_camera:
         c.problem(path, "cameras", f"image(s) whose camera is not in cameras/: "
-                                   f"{_examples(no_camera)} (corrupted)", "detect")
+                                   f"{_examples(no_camera)} (corrupted)", c.features_stage)
     feats = _Features(stored_hash, num_kp, xy, sizes, len(cameras))
     c.ok(path, "opens", f"format version {WORKSPACE_FORMAT_VERSION}: {len(num_kp)} images, "
                         f"{sum(num_kp.values()):,} keypoints, {len(cameras)} camera(s)")
     if features_fingerprint(hashes, detect_options) != stored_hash:
         c.problem(path, "features_hash", "the stored features_hash is not the hash of its "
-                                         "images and options (edited or corrupted)", "detect")
+                  "images and options (edited or corrupted)", c.features_stage)
     check_detect_report(c, feats)
     return feats
 
 
 def check_detect_report(c: _Checker, feats: _Features) -> None:
     """reports/detect.json against features.h5, and the image folder it names."""
-    report = c.report_of("detect", "features_path", c.ws.features_path)
+    report = c.report_of(c.features_stage, "features_path", c.ws.features_path)
     if report is None:
         return
     counts = report.get("counts", {})
     per_image = report.get("keypoints_per_image")
-    c.compare_counts("detect", report, [
+    c.compare_counts(c.features_stage, report, [
         ("features_hash", report.get("features_hash"), feats.hash),
         ("images", counts.get("images"), len(feats.num_keypoints)),
         ("keypoints_total", counts.get("keypoints_total"), sum(feats.num_keypoints.values())),
@@ -429,7 +434,7 @@ def check_image_folder(c: _Checker, report: dict[str, Any], feats: _Features) ->
         names = set(list_images(folder_path))
     except SfmError as err:
         c.note(folder_path, "image folder", f"{err}: features.h5 stays usable, but `sfm "
-                                            "detect` cannot be re-run from it")
+                                            f"{c.features_stage}` cannot be re-run from it")
         return
     skipped = {s.get("file") for s in report.get("skipped_files", []) if isinstance(s, dict)}
     new = sorted(names - set(feats.num_keypoints) - skipped)
@@ -437,8 +442,8 @@ def check_image_folder(c: _Checker, report: dict[str, Any], feats: _Features) ->
     if new or gone:
         what = [f"{len(new)} new ({_examples(new)})"] if new else []
         what += [f"{len(gone)} gone ({_examples(gone)})"] if gone else []
-        c.problem(folder_path, "image folder", "changed since detect: "
-                                               + ", ".join(what) + " image(s)", "detect")
+        c.problem(folder_path, "image folder", f"changed since {c.features_stage}: "
+                                               + ", ".join(what) + " image(s)", c.features_stage)
     else:
         c.ok(folder_path, "image folder", f"the {len(names)} image names of features.h5")
 
@@ -448,7 +453,7 @@ def check_matches(c: _Checker, feats: _Features | None) -> _Matches | None:
     """matches.h5: readable, made from this features.h5, indices within its keypoints."""
     path = c.ws.matches_path
     if not path.exists():
-        c.absent(path, "match", announce=feats is not None)
+        c.absent(path, c.matches_stage, announce=feats is not None)
         return None
     unknown: list[str] = []
     checked: list[tuple[str, np.ndarray, int, int]] = []  # (pair, matches, limit0, limit1)
@@ -456,7 +461,7 @@ def check_matches(c: _Checker, feats: _Features | None) -> _Matches | None:
     try:
         mf = MatchFile(path)
     except SfmError as err:
-        c.unreadable(path, err, "match", opened=False)
+        c.unreadable(path, err, c.matches_stage, opened=False)
         return None
     try:
         with mf:
@@ -478,7 +483,7 @@ def check_matches(c: _Checker, feats: _Features | None) -> _Matches | None:
                 if not _rows_within(pm.inliers, pm.putative, limits[1]):
                     not_in_putative.append(f"{n0} {n1}")
     except SfmError as err:
-        c.unreadable(path, err, "match", opened=True)
+        c.unreadable(path, err, c.matches_stage, opened=True)
         return None
     c.ok(path, "opens", f"format version {WORKSPACE_FORMAT_VERSION}: {info.pairs} pairs, "
                         f"{info.verified} verified")
@@ -487,15 +492,15 @@ def check_matches(c: _Checker, feats: _Features | None) -> _Matches | None:
     fresh = check_made_from_features(c, info, feats)
     if unknown:
         c.problem(path, "images", f"{len(unknown)} pair(s) name images not in features.h5: "
-                                  f"{_examples(unknown)}", "match")
+                                  f"{_examples(unknown)}", c.matches_stage)
     bad = _pairs_out_of_range(checked)
     if bad:
         c.problem(path, "keypoint indices", f"{len(bad)} pair(s) index keypoints beyond their "
                                             f"images' counts in features.h5: {_examples(bad)}",
-                  "match")
+                  c.matches_stage)
     if not_in_putative:
         c.problem(path, "inliers", f"{len(not_in_putative)} pair(s) have inliers that are not "
-                                   f"putative matches: {_examples(not_in_putative)}", "match")
+                  f"putative matches: {_examples(not_in_putative)}", c.matches_stage)
     if not (unknown or bad or not_in_putative):
         c.ok(path, "keypoint indices", f"every pair's images are in features.h5 and its "
                                        f"{info.putative:,} matches within their keypoints")
@@ -528,13 +533,13 @@ def check_made_from_features(c: _Checker, info: _Matches, feats: _Features) -> b
     """matches.h5's features_hash against features.h5's (timestamps when it has none)."""
     path = c.ws.matches_path
     if not info.features_hash:
-        c.check_newer("match", path, [c.ws.features_path])
+        c.check_newer(c.matches_stage, path, [c.ws.features_path])
         return newest_mtime(path) >= newest_mtime(c.ws.features_path)
     if info.features_hash != feats.hash:
         c.problem(path, "made from features.h5",
                   f"stale: made from another features.h5 (features_hash "
                   f"{info.features_hash[:12]}..., features.h5 has {feats.hash[:12]}...)",
-                  "match")
+                  c.matches_stage)
         return False
     c.ok(path, "made from features.h5", "features_hash agrees")
     if newest_mtime(path) < newest_mtime(c.ws.features_path):
@@ -546,11 +551,11 @@ def check_made_from_features(c: _Checker, info: _Matches, feats: _Features) -> b
 
 def check_match_report(c: _Checker, info: _Matches, feats: _Features | None) -> None:
     """reports/match.json against matches.h5 (image count only when it is not stale)."""
-    report = c.report_of("match", "matches_path", c.ws.matches_path)
+    report = c.report_of(c.matches_stage, "matches_path", c.ws.matches_path)
     if report is None:
         return
     counts = report.get("counts", {})
-    c.compare_counts("match", report, [
+    c.compare_counts(c.matches_stage, report, [
         ("features_hash", report.get("features_hash"), info.features_hash),
         ("images", counts.get("images"),
          None if feats is None else len(feats.num_keypoints)),
@@ -703,6 +708,9 @@ def run(ws: Workspace) -> dict[str, Any]:
     """Check the workspace; the report lists findings and the earliest stage to re-run."""
     _require_workspace(ws)
     c = _Checker(ws)
+    c.features_stage = c.matches_stage = producer = features_producer(ws)
+    if producer == "detect":
+        c.matches_stage = "match"
     check_leftovers(c)
     feats = check_features(c)
     matches = check_matches(c, feats)
@@ -730,20 +738,34 @@ def _require_workspace(ws: Workspace) -> None:
                        "stages/, sparse/, reports/, config.yaml, checkpoints/)")
 
 
+def features_producer(ws: Workspace) -> str:
+    """"track" when `sfm track` made features.h5 (its options say so; without a readable
+    features.h5, when only track has a report), else "detect"."""
+    try:
+        with FeatureFile(ws.features_path) as ff:
+            return "track" if ff.detect_options.get("tracker") == "klt" else "detect"
+    except (SfmError, OSError):
+        tracked = ws.report_path("track").exists()
+        return "track" if tracked and not ws.report_path("detect").exists() else "detect"
+
+
 def rerun_command(ws: Workspace, stage: str | None) -> str | None:
     """What to type: the stage, then `sfm run` for the later ones."""
     if stage is None:
         return None
+    producer = features_producer(ws)
     try:
-        report = ws.read_report("detect") or {}
+        report = ws.read_report(producer) or {}
     except SfmError:
         report = {}
     images = shlex.quote(str(report.get("images_dir") or "IMAGES"))
     root = shlex.quote(str(ws.root))
-    first = f"sfm {stage}" + (f" {images}" if stage == "detect" else "") + f" -w {root}"
+    first = f"sfm {stage}" + (f" {images}" if stage in ("detect", "track") else "") \
+        + f" -w {root}"
     if stage == STAGE_NAMES[-1]:
         return first
-    return f"{first}, then `sfm run {images} -w {root}` redoes the later stages"
+    tracker = " --tracker klt" if producer == "track" else ""
+    return f"{first}, then `sfm run {images} -w {root}{tracker}` redoes the later stages"
 
 
 def print_report(report: dict[str, Any], console: Console, quiet: bool = False) -> None:

@@ -147,12 +147,17 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     parts = {name: r.get("timings", {}) if name in ran else {} for name, r in reports.items()}
     final, registered = reports["bundle_adjust"], reports["register"]
     models = final.get("models", [])
-    unregistered = registered.get("unregistered_images", [])
+    # The frames that bundle-adjust localized through their tracks (`sfm track`) are in a
+    # model too.
+    localized = final.get("localized") or {}
+    unregistered = [n for n in registered.get("unregistered_images", []) if n not in localized]
     counts = {"images": registered.get("counts", {}).get("images", 0),
-              "registered": registered.get("counts", {}).get("registered", 0),
+              "registered": registered.get("counts", {}).get("registered", 0) + len(localized),
               "unregistered": len(unregistered),
               "models": len(models),
               "points": models[0]["points"] if models else 0}
+    if localized:
+        counts["localized (between keyframes)"] = len(localized)
     if models and models[0].get("mean_reprojection_error") is not None:
         counts["mean reprojection error (px)"] = round(models[0]["mean_reprojection_error"], 3)
     report = {"timings": timings, "counts": counts, "ran": ran, "skipped": skipped,

@@ -87,8 +87,8 @@ def unregistered_message(report: dict[str, Any], report_path: Path) -> str | Non
     shown = ", ".join(names[:10]) + (f", ... ({len(names) - 10} more)" if len(names) > 10
                                      else "")
     return (f"{len(names)} of {report['counts']['images'] - len(between)} images were not "
-            f"registered (they "
-            f"are in no model): {shown}; the list and the reasons are in {report_path}")
+            f"registered (they are in no model): {shown}; the list and the reasons are in "
+            f"{report_path}")
 
 
 def between_keyframes(ws: Workspace) -> list[str]:
