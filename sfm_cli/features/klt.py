@@ -255,10 +255,13 @@ class KltTracker:
         h, w = gray.shape[:2]
         cells = opts.grid_cells
         per_cell = int(np.ceil(opts.max_corners / (cells * cells)))
-        mask = np.full((h, w), 255, np.uint8)
+        # no new corner within corner_distance of a track: its pixel dilated by a disc
         radius = max(1, int(round(opts.corner_distance)))
-        for x, y in self.xy:
-            cv2.circle(mask, (int(round(x)), int(round(y))), radius, 0, -1)
+        occupied = np.zeros((h, w), np.uint8)
+        ix = np.clip(np.round(self.xy).astype(np.int64), 0, [w - 1, h - 1])
+        occupied[ix[:, 1], ix[:, 0]] = 255
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        mask = cv2.bitwise_not(cv2.dilate(occupied, disc))
         found = cv2.goodFeaturesToTrack(gray, maxCorners=4 * (opts.max_corners - len(self.ids)),
                                         qualityLevel=opts.corner_quality,
                                         minDistance=opts.corner_distance, mask=mask,
@@ -349,7 +352,7 @@ def make_templates(img: np.ndarray, xy: np.ndarray) -> Templates:
     sd = np.stack([tx * u, tx * v, ty * u, ty * v, tx, ty], axis=2)
     sd -= sd.mean(axis=1, keepdims=True)  # the brightness offset is removed from each patch
     patch = patch - patch.mean(axis=1, keepdims=True)
-    h = np.einsum("npi,npj->nij", sd, sd) + 1e-3 * np.eye(6, dtype=np.float32)
+    h = np.matmul(sd.transpose(0, 2, 1), sd) + 1e-3 * np.eye(6, dtype=np.float32)
     return Templates(patch, patch.std(axis=1), sd, np.linalg.inv(h).astype(np.float32))
 
 
@@ -369,8 +372,9 @@ def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.nda
         err = warped - templates.patch
         if step == AFFINE_ITERATIONS:
             break
-        dp = np.einsum("nij,nj->ni", templates.h_inv,
-                       np.einsum("npk,np->nk", templates.sd, err))
+        # batched matrix products (BLAS), several times faster than einsum here
+        b = np.matmul(err[:, None, :], templates.sd)  # (N, 1, 6)
+        dp = np.matmul(templates.h_inv, b.transpose(0, 2, 1))[:, :, 0]
         M = np.linalg.inv(eye + dp[:, :4].reshape(-1, 2, 2))
         A = A @ M
         d = d - (A @ dp[:, 4:, None])[:, :, 0]

@@ -11,7 +11,8 @@ The phases (each a part of the report's ``timings``):
 - hash, decode: content hashes of the frames (features.h5 records them, as detect does) and
   their decoding.
 - track: :class:`sfm_cli.features.klt.KltTracker`, frame by frame.
-- descriptors: RootSIFT at each frame's tracked positions (``cv2.SIFT.compute`` on
+- descriptors: RootSIFT at each frame's tracked positions, in a background thread while the
+  tracker goes on (the phase's time is the wait for it) (``cv2.SIFT.compute`` on
   keypoints of size ``descriptor_size``, upright: orientation 0; on the frame halved), so
   that a later retrieval or loop closure can match frames that no track links.
 - verification: each pair of keyframes at most ``keyframe_window`` keyframes apart whose
@@ -37,6 +38,7 @@ import hashlib
 import json
 import logging
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +61,7 @@ from ..io.images import file_hash, list_images, read_image
 from ..io.matches import PairMatches, write_matches
 from ..options import MatchOptions, Options, TrackOptions
 from ..workspace import Workspace
-from .common import DEFAULT_CONTEXT, StageContext, Timer, progress_task
+from .common import DEFAULT_CONTEXT, StageContext, Timer, progress_task, resolve_jobs
 from .frames import images_folder
 from .match import PAIR_SEED, pair_seed
 
@@ -160,26 +162,35 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names[:1]], opts.camera)
     tracker = KltTracker(opts.track, cameras[camera_of[names[0]]])
     keyframes: list[TrackedFrame] = []
-    features: list[ImageFeatures] = []  # of every frame
-    key_features: list[ImageFeatures] = []  # of the keyframes
+    tracked_frames: list[TrackedFrame] = []
+    pending: list[Future] = []  # the descriptors of each frame, computed in the background
     bar = progress_task(ctx.progress, "track", len(names))
-    for k, name in enumerate(names):
-        with timer("decode"):
-            img = first if k == 0 else read_image(images_dir / name)
-        if img.shape[:2] != (h, w):
-            raise SfmError(f"{images_dir / name}: {img.shape[1]}x{img.shape[0]}, the frames "
-                           f"before it are {w}x{h}: a sequence has one frame size")
-        with timer("track"):
-            tracked = tracker.add(_gray(img))
+    # One thread computes the descriptors of a frame while the tracker goes on to the next
+    # (OpenCV releases the GIL); at most two frames wait, so the frames are not all held.
+    with ThreadPoolExecutor(max_workers=1) as background:
+        for k, name in enumerate(names):
+            with timer("decode"):
+                img = first if k == 0 else read_image(images_dir / name)
+            if img.shape[:2] != (h, w):
+                raise SfmError(f"{images_dir / name}: {img.shape[1]}x{img.shape[0]}, the "
+                               f"frames before it are {w}x{h}: a sequence has one frame size")
+            with timer("track"):
+                tracked = tracker.add(_gray(img))
+            tracked_frames.append(tracked)
+            if tracked.keyframe:
+                keyframes.append(tracked)
+            if len(pending) >= 2:
+                with timer("descriptors"):  # the wait for the background thread only
+                    pending[-2].result()
+            pending.append(background.submit(keyframe_features, tracked, img,
+                                              opts.track.descriptor_size))
+            bar.advance()
         with timer("descriptors"):
-            kp, desc, colors = keyframe_features(tracked, img, opts.track.descriptor_size)
-        features.append(ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc,
-                                      colors, track_ids=tracked.track_ids,
-                                      keyframe=tracked.keyframe))
-        if tracked.keyframe:
-            keyframes.append(tracked)
-            key_features.append(features[-1])
-        bar.advance()
+            computed = [f.result() for f in pending]
+    features = [ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc, colors,
+                              track_ids=t.track_ids, keyframe=t.keyframe)
+                for name, t, (kp, desc, colors) in zip(names, tracked_frames, computed)]
+    key_features = [f for f in features if f.keyframe]
     if len(keyframes) < 2:
         raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
                        f"frames (the camera hardly moves?): lower --keyframe-parallax")
@@ -187,16 +198,21 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names], opts.camera)
     features_hash = _features_hash(features, params)
     verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
-    pairs: list[PairMatches] = []
+
+    def verified(a: int, b: int, putative: np.ndarray) -> PairMatches:
+        n0, n1 = key_names[a], key_names[b]
+        pm = verify_pair(key_features[a].keypoints, key_features[b].keypoints, putative,
+                         cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
+                         pair_seed(n0, n1, PAIR_SEED), n0, n1)
+        pm.key = _pair_key(features_hash, n0, n1)
+        return pm
+
     with timer("verification"):
-        for a, b, putative in keyframe_pairs(keyframes, opts.track.keyframe_window,
-                                             verify.min_inliers):
-            n0, n1 = key_names[a], key_names[b]
-            pm = verify_pair(key_features[a].keypoints, key_features[b].keypoints, putative,
-                             cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
-                             pair_seed(n0, n1, PAIR_SEED), n0, n1)
-            pm.key = _pair_key(features_hash, n0, n1)
-            pairs.append(pm)
+        todo = keyframe_pairs(keyframes, opts.track.keyframe_window, verify.min_inliers)
+        # in threads, as `sfm match` verifies (OpenCV's RANSAC releases the GIL); each pair
+        # seeded by its names, so the result does not depend on the threads
+        with ThreadPoolExecutor(resolve_jobs(opts.match.jobs, len(todo))) as pool:
+            pairs = list(pool.map(lambda job: verified(*job), todo))
     with timer("write"):
         # Both files renamed into place one right after the other: a kill leaves either the
         # old pair of files or the new one, save for the instant between the two renames.
