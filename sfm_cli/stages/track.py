@@ -9,7 +9,7 @@ The phases (each a part of the report's ``timings``):
   (:func:`sfm_cli.stages.frames.images_folder`); a folder is read as it is, its images in
   name order being the sequence.
 - hash, decode: content hashes of the frames (features.h5 records them, as detect does) and
-  their decoding.
+  their decoding (the next frame in a background thread while the tracker works).
 - track: :class:`sfm_cli.features.klt.KltTracker`, frame by frame.
 - descriptors: RootSIFT at each frame's tracked positions, in a background thread while the
   tracker goes on (the phase's time is the wait for it) (``cv2.SIFT.compute`` on
@@ -167,10 +167,15 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     bar = progress_task(ctx.progress, "track", len(names))
     # One thread computes the descriptors of a frame while the tracker goes on to the next
     # (OpenCV releases the GIL); at most two frames wait, so the frames are not all held.
-    with ThreadPoolExecutor(max_workers=1) as background:
+    with ThreadPoolExecutor(max_workers=1) as background, \
+            ThreadPoolExecutor(max_workers=1) as reader:
+        # the next frame is decoded while this one is tracked
+        upcoming = reader.submit(read_image, images_dir / names[1])
         for k, name in enumerate(names):
-            with timer("decode"):
-                img = first if k == 0 else read_image(images_dir / name)
+            with timer("decode"):  # the wait for the reader only
+                img = first if k == 0 else upcoming.result()
+            if 0 < k < len(names) - 1:
+                upcoming = reader.submit(read_image, images_dir / names[k + 1])
             if img.shape[:2] != (h, w):
                 raise SfmError(f"{images_dir / name}: {img.shape[1]}x{img.shape[0]}, the "
                                f"frames before it are {w}x{h}: a sequence has one frame size")
