@@ -2,6 +2,7 @@
 # setting, alternating. Paths are relative to the repository. `known_K` gives the camera as
 # `intrinsics` (a K.txt) or `camera_params` (PINHOLE, COLMAP order); `no_intrinsics` gives
 # nothing (EXIF or the 1.2 x size prior, refined). `gt` may be absent (no accuracy columns).
+# `ours` (optional): variants of `sfm run`, label -> extra arguments, each measured as a system.
 datasets:
   - name: sample_data
     images: sample_data/images
@@ -49,4 +50,22 @@ datasets:
     gt: ../shared/datasets/middlebury-dinoRing/dinoR_par.txt
     camera_params: "3310.4,3325.5,316.73,200.55"
     centre_unit: [m, 1.0]
+  - name: kitti-vo-seq1
+    images: ../shared/datasets/kitti-vo-seq1/images
+    gt: ../shared/datasets/kitti-vo-seq1/poses.txt
+    camera_params: "707.0912,707.0912,601.8873,183.1104"  # calib.txt's P0
+    centre_unit: [m, 1.0]
+    settings: [known_K]
+    ours:
+      klt: [--config, configs/video.yaml]
+      sift-sequential: [--config, configs/video.yaml, --tracker, sift]
+  - name: kitti-vo-seq2
+    images: ../shared/datasets/kitti-vo-seq2/images
+    gt: ../shared/datasets/kitti-vo-seq2/poses.txt
+    camera_params: "707.0912,707.0912,601.8873,183.1104"
+    centre_unit: [m, 1.0]
+    settings: [known_K]
+    ours:
+      klt: [--config, configs/video.yaml]
+      sift-sequential: [--config, configs/video.yaml, --tracker, sift]
 settings: [known_K, no_intrinsics]

@@ -2,15 +2,20 @@
 
     python scripts/bench.py                                   # every set of configs/bench.yaml
     python scripts/bench.py --datasets strecha-fountain-P11 --settings known_K --repeat 3
+    python scripts/bench.py --datasets kitti-vo-seq1 kitti-vo-seq2 --repeat 1   # KLT and SIFT
+    python scripts/bench.py --datasets sample_data --tracker klt                # any set, KLT
 
 For each data set and camera setting of the manifest it runs, alternating and ``--repeat``
 times, ``sfm run`` and ``sfm reference`` (pycolmap's extraction, exhaustive matching and
 incremental mapping with the same camera settings), each in a fresh workspace and as its own
 process tree, so wall time and peak memory (the largest process's RSS) are measured the same
-way for both. It then evaluates both final models against the ground truth with the same code
-(``sfm_cli.evaluation.metrics``) and writes ``bench/results.json`` and ``bench/results.md``: per set
-and system the median over repeats of the wall time per stage and in total, the ratio
-ours / pycolmap, peak memory, registered images, rotation and centre errors, AUC@1/3/5/10,
+way for both. A data set's ``ours`` entry may name several variants of ``sfm run`` (label ->
+extra arguments: the KLT tracker and SIFT with sequential pairs on a video), each a system of
+its own; ``--tracker T`` adds ``--tracker T`` to every variant. It then evaluates the final
+models against the ground truth with the same code (``sfm_cli.evaluation.metrics``) and writes
+``bench/results.json`` and ``bench/results.md``: per set and system the median over repeats
+of the wall time per stage and in total, the ratio of each variant to pycolmap, peak memory,
+registered images, rotation and centre errors, AUC@1/3/5/10, the trajectory error (sequences),
 points and mean reprojection error (our statistic on both models).
 """
 
@@ -51,14 +56,25 @@ def camera_args(entry: dict[str, Any], setting: str) -> list[str]:
     return ["--camera-params", entry["camera_params"], "--camera-model", "PINHOLE"]
 
 
+def variants(entry: dict[str, Any], tracker: str | None) -> dict[str, list[str]]:
+    """Our systems of a data set: label -> extra arguments of `sfm run` (paths of the
+    repository given relative to it)."""
+    ours = entry.get("ours") or {"ours": []}
+    extra = ["--tracker", tracker] if tracker else []
+    return {label: [str(ROOT / a) if (ROOT / a).is_file() else str(a) for a in args] + extra
+            for label, args in ours.items()}
+
+
 def run_system(system: str, entry: dict[str, Any], setting: str, ws: Path,
-               timeout: float) -> dict[str, Any]:
-    """One run in a fresh workspace: wall time, peak memory, stage times, the model."""
+               timeout: float, extra: list[str] | None = None) -> dict[str, Any]:
+    """One run in a fresh workspace: wall time, peak memory, stage times, the model
+    (``extra`` None: pycolmap; else our `sfm run` with these arguments)."""
     if ws.exists():
         shutil.rmtree(ws)
-    command = "run" if system == "ours" else "reference"
+    command = "reference" if extra is None else "run"
     cmd = [sys.executable, "-c", PEAK_RSS, sys.executable, "-m", "sfm_cli", command,
-           str(ROOT / entry["images"]), "-w", str(ws), *camera_args(entry, setting), "-q"]
+           str(ROOT / entry["images"]), "-w", str(ws), *camera_args(entry, setting), "-q",
+           *(extra or [])]
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - start
@@ -67,7 +83,7 @@ def run_system(system: str, entry: dict[str, Any], setting: str, ws: Path,
     if proc.returncode != 0:
         result["error"] = (lines[-2] if len(lines) > 1 else "no output")[:200]
         return result
-    if system == "ours":
+    if extra is not None:
         result["stages"] = {part: sum(sum((_report(ws, s).get("timings") or {}).values())
                                       for s in stages) for part, stages in PHASES.items()}
         model = ws / "sparse" / "0"
@@ -96,6 +112,8 @@ def accuracy(model: Path, entry: dict[str, Any]) -> dict[str, Any]:
         out.update(total=ev["num_gt"], rotation_deg=ev["rotation_error_deg"]["median"],
                    centre=ev["center_error"]["median"] * factor,
                    auc={str(k): v for k, v in ev["auc"].items()})
+        if "trajectory_error" in ev:  # a sequence's ground truth (KITTI): RMSE after alignment
+            out["trajectory"] = ev["trajectory_error"]["rmse"] * factor
     return out
 
 
@@ -122,20 +140,24 @@ def fmt(v: Any, digits: int = 2) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
+def systems_of(row: dict[str, Any]) -> list[str]:
+    return [k for k in row if k not in ("dataset", "setting", "runs", "ratio", "ratios")]
+
+
 def markdown(results: list[dict[str, Any]]) -> str:
     head = ["data set", "setting", "system", "features s", "matching s", "mapping s", "total s",
             "ours / pycolmap", "peak MB", "registered", "rot err deg", "centre err",
-            "AUC@1/3/5/10", "points", "reproj px"]
+            "AUC@1/3/5/10", "trajectory err", "points", "reproj px"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
-        for system in ("ours", "pycolmap"):
+        for system in systems_of(r):
             s = r[system]
             cells = [r["dataset"], r["setting"], system]
             if "error" in s:
                 lines.append("| " + " | ".join(cells + [f"FAILED: {s['error']}"]
                                                + [""] * (len(head) - 4)) + " |")
                 continue
-            ratio = r.get("ratio") if system == "ours" else None
+            ratio = r.get("ratios", {}).get(system)
             auc = "/".join(f"{s['auc'][k]:.0f}" for k in ("1", "3", "5", "10")) \
                 if "auc" in s else "-"
             registered = f"{s['registered']}/{s['total']}" if "total" in s else \
@@ -144,6 +166,7 @@ def markdown(results: list[dict[str, Any]]) -> str:
                       fmt(s["stages"]["mapping"], 1), fmt(s["wall_s"], 1), fmt(ratio, 2),
                       fmt(s["peak_mb"], 0), registered, fmt(s.get("rotation_deg"), 3),
                       "-" if s.get("centre") is None else f"{s['centre']:.3g}", auc,
+                      "-" if s.get("trajectory") is None else f"{s['trajectory']:.3g}",
                       str(s["points"]), fmt(s["reprojection_error"], 3)]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -158,6 +181,8 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=Path("/tmp/sfm-bench"))
     parser.add_argument("--output", type=Path, default=ROOT / "bench")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
+    parser.add_argument("--tracker", choices=["sift", "klt"],
+                        help="add --tracker T to every `sfm run` (default: the manifest's)")
     args = parser.parse_args()
 
     manifest = yaml.safe_load(args.manifest.read_text())
@@ -171,23 +196,26 @@ def main() -> int:
         for setting in entry.get("settings", manifest["settings"]):
             if args.settings and setting not in args.settings:
                 continue
-            runs: dict[str, list[dict[str, Any]]] = {"ours": [], "pycolmap": []}
+            ours = variants(entry, args.tracker)
+            systems = [*ours, "pycolmap"]
+            runs: dict[str, list[dict[str, Any]]] = {system: [] for system in systems}
             for k in range(args.repeat):
-                # Alternate which system goes first, so drift in the machine's load is shared.
-                order = ("ours", "pycolmap") if k % 2 == 0 else ("pycolmap", "ours")
-                for system in order:
+                # Alternate the order of the systems, so drift in the machine's load is shared.
+                for system in systems if k % 2 == 0 else systems[::-1]:
                     ws = args.work / f"{entry['name']}-{setting}-{system}"
                     print(f"{entry['name']} {setting} {system} #{k + 1}", file=sys.stderr,
                           flush=True)
-                    run = run_system(system, entry, setting, ws, args.timeout)
+                    run = run_system(system, entry, setting, ws, args.timeout,
+                                     ours.get(system))
                     if "error" not in run:
                         run["accuracy"] = accuracy(Path(run["model"]), entry)
                     runs[system].append(run)
             row: dict[str, Any] = {"dataset": entry["name"], "setting": setting,
-                                   "ours": summarise(runs["ours"]),
-                                   "pycolmap": summarise(runs["pycolmap"]), "runs": runs}
-            if "error" not in row["ours"] and "error" not in row["pycolmap"]:
-                row["ratio"] = row["ours"]["wall_s"] / row["pycolmap"]["wall_s"]
+                                   **{system: summarise(runs[system]) for system in systems},
+                                   "runs": runs, "ratios": {}}
+            for system in ours:
+                if "error" not in row[system] and "error" not in row["pycolmap"]:
+                    row["ratios"][system] = row[system]["wall_s"] / row["pycolmap"]["wall_s"]
             results.append(row)
             _write(args.output, results, args)
     print(markdown(results))

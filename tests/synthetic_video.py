@@ -4,7 +4,7 @@ textured ground plane, rendered at 320x240 with a known K and known poses (world
 
     frames, poses = render_sequence(20)       # BGR uint8 frames, [(R, t)]
     write_frames(folder, frames)              # 000000.png, ...
-    write_video(path, frames)                 # mp4v through cv2.VideoWriter
+    write_video(path, frames)                 # mp4v through cv2.VideoWriter (or codec="FFV1")
 """
 
 from __future__ import annotations
@@ -108,10 +108,12 @@ def write_frames(folder: Path, frames: list[np.ndarray]) -> list[str]:
     return names
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Path:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+def write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0,
+                codec: str = "mp4v") -> Path:
+    """mp4v is lossy (OpenCV's writer has no quality setting for it); FFV1 is lossless."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps,
                              (frames[0].shape[1], frames[0].shape[0]))
-    assert writer.isOpened(), "OpenCV cannot write mp4v"
+    assert writer.isOpened(), f"OpenCV cannot write {codec}"
     for frame in frames:
         writer.write(frame)
     writer.release()

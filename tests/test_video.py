@@ -221,6 +221,22 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
 
 
+def test_a_lossless_video_gives_the_model_of_its_frames(tmp_path, sequence):
+    """The same frames as PNG files and as a lossless .mp4 (FFV1): the same model, to the
+    bit; what differs with a lossy codec (mp4v) is the compression, not the pipeline."""
+    write_frames(tmp_path / "frames", sequence[0][:10])
+    video = write_video(tmp_path / "walk.mp4", sequence[0][:10], codec="FFV1")
+    opts = klt_options(write_k(tmp_path / "K.txt"))
+    models = []
+    for source, name in ((tmp_path / "frames", "a"), (video, "b")):
+        ws = Workspace(tmp_path / name)
+        pipeline.run(ws, opts, StageContext(images=source))
+        models.append({im.name: im for im in read_model(ws.sparse_dir(0)).images.values()})
+    assert sorted(models[0]) == sorted(models[1]) and len(models[0]) == 10
+    for name, im in models[0].items():
+        assert np.array_equal(im.R, models[1][name].R) and np.array_equal(im.t, models[1][name].t)
+
+
 # --- evaluation -------------------------------------------------------------------------------
 def test_trajectory_error_is_relative_to_the_path_length():
     gt = {f"{k}": (np.eye(3), -np.array([2.0 * k, 0.0, 0.0])) for k in range(4)}  # 6 m path
