@@ -8,15 +8,16 @@
 For each data set and camera setting of the manifest it runs, alternating and ``--repeat``
 times, ``sfm run`` and ``sfm reference`` (pycolmap's extraction, exhaustive matching and
 incremental mapping with the same camera settings), each in a fresh workspace and as its own
-process tree, so wall time and peak memory (the largest process's RSS) are measured the same
-way for both. A data set's ``ours`` entry may name several variants of ``sfm run`` (label ->
-extra arguments: the KLT tracker and SIFT with sequential pairs on a video), each a system of
-its own; ``--tracker T`` adds ``--tracker T`` to every variant. It then evaluates the final
-models against the ground truth with the same code (``sfm_cli.evaluation.metrics``) and writes
-``bench/results.json`` and ``bench/results.md``: per set and system the median over repeats
-of the wall time per stage and in total, the ratio of each variant to pycolmap, peak memory,
-registered images, rotation and centre errors, AUC@1/3/5/10, the trajectory error (sequences),
-points and mean reprojection error (our statistic on both models).
+process tree, so wall time, CPU time and peak memory (the largest process's RSS) are
+measured the same way for both. A data set's ``ours`` entry may name several variants of
+``sfm run`` (label -> extra arguments: the KLT tracker and SIFT with sequential pairs on a
+video), each a system of its own; ``--tracker T`` adds ``--tracker T`` to every variant. It
+then evaluates the final models against the ground truth with the same code
+(``sfm_cli.evaluation.metrics``) and writes ``bench/results.json`` and ``bench/results.md``:
+per set and system the median over repeats of the wall time per stage and in total, the
+ratio of each variant to pycolmap, peak memory, registered images, rotation and centre
+errors, AUC@1/3/5/10, the trajectory error (sequences), points and mean reprojection error
+(our statistic on both models).
 """
 
 from __future__ import annotations
@@ -43,9 +44,12 @@ from sfm_cli.stages.registry import PHASES
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE_STAGES = {"features": "extraction", "matching": "matching", "mapping": "mapping"}
 # Run a command as a child and report its peak RSS: the largest process of its tree.
+# Its CPU seconds (user + system, of the whole tree) are printed beside: on a shared machine
+# the wall time depends on the others' load, the CPU time much less.
 PEAK_RSS = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[1:]); "
-            "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
-            "sys.exit(rc)")
+            "u = resource.getrusage(resource.RUSAGE_CHILDREN); "
+            "print(u.ru_utime + u.ru_stime, file=sys.stderr); "
+            "print(u.ru_maxrss, file=sys.stderr); sys.exit(rc)")
 
 
 def camera_args(entry: dict[str, Any], setting: str) -> list[str]:
@@ -79,9 +83,10 @@ def run_system(system: str, entry: dict[str, Any], setting: str, ws: Path,
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - start
     lines = proc.stderr.strip().splitlines()
-    result: dict[str, Any] = {"wall_s": wall, "peak_mb": int(lines[-1]) / 1024 if lines else None}
+    result: dict[str, Any] = {"wall_s": wall, "peak_mb": int(lines[-1]) / 1024 if lines else None,
+                              "cpu_s": float(lines[-2]) if len(lines) > 1 else None}
     if proc.returncode != 0:
-        result["error"] = (lines[-2] if len(lines) > 1 else "no output")[:200]
+        result["error"] = (lines[-3] if len(lines) > 2 else "no output")[:200]
         return result
     if extra is not None:
         result["stages"] = {part: sum(sum((_report(ws, s).get("timings") or {}).values())
@@ -129,6 +134,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     last = ok[-1]
     return {"repeats": len(ok), "failures": len(runs) - len(ok),
             "wall_s": median([r["wall_s"] for r in ok]),
+            "cpu_s": median([r.get("cpu_s") for r in ok]),
             "stages": {p: median([r["stages"][p] for r in ok]) for p in last["stages"]},
             "peak_mb": max(r["peak_mb"] or 0 for r in ok),
             **last["accuracy"]}
@@ -146,7 +152,7 @@ def systems_of(row: dict[str, Any]) -> list[str]:
 
 def markdown(results: list[dict[str, Any]]) -> str:
     head = ["data set", "setting", "system", "features s", "matching s", "mapping s", "total s",
-            "ours / pycolmap", "peak MB", "registered", "rot err deg", "centre err",
+            "CPU s", "ours / pycolmap", "peak MB", "registered", "rot err deg", "centre err",
             "AUC@1/3/5/10", "trajectory err", "points", "reproj px"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
@@ -163,7 +169,8 @@ def markdown(results: list[dict[str, Any]]) -> str:
             registered = f"{s['registered']}/{s['total']}" if "total" in s else \
                 str(s["registered"])
             cells += [fmt(s["stages"]["features"], 1), fmt(s["stages"]["matching"], 1),
-                      fmt(s["stages"]["mapping"], 1), fmt(s["wall_s"], 1), fmt(ratio, 2),
+                      fmt(s["stages"]["mapping"], 1), fmt(s["wall_s"], 1),
+                      fmt(s.get("cpu_s"), 1), fmt(ratio, 2),
                       fmt(s["peak_mb"], 0), registered, fmt(s.get("rotation_deg"), 3),
                       "-" if s.get("centre") is None else f"{s['centre']:.3g}", auc,
                       "-" if s.get("trajectory") is None else f"{s['trajectory']:.3g}",
