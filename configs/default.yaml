@@ -46,10 +46,12 @@ track:
   grid_cells: 8  # klt: new corners are spread over a grid of N x N cells
   corner_quality: 0.01  # klt: Shi-Tomasi quality level (of the best corner)
   corner_distance: 10.0  # klt: minimum distance between corners (px)
-  flow_window: 21  # klt: Lucas-Kanade window side (px)
+  flow_window: 15  # klt: Lucas-Kanade window side (px)
   flow_levels: 3  # klt: pyramid levels above the image
-  max_fb_error: 1.0  # klt: forward-backward check, largest distance (px)
+  max_fb_error: 3.0  # klt: forward-backward check, largest distance (px)
   max_track_error: 1.5  # klt: RANSAC threshold of each frame pair (px)
+  anchor_max_shift: 3.0  # klt: at each keyframe a track is aligned (affine) to its patch in the keyframe it was anchored in; it ends if that moves it more than this from where the frame-to-frame tracking put it (px; 0: no alignment)
+  anchor_min_zncc: 0.8  # klt: below this correlation with its anchor patch a track is anchored anew
   keyframe_parallax: 20.0  # klt: a new keyframe once the median displacement since the last one reaches this (px)
   keyframe_tracked: 0.7  # klt: or once fewer than this fraction of the last keyframe's tracks survive
   keyframe_window: 10  # klt: match each keyframe with the next N keyframes

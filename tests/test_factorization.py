@@ -85,7 +85,10 @@ def test_factorize_initializes_a_model_that_register_continues(tmp_path):
     write_frames(tmp_path / "frames", frames)
     opts = Options()
     opts.camera.intrinsics = str(write_k(tmp_path / "K.txt"))
-    opts.track = dataclasses.replace(opts.track, keyframe_parallax=8.0)
+    # keyframes every few frames: over a window of 4 keyframes 8 px apart, the tracks that the
+    # affine alignment keeps across all of them see enough perspective to be no rank-3 affine
+    # structure (s3/s4 < 3)
+    opts.track = dataclasses.replace(opts.track, keyframe_parallax=4.0)
     ws = Workspace(tmp_path / "ws")
     track.run(ws, opts, StageContext(images=tmp_path / "frames"))
     with pytest.raises(SfmError, match="at least 4"):
@@ -94,9 +97,11 @@ def test_factorize_initializes_a_model_that_register_continues(tmp_path):
     counts = report["counts"]
     assert counts["frames"] >= 4 and counts["points"] >= 50
     assert counts["affine_rmse_px"] > 0 and counts["perspective_rmse_px"] > 0
+    keyframes = ws.read_report("track")["keyframes"]
+    assert set(report["images"]) <= set(keyframes)  # the frames between them have no tracks
     reg = register.run(ws, opts, StageContext(input=tmp_path / "factorized",
                                               output=tmp_path / "registered"))
-    assert reg["counts"]["registered"] == reg["counts"]["images"]
+    assert reg["counts"]["registered"] == len(keyframes)
     gt = {f"{k:06d}.png": p for k, p in enumerate(poses(20))}
     images = sorted(read_model(tmp_path / "registered" / "0").images.values(),
                     key=lambda im: im.name)

@@ -4,7 +4,8 @@ Tomasi-Kanade factorization, upgraded to the perspective camera by bundle adjust
     report = run(ws, opts, "0:10", Path("ws/factorized"))
     # then: sfm register -w WS --input ws/factorized
 
-1. The window: images A..B-1 of features.h5 in name order (a sequence's order); without
+1. The window: images A..B-1 of the sequence (the images of features.h5 in some track, in
+   name order: the keyframes of `sfm track`); without
    ``--frames``, from the first image as long as at least ``MIN_WINDOW_POINTS`` tracks are
    seen in every image of it. The tracks are the mapper's (verified matches of matches.h5,
    from `sfm track` or `sfm match`); only those seen in every image of the window are used.
@@ -73,25 +74,34 @@ def parse_frames(text: str, num_images: int) -> tuple[int, int]:
     return a, b
 
 
-def complete_tracks(graph: CorrespondenceGraph, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """(tracks (P,), keypoint indices (B - A, P)) of the tracks seen in every image A..B-1."""
+def sequence(graph: CorrespondenceGraph) -> np.ndarray:
+    """The images in some track, in name order: the sequence the windows are cut from (the
+    frames of `sfm track` between keyframes have no pairs, hence no tracks)."""
+    return np.unique(graph.tracks.elem_image)
+
+
+def complete_tracks(graph: CorrespondenceGraph, images: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(tracks (P,), keypoint indices (F, P)) of the tracks seen in each of the F images."""
     tr = graph.tracks
-    inside = (tr.elem_image >= a) & (tr.elem_image < b)
+    row = np.full(graph.num_images, -1, np.int64)
+    row[images] = np.arange(len(images))
+    inside = row[tr.elem_image] >= 0
     counts = np.bincount(tr.elem_track[inside], minlength=tr.num_tracks)
-    tracks = np.flatnonzero(counts == b - a)
-    keypoints = np.full((b - a, len(tracks)), -1, np.int64)
+    tracks = np.flatnonzero(counts == len(images))
+    keypoints = np.full((len(images), len(tracks)), -1, np.int64)
     column = np.full(tr.num_tracks, -1, np.int64)
     column[tracks] = np.arange(len(tracks))
     sel = inside & (column[tr.elem_track] >= 0)
-    keypoints[tr.elem_image[sel] - a, column[tr.elem_track[sel]]] = tr.elem_kp[sel]
+    keypoints[row[tr.elem_image[sel]], column[tr.elem_track[sel]]] = tr.elem_kp[sel]
     return tracks, keypoints
 
 
-def default_window(graph: CorrespondenceGraph) -> tuple[int, int]:
-    """From the first image, the longest window whose complete tracks number at least
-    MIN_WINDOW_POINTS (at least MIN_FRAMES images)."""
-    b = min(MIN_FRAMES, graph.num_images)
-    while b < graph.num_images and len(complete_tracks(graph, 0, b + 1)[0]) >= MIN_WINDOW_POINTS:
+def default_window(graph: CorrespondenceGraph, seq: np.ndarray) -> tuple[int, int]:
+    """From the first image of ``seq``, the longest window whose complete tracks number at
+    least MIN_WINDOW_POINTS (at least MIN_FRAMES images)."""
+    b = min(MIN_FRAMES, len(seq))
+    while b < len(seq) and len(complete_tracks(graph, seq[:b + 1])[0]) >= MIN_WINDOW_POINTS:
         b += 1
     return 0, b
 
@@ -101,13 +111,13 @@ def _calibration(graph: CorrespondenceGraph, image: int) -> np.ndarray:
     return camera_models.to_K(cam.model, cam.params)
 
 
-def measurements(graph: CorrespondenceGraph, a: int, keypoints: np.ndarray
+def measurements(graph: CorrespondenceGraph, images: np.ndarray, keypoints: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(W in pixels, W normalised by each image's K), both (2F, P)."""
     pixels, normalised = [], []
     for k, row in enumerate(keypoints):
-        xy = graph.keypoints[a + k][row]
-        K = _calibration(graph, a + k)
+        xy = graph.keypoints[images[k]][row]
+        K = _calibration(graph, images[k])
         pixels.append(xy.T)
         normalised.append(np.vstack([(xy[:, 0] - K[0, 2]) / K[0, 0],
                                      (xy[:, 1] - K[1, 2]) / K[1, 1]]))
@@ -131,13 +141,13 @@ def _initial_points(fac: Factorization, R: np.ndarray, t: np.ndarray, W: np.ndar
     return np.where(good[:, None], X, fac.points)
 
 
-def _upgrade(graph: CorrespondenceGraph, opts: Options, a: int, fac: Factorization,
+def _upgrade(graph: CorrespondenceGraph, opts: Options, images: np.ndarray, fac: Factorization,
              W: np.ndarray, W_normalised: np.ndarray) -> tuple[BAProblem, Any]:
     """Bundle adjustment of the perspective cameras initialised from ``fac``."""
     frames, points = W.shape[0] // 2, W.shape[1]
     R, t = perspective_poses(fac)
     X = _initial_points(fac, R, t, W_normalised)
-    ids = sorted({int(graph.image_camera[a + k]) for k in range(frames)})
+    ids = sorted({int(graph.image_camera[images[k]]) for k in range(frames)})
     cams = [graph.cameras[c] for c in ids]
     refine = []
     for c, cam in zip(ids, cams):
@@ -146,7 +156,7 @@ def _upgrade(graph: CorrespondenceGraph, opts: Options, a: int, fac: Factorizati
         refine.append(np.array(focal if free else [], np.int64))
     problem = BAProblem(
         camera_models=[c.model for c in cams], camera_params=[c.params.copy() for c in cams],
-        image_camera=np.array([ids.index(int(graph.image_camera[a + k]))
+        image_camera=np.array([ids.index(int(graph.image_camera[images[k]]))
                                for k in range(frames)]),
         R=R, t=t, points=X,
         obs_image=np.repeat(np.arange(frames), points),
@@ -160,23 +170,23 @@ def _upgrade(graph: CorrespondenceGraph, opts: Options, a: int, fac: Factorizati
     return problem, summary
 
 
-def _model(graph: CorrespondenceGraph, a: int, problem: BAProblem, keypoints: np.ndarray,
-           errors: np.ndarray) -> Reconstruction:
+def _model(graph: CorrespondenceGraph, images: np.ndarray, problem: BAProblem,
+           keypoints: np.ndarray, errors: np.ndarray) -> Reconstruction:
     """The COLMAP model of the window: image ids and keypoints as the mapper writes them."""
     frames, points = keypoints.shape
-    ids = sorted({int(graph.image_camera[a + k]) for k in range(frames)})
+    ids = sorted({int(graph.image_camera[images[k]]) for k in range(frames)})
     cameras = {c: Camera(c, graph.cameras[c].model, graph.cameras[c].width,
                          graph.cameras[c].height, problem.camera_params[ids.index(c)])
                for c in ids}
-    images = {graph.image_id(a + k): Image(graph.image_id(a + k), graph.names[a + k],
-                                           int(graph.image_camera[a + k]), problem.R[k],
-                                           problem.t[k], graph.keypoints[a + k])
-              for k in range(frames)}
-    rgb = graph.colors[a][keypoints[0]]
-    rec = Reconstruction(cameras=cameras, images=images)
+    posed = {graph.image_id(int(i)): Image(graph.image_id(int(i)), graph.names[i],
+                                           int(graph.image_camera[i]), problem.R[k],
+                                           problem.t[k], graph.keypoints[i])
+             for k, i in enumerate(images)}
+    rgb = graph.colors[images[0]][keypoints[0]]
+    rec = Reconstruction(cameras=cameras, images=posed)
     rec.add_points(problem.points, rgb, errors,
                    obs_point=np.tile(np.arange(points), frames),
-                   obs_image=np.repeat([graph.image_id(a + k) for k in range(frames)], points),
+                   obs_image=np.repeat([graph.image_id(int(i)) for i in images], points),
                    obs_keypoint=keypoints.reshape(-1))
     return rec
 
@@ -188,24 +198,26 @@ def run(ws: Workspace, opts: Options, frames: str, output: Path, text: bool = Fa
     start = time.perf_counter()
     opts.bundle_adjust.check()
     graph = load_correspondence_graph(ws)
-    a, b = parse_frames(frames, graph.num_images) if frames else default_window(graph)
-    tracks, keypoints = complete_tracks(graph, a, b)
-    W_px, W = measurements(graph, a, keypoints)
-    window = f"{graph.names[a]} .. {graph.names[b - 1]}"
+    seq = sequence(graph)
+    a, b = parse_frames(frames, len(seq)) if frames else default_window(graph, seq)
+    images = seq[a:b]
+    tracks, keypoints = complete_tracks(graph, images)
+    W_px, W = measurements(graph, images, keypoints)
+    window = f"{graph.names[images[0]]} .. {graph.names[images[-1]]}"
     try:
         fac = factorize(W)
     except DegenerateInput as err:
         raise SfmError(f"{ws.matches_path}: images {a}:{b} ({window}): {err}") from None
-    focal = float(np.mean([_calibration(graph, a + k)[0, 0] for k in range(b - a)]))
-    upgraded = [_upgrade(graph, opts, a, candidate, W_px, W)
+    focal = float(np.mean([_calibration(graph, i)[0, 0] for i in images]))
+    upgraded = [_upgrade(graph, opts, images, candidate, W_px, W)
                 for candidate in (fac, mirrored(fac))]
     chosen = int(np.argmin([summary.final_cost for _, summary in upgraded]))
     problem, summary = upgraded[chosen]
     per_point = reprojection_errors(problem).reshape(b - a, -1).mean(axis=0)
-    rec = _model(graph, a, problem, keypoints, per_point)
+    rec = _model(graph, images, problem, keypoints, per_point)
     write_model(rec, Path(output), text=text)
     report = {
-        "output": str(output), "window": [a, b], "images": graph.names[a:b],
+        "output": str(output), "window": [a, b], "images": [graph.names[i] for i in images],
         "counts": {"frames": b - a, "points": len(tracks),
                    "affine_rmse_px": round(fac.rmse * focal, 4),
                    "perspective_rmse_px": round(summary.final_rmse_px, 4),
