@@ -54,7 +54,7 @@ track:
   anchor_min_zncc: 0.8  # klt: below this correlation with its anchor patch a track is anchored anew
   keyframe_parallax: 20.0  # klt: a new keyframe once the median displacement since the last one reaches this (px)
   keyframe_tracked: 0.7  # klt: or once fewer than this fraction of the last keyframe's tracks survive
-  keyframe_window: 10  # klt: match each keyframe with the next N keyframes
+  keyframe_window: 5  # klt: verify each keyframe with the next N keyframes
   descriptor_size: 12.0  # klt: keypoint size of the RootSIFT descriptors (px)
 
 mapper:

@@ -193,7 +193,7 @@ class TrackOptions:
         "this (px)")
     keyframe_tracked: float = opt(
         0.7, "klt: or once fewer than this fraction of the last keyframe's tracks survive")
-    keyframe_window: int = opt(10, "klt: match each keyframe with the next N keyframes")
+    keyframe_window: int = opt(5, "klt: verify each keyframe with the next N keyframes")
     descriptor_size: float = opt(12.0, "klt: keypoint size of the RootSIFT descriptors (px)")
 
     def check(self) -> None:
