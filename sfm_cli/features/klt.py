@@ -9,10 +9,11 @@ and the keyframes of a sequence chosen by how far the tracked points moved.
 Each new frame:
 
 1. Lucas-Kanade from the previous frame (``cv2.calcOpticalFlowPyrLK``, ``flow_levels``
-   pyramid levels) and back; a track survives when both directions converge, it lands in the image
-   and it returns within ``max_fb_error`` px of where it started (the forward-backward check
-   of Kalal et al., which catches the drift onto another corner that a one-way residual
-   misses).
+   pyramid levels), started where the track's last motion would put it (a new track: its
+   grid cell's median motion), and back; a track survives when both directions converge,
+   it lands in the image and it returns within ``max_fb_error`` px of where it started (the
+   forward-backward check of Kalal et al., which catches the drift onto another corner that
+   a one-way residual misses).
 2. The survivors of the frame pair are verified by RANSAC (OpenCV's USAC, seeded by the
    frame's index): E on normalised coordinates when the camera's K is known, else F in
    pixels, threshold ``max_track_error`` px. Outliers end their track.
@@ -20,11 +21,15 @@ Each new frame:
    reaches ``keyframe_parallax`` px (enough baseline to triangulate) or fewer than
    ``keyframe_tracked`` of its tracks survive (the view is changing: the next keyframe
    would share too few tracks with it). The first frame is a keyframe.
-4. New corners where tracks died: ``cv2.goodFeaturesToTrack`` on the whole image (its quality
+4. At a keyframe, each track is aligned to its patch in the keyframe it was anchored in
+   (``align_affine``: inverse compositional Lucas-Kanade under an affine warp), which
+   removes the chain's drift and follows the patches that forward motion enlarges and
+   shears; see ``_align_to_anchors`` for when a track ends or is anchored anew.
+5. New corners where tracks died: ``cv2.goodFeaturesToTrack`` on the whole image (its quality
    level relative to the frame's best corner, so a flat sky gets none), masked by discs of
    ``corner_distance`` around the surviving tracks, then spread over ``grid_cells`` x
    ``grid_cells`` cells: each cell is topped up to its share of ``max_corners``, strongest
-   corners first.
+   corners first. At a keyframe the new tracks are anchored there (their templates).
 
 Positions are OpenCV's pixel coordinates (centre of the top-left pixel at (0, 0)); the stage
 adds 0.5 for COLMAP's convention.
@@ -67,7 +72,7 @@ class TrackStats:
     lost_flow: int = 0  # no convergence, or out of the image
     lost_forward_backward: int = 0
     lost_ransac: int = 0
-    lost_anchor: int = 0  # the affine alignment to the first keyframe failed
+    lost_anchor: int = 0  # the affine alignment to the anchor keyframe failed
     renewed: int = 0  # anchored anew in a later keyframe (the patch had changed)
     ransac_pairs: dict[str, int] = field(default_factory=lambda: {"E": 0, "F": 0, "none": 0})
 
@@ -356,6 +361,15 @@ def make_templates(img: np.ndarray, xy: np.ndarray) -> Templates:
     return Templates(patch, patch.std(axis=1), sd, np.linalg.inv(h).astype(np.float32))
 
 
+def _inverse_2x2(m: np.ndarray) -> np.ndarray:
+    """Inverses of (N, 2, 2) matrices; a singular one gives a huge warp, which the caller's
+    checks reject (np.linalg.inv would raise for the whole batch)."""
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    det = np.where(np.abs(det) < 1e-9, 1e-9, det)
+    inv = np.stack([m[:, 1, 1], -m[:, 0, 1], -m[:, 1, 0], m[:, 0, 0]], axis=1)
+    return (inv / det[:, None]).reshape(-1, 2, 2).astype(m.dtype)
+
+
 def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Inverse compositional Lucas-Kanade of each template under an affine warp
@@ -375,8 +389,7 @@ def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.nda
         # batched matrix products (BLAS), several times faster than einsum here
         b = np.matmul(err[:, None, :], templates.sd)  # (N, 1, 6)
         dp = np.matmul(templates.h_inv, b.transpose(0, 2, 1))[:, :, 0]
-        M = np.linalg.inv(eye + dp[:, :4].reshape(-1, 2, 2))
-        A = A @ M
+        A = A @ _inverse_2x2(eye + dp[:, :4].reshape(-1, 2, 2))
         d = d - (A @ dp[:, 4:, None])[:, :, 0]
     denom = np.maximum(templates.std, 1e-6) ** 2
     zncc = (warped * templates.patch).mean(axis=1) / denom
