@@ -255,3 +255,16 @@ def test_frames_between_keyframes_are_no_unregistered_images_to_warn_about(tmp_p
     assert message.startswith("1 of 3 images were not registered") and "b.png" not in message
     report["unregistered_images"] = ["b.png"]
     assert unregistered_message(report, tmp_path / "register.json") is None
+
+
+def test_a_black_frame_in_a_sequence_has_no_keypoints_and_no_pose(tmp_path, sequence):
+    frames_ = [f.copy() for f in sequence[0][:12]]
+    frames_[11] = np.zeros_like(frames_[11])  # the last frame black: every track ends there
+    write_frames(tmp_path / "frames", frames_)
+    opts = klt_options(write_k(tmp_path / "K.txt"))
+    ws = Workspace(tmp_path / "ws")
+    report = pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))
+    assert read_features(ws.features_path).images["000011.png"].num_keypoints == 0
+    assert report["unregistered_images"] == ["000011.png"]
+    assert report["counts"]["registered"] == 11
+    assert "000011.png" in ws.read_report("bundle_adjust")["not_localized"]

@@ -96,24 +96,27 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-def keyframe_features(keyframe: TrackedFrame, img: np.ndarray, size: float
+def frame_features(tracked: TrackedFrame, img: np.ndarray, size: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A frame's keypoints (N, 4) in COLMAP's convention, RootSIFT (N, 128) at them and
     the colours (N, 3) under them."""
     # On the frame halved, where the keypoint's size is halved too: the same descriptor up
     # to the resampling (as SIFT computes a keypoint of octave 1), at a quarter of the cost
     # (a descriptor's cost grows with its window, ~ size^2).
+    if not len(tracked.xy):  # a frame without a track (black, say): no keypoints
+        return (np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8),
+                np.zeros((0, 3), np.uint8))
     gray = cv2.resize(_gray(img), None, fx=DESCRIPTOR_SCALE, fy=DESCRIPTOR_SCALE,
                       interpolation=cv2.INTER_AREA)
-    scaled = (keyframe.xy + 0.5) * DESCRIPTOR_SCALE - 0.5
+    scaled = (tracked.xy + 0.5) * DESCRIPTOR_SCALE - 0.5
     cv_points = [cv2.KeyPoint(float(x), float(y), size * DESCRIPTOR_SCALE, 0.0)
                  for x, y in scaled]
     kept, desc = cv2.SIFT_create().compute(gray, cv_points)
     if desc is None or len(kept) != len(cv_points):
         raise SfmError(f"SIFT dropped {len(cv_points) - len(kept or ())} tracked keypoints of "
-                       f"frame {keyframe.frame}")
+                       f"frame {tracked.frame}")
     kp = np.zeros((len(cv_points), 4), np.float32)
-    kp[:, :2] = keyframe.xy + 0.5
+    kp[:, :2] = tracked.xy + 0.5
     kp[:, 2] = size / 2.0  # OpenCV's size is the diameter, features.h5 holds sigma
     ix = np.clip(np.floor(kp[:, 0]).astype(np.int64), 0, img.shape[1] - 1)
     iy = np.clip(np.floor(kp[:, 1]).astype(np.int64), 0, img.shape[0] - 1)
@@ -187,7 +190,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             if len(pending) >= 2:
                 with timer("descriptors"):  # the wait for the background thread only
                     pending[-2].result()
-            pending.append(background.submit(keyframe_features, tracked, img,
+            pending.append(background.submit(frame_features, tracked, img,
                                               opts.track.descriptor_size))
             bar.advance()
         with timer("descriptors"):
