@@ -3,17 +3,17 @@ and the keyframes of a sequence chosen by how far the tracked points moved.
 
     tracker = KltTracker(opts.track, camera)           # TrackOptions, the CameraPrior
     for gray in frames:                                # (H, W) uint8, in time order
-        keyframe = tracker.add(gray)                   # Keyframe or None
-        if keyframe is not None:
-            keyframe.track_ids, keyframe.xy             # the tracks it sees, OpenCV pixels
+        frame = tracker.add(gray)                      # a TrackedFrame
+        frame.track_ids, frame.xy, frame.keyframe      # the tracks it sees, OpenCV pixels
 
 Each new frame:
 
 1. Lucas-Kanade from the previous frame (``cv2.calcOpticalFlowPyrLK``, ``flow_levels``
-   pyramid levels) and back; a track survives when both directions converge, it lands in the image
-   and it returns within ``max_fb_error`` px of where it started (the forward-backward check
-   of Kalal et al., which catches the drift onto another corner that a one-way residual
-   misses).
+   pyramid levels), started where the track's last motion would put it (a new track: its
+   grid cell's median motion), and back; a track survives when both directions converge,
+   it lands in the image and it returns within ``max_fb_error`` px of where it started (the
+   forward-backward check of Kalal et al., which catches the drift onto another corner that
+   a one-way residual misses).
 2. The survivors of the frame pair are verified by RANSAC (OpenCV's USAC, seeded by the
    frame's index): E on normalised coordinates when the camera's K is known, else F in
    pixels, threshold ``max_track_error`` px. Outliers end their track.
@@ -21,11 +21,15 @@ Each new frame:
    reaches ``keyframe_parallax`` px (enough baseline to triangulate) or fewer than
    ``keyframe_tracked`` of its tracks survive (the view is changing: the next keyframe
    would share too few tracks with it). The first frame is a keyframe.
-4. New corners where tracks died: ``cv2.goodFeaturesToTrack`` on the whole image (its quality
+4. At a keyframe, each track is aligned to its patch in the keyframe it was anchored in
+   (``align_affine``: inverse compositional Lucas-Kanade under an affine warp), which
+   removes the chain's drift and follows the patches that forward motion enlarges and
+   shears; see ``_align_to_anchors`` for when a track ends or is anchored anew.
+5. New corners where tracks died: ``cv2.goodFeaturesToTrack`` on the whole image (its quality
    level relative to the frame's best corner, so a flat sky gets none), masked by discs of
    ``corner_distance`` around the surviving tracks, then spread over ``grid_cells`` x
    ``grid_cells`` cells: each cell is topped up to its share of ``max_corners``, strongest
-   corners first.
+   corners first. At a keyframe the new tracks are anchored there (their templates).
 
 Positions are OpenCV's pixel coordinates (centre of the top-left pixel at (0, 0)); the stage
 adds 0.5 for COLMAP's convention.
@@ -45,16 +49,18 @@ from .verification import USAC_E, USAC_F, normalized_points
 MIN_RANSAC_POINTS = 8  # fewer survivors of a frame pair are kept unverified
 RANSAC_CONFIDENCE = 0.999
 RANSAC_ITERATIONS = 1000  # frame pairs have few outliers: USAC stops far earlier
-LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001)
+RENEW_MAX_SHIFT = 1.0  # px: a changed patch is anchored anew where chain and alignment agree
 
 
 @dataclass
-class Keyframe:
-    """A keyframe: the index of its frame, and the tracks it sees with their positions."""
+class TrackedFrame:
+    """A frame: its index, the tracks it sees with their positions, whether a keyframe."""
 
     frame: int
     track_ids: np.ndarray  # (N,) int64, increasing
     xy: np.ndarray  # (N, 2) float64, OpenCV pixels
+    keyframe: bool = True
 
 
 @dataclass
@@ -66,6 +72,8 @@ class TrackStats:
     lost_flow: int = 0  # no convergence, or out of the image
     lost_forward_backward: int = 0
     lost_ransac: int = 0
+    lost_anchor: int = 0  # the affine alignment to the anchor keyframe failed
+    renewed: int = 0  # anchored anew in a later keyframe (the patch had changed)
     ransac_pairs: dict[str, int] = field(default_factory=lambda: {"E": 0, "F": 0, "none": 0})
 
 
@@ -77,35 +85,51 @@ class KltTracker:
         self.stats = TrackStats()
         self.ids = np.zeros(0, np.int64)  # the tracks alive, increasing ids
         self.xy = np.zeros((0, 2), np.float32)  # their positions in the last frame
+        self.motion = np.zeros((0, 2), np.float32)  # since the frame before (NaN: new)
+        self.affine = np.zeros((0, 2, 2), np.float32)  # the warp from their anchor
+        # The templates of the anchored tracks, which come first in the arrays above: a track
+        # is anchored at the first keyframe that sees it and new tracks are appended.
+        self.templates = Templates.empty()
         self.next_id = 0
         self.previous: np.ndarray | None = None  # the last frame
-        self.last_keyframe: Keyframe | None = None
+        self.last_keyframe: TrackedFrame | None = None
+
+    @property
+    def anchoring(self) -> bool:
+        return self.opts.anchor_max_shift > 0
 
     # --- the steps ----------------------------------------------------------------------
-    def add(self, gray: np.ndarray) -> Keyframe | None:
-        """Track into the next frame; its keyframe if it is one."""
+    def add(self, gray: np.ndarray) -> TrackedFrame:
+        """Track into the next frame: the tracks it sees (with the corners new in it)."""
         frame = self.stats.frames
         self.stats.frames += 1
         if self.previous is not None and len(self.ids):
             self._follow(self.previous, gray, frame)
         self.previous = gray
         is_keyframe = self.last_keyframe is None or self._needs_keyframe()
+        image = gray.astype(np.float32) if is_keyframe and self.anchoring else None
+        if image is not None:
+            self._align_to_anchors(image)
         self._spawn(gray)
-        if not is_keyframe:
-            return None
-        self.last_keyframe = Keyframe(frame, self.ids.copy(), self.xy.astype(np.float64))
-        return self.last_keyframe
+        tracked = TrackedFrame(frame, self.ids.copy(), self.xy.astype(np.float64), is_keyframe)
+        if is_keyframe:
+            if image is not None:
+                self._anchor_new(image)
+            self.last_keyframe = tracked
+        return tracked
 
     def _follow(self, before: np.ndarray, after: np.ndarray, frame: int) -> None:
         """Lucas-Kanade forward and back, then RANSAC: keep the tracks that pass both."""
         opts = self.opts
         window = (opts.flow_window, opts.flow_window)
-        p0 = self.xy.reshape(-1, 1, 2)
-        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(before, after, p0, None, winSize=window,
-                                              maxLevel=opts.flow_levels, criteria=LK_CRITERIA)
-        back, ok2, _ = cv2.calcOpticalFlowPyrLK(after, before, p1, None, winSize=window,
-                                                maxLevel=opts.flow_levels,
-                                                criteria=LK_CRITERIA)
+        guess = self._predicted_motion()
+        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(
+            before, after, self.xy.reshape(-1, 1, 2), (self.xy + guess).reshape(-1, 1, 2),
+            winSize=window, maxLevel=opts.flow_levels, criteria=LK_CRITERIA,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        back, ok2, _ = cv2.calcOpticalFlowPyrLK(
+            after, before, p1, p1 - guess.reshape(-1, 1, 2), winSize=window,
+            maxLevel=opts.flow_levels, criteria=LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         p1 = p1.reshape(-1, 2)
         h, w = after.shape[:2]
         flowed = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1) \
@@ -119,7 +143,73 @@ class KltTracker:
         inliers = self._verify(self.xy[keep], p1[keep], frame)
         self.stats.lost_ransac += int((~inliers).sum())
         keep = keep[inliers]
-        self.ids, self.xy = self.ids[keep], p1[keep].astype(np.float32)
+        motion = p1[keep] - self.xy[keep]
+        self._keep(keep, p1[keep])
+        self.motion = motion.astype(np.float32)
+
+    def _predicted_motion(self) -> np.ndarray:
+        """Each track's motion into the next frame if its last one repeats (constant image
+        velocity: on a drive the points near the edges move tens of pixels a frame, more
+        than the pyramid reaches from a guess of zero); a new track takes the median
+        motion of the tracks of its grid cell."""
+        motion = self.motion.copy()
+        new = np.isnan(motion[:, 0])
+        if new.any() and (~new).any() and self.previous is not None:
+            h, w = self.previous.shape[:2]
+            cell = self._cells(self.xy, w, h)
+            for c in np.unique(cell[new]):
+                known = ~new & (cell == c)
+                if known.any():
+                    motion[new & (cell == c)] = np.median(motion[known], axis=0)
+        return np.nan_to_num(motion).astype(np.float32)
+
+    def _keep(self, keep: np.ndarray, xy: np.ndarray) -> None:
+        """Only the tracks ``keep`` (increasing indices), now at ``xy``."""
+        self.ids, self.xy = self.ids[keep], xy.astype(np.float32)
+        self.motion, self.affine = self.motion[keep], self.affine[keep]
+        self.templates = self.templates.take(keep[keep < len(self.templates)])
+
+    def _align_to_anchors(self, image: np.ndarray) -> None:
+        """Each anchored track aligned to its patch in its anchor keyframe under an affine
+        warp, from where the frame-to-frame chain put it (Shi and Tomasi's affine
+        monitoring, used to correct): the chain's errors add up along a track, and a
+        translation cannot follow a patch that the forward motion enlarges and shears.
+        A track that lands more than ``anchor_max_shift`` px from the chain, or whose
+        warp degenerates or leaves the image, ends; one whose patch no longer matches
+        (ZNCC below ``anchor_min_zncc``) where chain and alignment agree goes on, anchored
+        anew here."""
+        n = len(self.templates)
+        if not n:
+            return
+        chain = self.xy[:n]
+        A, d, zncc = align_affine(image, self.templates, self.affine[:n], chain)
+        h, w = image.shape[:2]
+        corners = A @ (PATCH_RADIUS * np.array([[-1, 1, -1, 1], [-1, -1, 1, 1]],
+                                               np.float32))[None] + d[:, :, None]
+        det = np.linalg.det(A)
+        shift = np.linalg.norm(d - chain, axis=1)
+        valid = (shift <= self.opts.anchor_max_shift) & np.all(np.isfinite(d), axis=1) \
+            & (det > 0.25) & (det < 4.0) & np.all(corners >= 0, axis=(1, 2)) \
+            & np.all(corners[:, 0] <= w - 1, axis=1) & np.all(corners[:, 1] <= h - 1, axis=1)
+        aligned = valid & (zncc >= self.opts.anchor_min_zncc)
+        renew = valid & ~aligned & (shift <= RENEW_MAX_SHIFT)
+        self.xy[:n][aligned] = d[aligned]
+        self.affine[:n][aligned] = A[aligned]
+        if renew.any():
+            rows = np.flatnonzero(renew)
+            self.affine[rows] = np.eye(2, dtype=np.float32)
+            self.templates.replace(rows, make_templates(image, self.xy[rows]))
+            self.stats.renewed += len(rows)
+        good = np.ones(len(self.ids), bool)
+        good[:n] = aligned | renew
+        self.stats.lost_anchor += int((~good).sum())
+        keep = np.flatnonzero(good)
+        self._keep(keep, self.xy[keep])
+
+    def _anchor_new(self, image: np.ndarray) -> None:
+        """The tracks new since the last keyframe (the last rows) are anchored in this one."""
+        n = len(self.templates)
+        self.templates = self.templates.concat(make_templates(image, self.xy[n:]))
 
     def _verify(self, x0: np.ndarray, x1: np.ndarray, frame: int) -> np.ndarray:
         """The inlier mask of a frame pair's tracks under E (known K) or F."""
@@ -170,10 +260,13 @@ class KltTracker:
         h, w = gray.shape[:2]
         cells = opts.grid_cells
         per_cell = int(np.ceil(opts.max_corners / (cells * cells)))
-        mask = np.full((h, w), 255, np.uint8)
+        # no new corner within corner_distance of a track: its pixel dilated by a disc
         radius = max(1, int(round(opts.corner_distance)))
-        for x, y in self.xy:
-            cv2.circle(mask, (int(round(x)), int(round(y))), radius, 0, -1)
+        occupied = np.zeros((h, w), np.uint8)
+        ix = np.clip(np.round(self.xy).astype(np.int64), 0, [w - 1, h - 1])
+        occupied[ix[:, 1], ix[:, 0]] = 255
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        mask = cv2.bitwise_not(cv2.dilate(occupied, disc))
         found = cv2.goodFeaturesToTrack(gray, maxCorners=4 * (opts.max_corners - len(self.ids)),
                                         qualityLevel=opts.corner_quality,
                                         minDistance=opts.corner_distance, mask=mask,
@@ -194,9 +287,110 @@ class KltTracker:
         self.stats.tracks_started += len(new)
         self.ids = np.concatenate([self.ids, ids])
         self.xy = np.concatenate([self.xy, new]).astype(np.float32)
+        self.motion = np.concatenate([self.motion, np.full((len(new), 2), np.nan, np.float32)])
+        self.affine = np.concatenate([self.affine, np.tile(np.eye(2, dtype=np.float32),
+                                                           (len(new), 1, 1))])
 
     def _cells(self, xy: np.ndarray, w: int, h: int) -> np.ndarray:
         cells = self.opts.grid_cells
         cx = np.clip((xy[:, 0] * cells / w).astype(np.int64), 0, cells - 1)
         cy = np.clip((xy[:, 1] * cells / h).astype(np.int64), 0, cells - 1)
         return cy * cells + cx
+
+
+# --- affine alignment to the anchor keyframe (Shi and Tomasi's monitoring step) ---------------
+PATCH_RADIUS = 6  # templates of 13 x 13 px
+AFFINE_ITERATIONS = 8
+_U = np.stack(np.meshgrid(np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1),
+                          np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1)), -1
+              ).reshape(-1, 2).astype(np.float32)  # (P, 2) template offsets (x, y)
+
+
+@dataclass
+class Templates:
+    """Per track: its zero-mean patch in its anchor keyframe (N, P), the patch's standard
+    deviation, the inverse compositional steepest-descent images (N, P, 6) and inverse
+    Hessians (N, 6, 6)."""
+
+    patch: np.ndarray
+    std: np.ndarray
+    sd: np.ndarray
+    h_inv: np.ndarray
+
+    @staticmethod
+    def empty() -> Templates:
+        p = len(_U)
+        return Templates(np.zeros((0, p), np.float32), np.zeros(0, np.float32),
+                         np.zeros((0, p, 6), np.float32), np.zeros((0, 6, 6), np.float32))
+
+    def __len__(self) -> int:
+        return len(self.std)
+
+    def take(self, keep: np.ndarray) -> Templates:
+        return Templates(self.patch[keep], self.std[keep], self.sd[keep], self.h_inv[keep])
+
+    def replace(self, rows: np.ndarray, other: Templates) -> None:
+        self.patch[rows], self.std[rows] = other.patch, other.std
+        self.sd[rows], self.h_inv[rows] = other.sd, other.h_inv
+
+    def concat(self, other: Templates) -> Templates:
+        return Templates(*(np.concatenate([a, b]) for a, b in
+                           ((self.patch, other.patch), (self.std, other.std),
+                            (self.sd, other.sd), (self.h_inv, other.h_inv))))
+
+
+def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at (N, P) OpenCV pixel coordinates."""
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def make_templates(img: np.ndarray, xy: np.ndarray) -> Templates:
+    """The templates of corners at ``xy`` (N, 2) of a float32 frame."""
+    if not len(xy):
+        return Templates.empty()
+    gx = cv2.Scharr(img, cv2.CV_32F, 1, 0, scale=1 / 32)
+    gy = cv2.Scharr(img, cv2.CV_32F, 0, 1, scale=1 / 32)
+    mx, my = xy[:, :1] + _U[None, :, 0], xy[:, 1:] + _U[None, :, 1]
+    patch, tx, ty = _sample(img, mx, my), _sample(gx, mx, my), _sample(gy, mx, my)
+    u, v = _U[None, :, 0], _U[None, :, 1]
+    sd = np.stack([tx * u, tx * v, ty * u, ty * v, tx, ty], axis=2)
+    sd -= sd.mean(axis=1, keepdims=True)  # the brightness offset is removed from each patch
+    patch = patch - patch.mean(axis=1, keepdims=True)
+    h = np.matmul(sd.transpose(0, 2, 1), sd) + 1e-3 * np.eye(6, dtype=np.float32)
+    return Templates(patch, patch.std(axis=1), sd, np.linalg.inv(h).astype(np.float32))
+
+
+def _inverse_2x2(m: np.ndarray) -> np.ndarray:
+    """Inverses of (N, 2, 2) matrices; a singular one gives a huge warp, which the caller's
+    checks reject (np.linalg.inv would raise for the whole batch)."""
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    det = np.where(np.abs(det) < 1e-9, 1e-9, det)
+    inv = np.stack([m[:, 1, 1], -m[:, 0, 1], -m[:, 1, 0], m[:, 0, 0]], axis=1)
+    return (inv / det[:, None]).reshape(-1, 2, 2).astype(m.dtype)
+
+
+def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse compositional Lucas-Kanade of each template under an affine warp
+    ``x = A u + d`` (brightness offset and gain normalised away): (A, d, zncc) after
+    AFFINE_ITERATIONS steps from the given A (N, 2, 2) and d (N, 2)."""
+    u = _U.T[None]  # (1, 2, P)
+    eye = np.eye(2, dtype=np.float32)
+    for step in range(AFFINE_ITERATIONS + 1):
+        w = A @ u + d[:, :, None]  # (N, 2, P)
+        warped = _sample(img, w[:, 0], w[:, 1])
+        warped -= warped.mean(axis=1, keepdims=True)
+        std = warped.std(axis=1)
+        warped *= (templates.std / np.maximum(std, 1e-6))[:, None]
+        err = warped - templates.patch
+        if step == AFFINE_ITERATIONS:
+            break
+        # batched matrix products (BLAS), several times faster than einsum here
+        b = np.matmul(err[:, None, :], templates.sd)  # (N, 1, 6)
+        dp = np.matmul(templates.h_inv, b.transpose(0, 2, 1))[:, :, 0]
+        A = A @ _inverse_2x2(eye + dp[:, :4].reshape(-1, 2, 2))
+        d = d - (A @ dp[:, 4:, None])[:, :, 0]
+    denom = np.maximum(templates.std, 1e-6) ** 2
+    zncc = (warped * templates.patch).mean(axis=1) / denom
+    return A, d, zncc
