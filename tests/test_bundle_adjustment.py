@@ -479,3 +479,52 @@ def test_intrinsics_std_of_an_unconstrained_parameter_is_huge_or_infinite() -> N
     # The rest is unaffected, but for sigma^2 (two more unknowns in the dof: 0.4 %).
     np.testing.assert_allclose(std[0], determined[0], rtol=1e-2)
     assert np.all(std[3] > 1e6 * np.max(determined[0]))
+
+
+def chain_problem(n_images: int, views_per_point: int, seed: int = 0) -> BAProblem:
+    """Cameras along a line, each point seen by ``views_per_point`` consecutive cameras:
+    the reduced system's image pairs are coupled only near its diagonal (a drive)."""
+    rng = np.random.default_rng(seed)
+    n_points = 10 * n_images
+    first = np.arange(n_points) // 10 - views_per_point // 2
+    obs_point = np.repeat(np.arange(n_points), views_per_point)
+    obs_image = (first[:, None] + np.arange(views_per_point)).ravel()
+    keep = (obs_image >= 0) & (obs_image < n_images)
+    obs_point, obs_image = obs_point[keep], obs_image[keep]
+    centers = np.column_stack([np.arange(n_images) * 0.2, np.zeros(n_images), np.zeros(n_images)])
+    points = np.column_stack([np.arange(n_points) / 10 * 0.2 + rng.uniform(-0.3, 0.3, n_points),
+                              rng.uniform(-1, 1, n_points), rng.uniform(4, 6, n_points)])
+    R = np.tile(np.eye(3), (n_images, 1, 1))
+    t = -centers
+    x_cam = points[obs_point] + t[obs_image]
+    xy = 500 * x_cam[:, :2] / x_cam[:, 2:] + 320 + rng.normal(0, 0.5, (len(obs_point), 2))
+    fixed = np.zeros(n_images, bool)
+    fixed[0] = True
+    return BAProblem(["PINHOLE"], [np.array([500.0, 500.0, 320.0, 320.0])],
+                     np.zeros(n_images, np.int64), R, t + rng.normal(0, 0.01, t.shape),
+                     points + rng.normal(0, 0.01, points.shape), obs_image, obs_point, xy,
+                     fixed, None, [np.zeros(0, np.int64)], fixed_scale_image=1)
+
+
+def test_a_sparsely_coupled_reduced_system_goes_to_superlu_with_the_dense_step(monkeypatch):
+    """Above _SPARSE_SOLVE_MIN_UNKNOWNS, a system whose image pairs are mostly uncoupled is
+    held sparse even below _DENSE_SOLVE_MAX_UNKNOWNS; its step equals the dense one's."""
+    chain = chain_problem(120, 3)
+    lay = ba._build_layout(chain)
+    assert ba._SPARSE_SOLVE_MIN_UNKNOWNS <= lay.num_cols <= ba._DENSE_SOLVE_MAX_UNKNOWNS
+    assert not lay.dense
+    assert ba._build_layout(chain_problem(120, 120)).dense  # every pair coupled: dense
+    assert ba._build_layout(chain_problem(60, 3)).dense      # too few unknowns: dense
+
+    options = BAOptions()
+    lin = ba._linearize(ba._State.of(chain), lay, options)
+    sparse_cams, sparse_points = ba._solve(lin, lay, 1e-4)
+    monkeypatch.setattr(ba, "_SPARSE_SOLVE_MIN_UNKNOWNS", 10**9)
+    dense_lay = ba._build_layout(chain)
+    assert dense_lay.dense
+    dense_lin = ba._linearize(ba._State.of(chain), dense_lay, options)
+    dense_cams, dense_points = ba._solve(dense_lin, dense_lay, 1e-4)
+    np.testing.assert_allclose(sparse_cams, dense_cams, rtol=1e-8,
+                               atol=1e-8 * np.abs(dense_cams).max())
+    np.testing.assert_allclose(sparse_points, dense_points, rtol=1e-8,
+                               atol=1e-8 * np.abs(dense_points).max())
