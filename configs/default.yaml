@@ -72,6 +72,7 @@ mapper:
   local_ba_images: 6  # local bundle adjustment: the new image and N-1 neighbours
   global_ba_growth: 0.1  # global bundle adjustment when the model grew by this
   global_ba_function_tolerance: 1.0e-05  # global bundle adjustments while registering stop when an iteration lowers the cost by less than this fraction (the final adjustment keeps 1e-6)
+  registration_principal_points: true  # choose the prior cameras whose principal point is refined at each global adjustment while registering, by the final adjustment's test (bundle_adjust.principal_point_max_std), not only at the end
   min_model_size: 3  # keep further models with at least this many images
   max_models: 10  # stop seeding new models after this many
 

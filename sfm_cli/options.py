@@ -234,6 +234,10 @@ class MapperOptions:
     global_ba_function_tolerance: float = opt(
         1e-5, "global bundle adjustments while registering stop when an iteration lowers the "
         "cost by less than this fraction (the final adjustment keeps 1e-6)")
+    registration_principal_points: bool = opt(
+        True, "choose the prior cameras whose principal point is refined at each global "
+        "adjustment while registering, by the final adjustment's test "
+        "(bundle_adjust.principal_point_max_std), not only at the end")
     min_model_size: int = opt(3, "keep further models with at least this many images")
     max_models: int = opt(10, "stop seeding new models after this many")
 

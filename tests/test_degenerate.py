@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import copy_workspace
 
 from sfm_cli.errors import SfmError
 from sfm_cli.features.verification import VerifyOptions, verify_pair
@@ -544,7 +545,9 @@ class Registered:
         self.views = principal_point_scene(focal, pp=pp)
         self.ws = write_workspace(root, self.views, camera(1.1 * focal, known=False))
         assert not load_correspondence_graph(self.ws).known_intrinsics[1]
-        opts = options()
+        # The final adjustment's choice is what these fixtures test: the registration leaves
+        # the principal point at the prior.
+        opts = options(registration_principal_points=False)
         self.ctx = StageContext(graphs=GraphCache())  # one graph for every stage run here
         bootstrap.run(self.ws, opts, self.ctx)
         triangulate.run(self.ws, opts, self.ctx)
@@ -586,6 +589,23 @@ def centred_field(tmp_path_factory) -> Registered:
 
 def principal_point(rec) -> np.ndarray:
     return np.asarray(rec.cameras[1].params[1:3], dtype=float)
+
+
+@pytest.mark.parametrize("field, moves", [("wide_field", True), ("centred_field", False),
+                                          ("narrow_field", False)])
+def test_registration_frees_a_determined_principal_point(field, moves, request, tmp_path):
+    """By default the registration's global adjustments apply the final adjustment's test:
+    the wide field's principal point leaves the prior for the truth already in the
+    registered model; a centred or narrow field's stays at the prior."""
+    fixture = request.getfixturevalue(field)
+    ws = Workspace(copy_workspace(fixture.ws.root, tmp_path / "ws"))
+    register.run(ws, options(), StageContext(graphs=GraphCache()))
+    pp = principal_point(read_model(ws.registered_dir(0)))
+    prior = np.array([W / 2, H / 2])
+    if moves:
+        assert np.linalg.norm(pp - PP_TRUE) < 0.25 * np.linalg.norm(PP_TRUE - prior), pp
+    else:
+        np.testing.assert_array_equal(pp, prior)
 
 
 def test_wide_field_principal_point_is_refined(wide_field):

@@ -577,9 +577,14 @@ class IncrementalMapper:
         registering, the adjustment stops at the mapper's looser function tolerance (the
         next one revisits the model); a ``strict`` one (the final adjustment, the initial
         pair's) at GLOBAL_BA_FUNCTION_TOLERANCE."""
-        config = AdjustmentConfig(
-            self._free_for_global(),
-            refine_intrinsics=self.num_registered >= MIN_IMAGES_TO_REFINE_INTRINSICS)
+        refine_intrinsics = self.num_registered >= MIN_IMAGES_TO_REFINE_INTRINSICS
+        # A principal point the data determine is freed as soon as they do: poses registered
+        # under a wrong one are not all set right by the final adjustment (castle-P19 without
+        # K: AUC@3 92.1 when it is freed only at the end, 96.5 when freed while registering).
+        if not strict and refine_intrinsics and self.options.registration_principal_points \
+                and self.ba_options.principal_point_max_std > 0:
+            self.select_principal_points(self.ba_options.principal_point_max_std)
+        config = AdjustmentConfig(self._free_for_global(), refine_intrinsics=refine_intrinsics)
         cameras = np.unique(self.graph.image_camera[self.registered])
         refines = config.refine_intrinsics and any(
             len(self._refined_params(int(c), config)) for c in cameras)
