@@ -43,6 +43,18 @@ def sfm(*args: object, code: int | None = None, env: dict[str, str] | None = Non
     return proc
 
 
+def load_script(name: str) -> Any:
+    """A script of scripts/ imported as a module (registered in sys.modules first: its
+    dataclasses look their module up)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def copy_workspace(src: Path, dst: Path) -> Path:
     """A copy of a workspace to change; copytree's copy2 keeps the timestamps, so the copy is
     as up to date as the original."""

@@ -3,23 +3,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 
 import pytest
-from conftest import ROOT
+from conftest import load_script
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location("bench_scale",
-                                                  ROOT / "scripts" / "bench_scale.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _module()
+bench = load_script("bench_scale")
 EXPONENTS = {"detect": 1.0, "match": 1.1, "register": 1.5, "bundle_adjust": 2.0}
 
 

@@ -5,28 +5,18 @@ graph with known poses, keypoint noise and wrong matches."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import load_script
 
 from sfm_cli.options import Options
 from sfm_cli.sfm import incremental_pipeline
 from sfm_cli.sfm.incremental_mapper import IncrementalMapper, concat_ranges
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
 def bench_mapper():
-    spec = importlib.util.spec_from_file_location("bench_mapper",
-                                                  ROOT / "scripts" / "bench_mapper.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench_mapper")
 
 
 @pytest.fixture(scope="module")

@@ -3,12 +3,9 @@ loop closure, quadratic overlap, auto, WS/pairs.txt and the reuse of WS/retrieva
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import numpy as np
 import pytest
-from conftest import ROOT, sfm
+from conftest import load_script, sfm
 
 from sfm_cli.errors import SfmError
 from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs
@@ -23,12 +20,7 @@ VIEWS = 80
 
 
 def _ring_module():
-    spec = importlib.util.spec_from_file_location("make_plane_views",
-                                                  ROOT / "scripts" / "make_plane_views.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclass looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_plane_views")
 
 
 def _options(**match_options) -> Options:

@@ -4,24 +4,16 @@ reproducible. Small images (320x240) of a 40-view street keep it fast."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import cv2
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import load_script
 
 VIEWS, FAR = 40, 20  # view 20 is across the ring from view 0
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("make_street_views",
-                                                  ROOT / "scripts" / "make_street_views.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_street_views")
 
 
 @pytest.fixture(scope="module")
