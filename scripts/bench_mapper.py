@@ -80,9 +80,10 @@ def street(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return R, t, points
 
 
-def street_graph(n: int, seed: int = 0) -> tuple[CorrespondenceGraph, np.ndarray]:
+def street_graph(n: int, seed: int = 0
+                 ) -> tuple[CorrespondenceGraph, np.ndarray, np.ndarray]:
     """The correspondence graph of ``street(n, seed)`` as detection and verified matching
-    would give it, and the true rotations (n, 3, 3)."""
+    would give it, with the true rotations (n, 3, 3) and camera centres (n, 3)."""
     rng = np.random.default_rng(seed + 1)
     R, t, points = street(n, seed)
     keypoints, point_of_kp = [], []
@@ -125,7 +126,7 @@ def street_graph(n: int, seed: int = 0) -> tuple[CorrespondenceGraph, np.ndarray
         [f"{i:05d}.png" for i in range(n)], np.ones(n, np.int64), keypoints,
         [np.full((len(k), 3), 128, np.uint8) for k in keypoints], {1: camera}, {1: True},
         pairs, tracks, ViewGraphReport(0.0, len(pairs), 1.0, []))
-    return graph, R
+    return graph, R, -np.einsum("nji,nj->ni", R, t)
 
 
 def rotation_errors(R_est: np.ndarray, R_true: np.ndarray, centers_est: np.ndarray,
@@ -159,7 +160,7 @@ def run_mapper(n: int, seed: int = 0) -> dict:
     steps: dict[str, float] = {}
     timed_steps(steps)
     start = time.perf_counter()
-    graph, R_true = street_graph(n, seed)
+    graph, R_true, centers_true = street_graph(n, seed)
     build_s = time.perf_counter() - start
     opts = Options()
     cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -174,7 +175,6 @@ def run_mapper(n: int, seed: int = 0) -> dict:
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     mapper = models.mappers[0]
     reg = np.flatnonzero(mapper.registered)
-    centers_true = -np.einsum("nji,nj->ni", R_true, street(n, seed)[1])
     errors = rotation_errors(mapper.R[reg], R_true[reg], mapper.centers()[reg],
                              centers_true[reg])
     per_image = np.diff(times) if len(times) > 1 else np.zeros(1)

@@ -32,7 +32,7 @@ def test_concat_ranges_is_every_range_in_order():
 
 
 def test_elements_of_images_and_tracks_match_the_full_scans(street):
-    graph, _ = street
+    graph = street[0]
     mapper = IncrementalMapper(graph, Options().mapper, Options().bundle_adjust)
     tr = graph.tracks
     for images in ([0], [7, 3], [23, 0, 12]):
@@ -44,7 +44,7 @@ def test_elements_of_images_and_tracks_match_the_full_scans(street):
 
 
 def test_next_images_are_the_frontier_and_the_street_is_recovered(street, bench_mapper):
-    graph, R_true = street
+    graph, R_true, centers_true = street
     opts = Options()
     mapper = incremental_pipeline.initialize_model(graph, opts).mapper
     incremental_pipeline.triangulate_all(mapper)
@@ -63,9 +63,7 @@ def test_next_images_are_the_frontier_and_the_street_is_recovered(street, bench_
     models = incremental_pipeline.reconstruct_all(mapper, opts)
     model = models.mappers[0]
     assert model.num_registered == graph.num_images
-    t_true = bench_mapper.street(graph.num_images, 3)[1]
-    errors = bench_mapper.rotation_errors(model.R, R_true, model.centers(),
-                                          -np.einsum("nji,nj->ni", R_true, t_true))
+    errors = bench_mapper.rotation_errors(model.R, R_true, model.centers(), centers_true)
     assert np.median(errors) < 0.2 and errors.max() < 1.0
 
 
@@ -75,7 +73,7 @@ def test_global_adjustments_while_registering_stop_at_the_looser_tolerance(stree
     import copy
     from dataclasses import replace
 
-    graph, _ = street
+    graph = street[0]
     opts = Options()
     opts.mapper = replace(opts.mapper, global_ba_function_tolerance=1e-2)
     mapper = incremental_pipeline.initialize_model(graph, opts).mapper

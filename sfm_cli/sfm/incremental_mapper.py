@@ -243,13 +243,15 @@ class IncrementalMapper:
         Xc = np.einsum("mij,mj->mi", self.R[img], self.xyz[tr.elem_track[elems]]) + self.t[img]
         err = np.full(len(elems), np.inf)
         front = Xc[:, 2] > 1e-9
+        # The elements grouped by camera with one sort: with a camera per image, a mask of
+        # every element per camera would cost cameras x elements per call.
         elem_camera = self.elem_camera[elems]
-        # Per camera among these elements only: with a camera per image, a loop over all
-        # cameras would make every call as slow as the model is large.
-        for cid in np.unique(elem_camera):
+        by_camera = np.argsort(elem_camera, kind="stable")
+        cids, starts = np.unique(elem_camera[by_camera], return_index=True)
+        for cid, group in zip(cids, np.split(by_camera, starts[1:])):
             cam = self.cameras[int(cid)]
-            sel = front & (elem_camera == cid)
-            if sel.any():
+            sel = group[front[group]]
+            if len(sel):
                 uv = camera_models.project(cam.model, cam.params, Xc[sel])
                 err[sel] = np.linalg.norm(uv - self.elem_xy[elems[sel]], axis=1)
         return err
