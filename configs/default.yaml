@@ -27,7 +27,9 @@ match:
   quadratic_overlap: false  # sequential pairs: also match each image with the images 2^k after it (k < overlap), as COLMAP's sequential matcher
   loop_closure: false  # sequential pairs: also match every loop_closure_period-th image with its num_neighbors most similar images more than overlap frames away (retrieval)
   loop_closure_period: 10  # sequential pairs with loop_closure: query every N-th image
-  num_neighbors: 20  # retrieval pairs: match each image with its N most similar images; spatial pairs: with its N nearest by GPS
+  num_neighbors: 10  # retrieval pairs: match each image with its N most similar images; spatial pairs: with its N nearest by GPS
+  transitive_rounds: 2  # retrieval pairs: then this many rounds of transitive pairs (images that share a verified partner), each matched before the next is chosen
+  transitive_per_image: 5  # transitive pairs: at most this many new partners per image and round, those with the most verified partners in common first
   exhaustive_max_images: 100  # auto pairs: exhaustive up to this many images, retrieval above
   ratio: 0.8  # Lowe's ratio test threshold
   mutual: true  # keep only mutual nearest neighbours

@@ -116,8 +116,14 @@ class MatchOptions:
         "num_neighbors most similar images more than overlap frames away (retrieval)")
     loop_closure_period: int = opt(10, "sequential pairs with loop_closure: query every N-th image")
     num_neighbors: int = opt(
-        20, "retrieval pairs: match each image with its N most similar images; spatial "
+        10, "retrieval pairs: match each image with its N most similar images; spatial "
         "pairs: with its N nearest by GPS")
+    transitive_rounds: int = opt(
+        2, "retrieval pairs: then this many rounds of transitive pairs (images that share a "
+        "verified partner), each matched before the next is chosen")
+    transitive_per_image: int = opt(
+        5, "transitive pairs: at most this many new partners per image and round, those "
+        "with the most verified partners in common first")
     exhaustive_max_images: int = opt(
         100, "auto pairs: exhaustive up to this many images, retrieval above")
     ratio: float = opt(0.8, "Lowe's ratio test threshold")
@@ -135,9 +141,11 @@ class MatchOptions:
         if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
             raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
         if self.num_neighbors < 1 or self.loop_closure_period < 1 \
-                or self.exhaustive_max_images < 2:
-            raise SfmError("num_neighbors >= 1, loop_closure_period >= 1 and "
-                           "exhaustive_max_images >= 2 are required")
+                or self.exhaustive_max_images < 2 or self.transitive_rounds < 0 \
+                or self.transitive_per_image < 1:
+            raise SfmError("num_neighbors >= 1, loop_closure_period >= 1, "
+                           "exhaustive_max_images >= 2, transitive_rounds >= 0 and "
+                           "transitive_per_image >= 1 are required")
 
 
 @dataclass

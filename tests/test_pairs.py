@@ -8,7 +8,7 @@ import pytest
 from conftest import load_script, sfm
 
 from sfm_cli.errors import SfmError
-from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs
+from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs, transitive_pairs
 from sfm_cli.features.retrieval import GlobalIndex, build_index
 from sfm_cli.io.features import FeatureFile
 from sfm_cli.io.matches import read_matches
@@ -57,7 +57,7 @@ def ring(tmp_path_factory):
 def test_retrieval_finds_the_overlapping_pairs_with_a_few_of_all(ring):
     ws, true = ring["ws"], ring["true"]
     assert len(true) > 2 * VIEWS  # each view overlaps a few others well
-    report = match.run(ws, _options(pairs="retrieval", num_neighbors=6))
+    report = match.run(ws, _options(pairs="retrieval", num_neighbors=6, transitive_rounds=0))
     assert report["pairs"]["mode"] == "retrieval" and report["pairs"]["index"] == "built"
     proposed = {tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()}
     assert len(proposed) == report["counts"]["pairs"]
@@ -67,13 +67,54 @@ def test_retrieval_finds_the_overlapping_pairs_with_a_few_of_all(ring):
     # a rerun reuses the stored global descriptors and proposes the same pairs; the pairs file
     # it wrote, given back as --pairs, reproduces them (every pair then re-used)
     saved = ws.pairs_path.read_text()
-    again = match.run(ws, _options(pairs="retrieval", num_neighbors=6))
+    again = match.run(ws, _options(pairs="retrieval", num_neighbors=6, transitive_rounds=0))
     assert again["pairs"]["index"] == "reused" and ws.pairs_path.read_text() == saved
     copy = ws.root.parent / "pairs-copy.txt"
     copy.write_text(saved)
     from_file = match.run(ws, _options(pairs=str(copy)))
     assert from_file["pairs"]["mode"] == "file" and ws.pairs_path.read_text() == saved
     assert from_file["counts"]["pairs_reused"] == from_file["counts"]["pairs"]
+
+
+def test_transitive_rounds_find_the_pairs_that_retrieval_missed(ring, tmp_path):
+    ws, true = Workspace(tmp_path / "ws"), ring["true"]
+    ws.root.mkdir()
+    (ws.root / "features.h5").symlink_to(ring["ws"].features_path)
+    few = match.run(ws, _options(pairs="retrieval", num_neighbors=3, transitive_rounds=0))
+    first = set(read_matches(ws.matches_path))
+    assert len(first & true) / len(true) < 0.8  # three neighbours miss many true pairs
+    report = match.run(ws, _options(pairs="retrieval", num_neighbors=3, transitive_rounds=2,
+                                    transitive_per_image=3))
+    pairs = [tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()]
+    assert set(pairs) == set(read_matches(ws.matches_path)) and len(pairs) == len(set(pairs))
+    assert report["pairs"]["per_round"][0] == few["counts"]["pairs"]
+    assert len(report["pairs"]["per_round"]) == 3 and sum(report["pairs"]["per_round"]) == \
+        len(pairs) <= len(first) + 2 * 3 * VIEWS
+    assert report["counts"]["pairs_reused"] == len(first)
+    recall = len(set(pairs) & true) / len(true)
+    assert recall >= 0.95, (recall, sorted(true - set(pairs)))
+    # the rounds depend only on the verified pairs before them: a rerun re-uses every pair
+    again = match.run(ws, _options(pairs="retrieval", num_neighbors=3, transitive_rounds=2,
+                                   transitive_per_image=3))
+    assert again["counts"]["pairs_computed"] == 0
+    assert [tuple(line.split()) for line in ws.pairs_path.read_text().splitlines()] == pairs
+
+
+def test_transitive_pairs_rank_the_partners_in_common():
+    # 0-1, 0-2, 1-3, 2-3 verified: 0 and 3 share 1 and 2, so do 1 and 2; 4 shares only 3
+    verified = [(0, 1), (0, 2), (1, 3), (2, 3), (3, 4)]
+    assert transitive_pairs(5, verified, verified, per_image=5) == [(0, 3), (1, 2), (1, 4),
+                                                                    (2, 4)]
+    assert transitive_pairs(5, verified, verified, per_image=1) == [(0, 3), (1, 2), (1, 4)]
+    assert transitive_pairs(5, verified, verified + [(1, 2)], per_image=1) == [(0, 3), (1, 4),
+                                                                              (2, 4)]
+    # two hubs, each with the same six spokes: a spoke keeps its per_image best, the hubs
+    # (six partners in common) each other
+    spokes = [(0, k) for k in range(1, 7)] + [(7, k) for k in range(1, 7)]
+    chosen = transitive_pairs(8, spokes, spokes, per_image=2)
+    assert (0, 7) in chosen and all(a >= 1 and b <= 6 for a, b in set(chosen) - {(0, 7)})
+    assert len(chosen) <= 2 * 8
+    assert transitive_pairs(3, [], [], per_image=5) == []
 
 
 def test_a_damaged_retrieval_file_is_made_again(ring, tmp_path):

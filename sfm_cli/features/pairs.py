@@ -7,7 +7,8 @@
   ``num_neighbors`` most similar images more than ``overlap`` frames away (retrieval), which
   closes a loop when the camera comes back;
 - ``retrieval``: each image with its ``num_neighbors`` most similar images (global descriptors,
-  :mod:`sfm_cli.features.retrieval`), the pairs of both directions merged;
+  :mod:`sfm_cli.features.retrieval`), the pairs of both directions merged; once they are
+  verified, the match stage adds ``transitive_rounds`` rounds of :func:`transitive_pairs`;
 - ``auto``: exhaustive up to ``exhaustive_max_images`` images, retrieval above;
 - otherwise a text file of ``name0 name1`` lines ('#' comments; a name may contain spaces when
   the split is unambiguous), hloc's and COLMAP's format, as `sfm match` writes WS/pairs.txt.
@@ -71,6 +72,38 @@ def _merged(neighbors: np.ndarray, queries: Iterable[int] | None = None) -> list
     pairs = {(min(q, int(j)), max(q, int(j))) for q, row in zip(rows, neighbors)
              for j in row if j >= 0 and j != q}
     return sorted(pairs)
+
+
+def transitive_pairs(num_images: int, verified: Iterable[IndexPair], matched: Iterable[IndexPair],
+                     per_image: int) -> list[IndexPair]:
+    """Pairs (i, j), i < j, not in ``matched``, whose images have a verified partner in common
+    (``verified``: the pairs that passed verification); each image with the ``per_image`` of
+    them with the most partners in common (ties: the lower index), (i, j) and (j, i) merged.
+
+    COLMAP's transitive matcher matches every i-k-j path. In a street or along a road, where
+    look-alike facades rank the true neighbours of an image low in retrieval, that recovers
+    the pairs retrieval missed, but it proposes partners^2 pairs per image: ranked by the
+    partners in common, a budget per image keeps those most likely to overlap."""
+    import scipy.sparse as sp  # imported on use: only retrieval needs it
+
+    edges = np.asarray(list(verified), np.int64).reshape(-1, 2)
+    if per_image < 1 or len(edges) == 0:
+        return []
+    ones = np.ones(len(edges), np.float32)
+    graph = sp.coo_matrix((ones, (edges[:, 0], edges[:, 1])), shape=(num_images,) * 2).tocsr()
+    graph = ((graph + graph.T) > 0).astype(np.float32)
+    common = (graph @ graph).tocoo()  # common[i, j]: the partners i and j share
+    i, j, count = common.row.astype(np.int64), common.col.astype(np.int64), common.data
+    done = np.asarray(list(matched), np.int64).reshape(-1, 2)
+    done_keys = np.concatenate([done[:, 0] * num_images + done[:, 1],
+                                done[:, 1] * num_images + done[:, 0]])
+    keep = (i != j) & ~np.isin(i * num_images + j, done_keys)
+    i, j, count = i[keep], j[keep], count[keep]
+    order = np.lexsort((j, -count, i))  # by image, then the most partners in common first
+    i, j = i[order], j[order]
+    first = np.searchsorted(i, i)  # each row's start: the rank of an entry within its image
+    chosen = (np.arange(len(i)) - first) < per_image
+    return sorted({(int(min(a, b)), int(max(a, b))) for a, b in zip(i[chosen], j[chosen])})
 
 
 def split_pair_line(line: str, index: dict[str, int]) -> Pair | None:

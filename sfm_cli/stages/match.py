@@ -26,6 +26,11 @@ The phases, in order (each a part of the report's ``timings``):
 - write, checkpoint: the pairs, in pair order, written to matches.h5 as they come (bounded
   memory); each computed pair is also kept for the next batch of checkpoints, saved at least
   every CHECKPOINT_SECONDS, at most 5% of the time so far and CHECKPOINT_PAIRS pairs apart.
+- transitive rounds (retrieval only, ``transitive_rounds``): once the selected pairs are
+  verified, the pairs of images with two or more verified partners in common
+  (:func:`sfm_cli.features.pairs.transitive_pairs`) are matched the same way, appended to
+  matches.h5 and WS/pairs.txt, and so on for each round. They depend only on the verified
+  pairs before them, so a rerun or a resumed run chooses the same ones and re-uses them.
 
 Every RANSAC of a pair is seeded from the pair's names (:func:`pair_seed`), so a pair's
 result does not depend on the other pairs, the pair list or the number of jobs.
@@ -58,7 +63,13 @@ import numpy as np
 
 from ..errors import SfmError
 from ..features.matching import BLOCK_ROWS, MATCHER, match_descriptors, normalized_descriptors
-from ..features.pairs import Pair, pair_mode, select_pairs, write_pairs_file
+from ..features.pairs import (
+    Pair,
+    pair_mode,
+    select_pairs,
+    transitive_pairs,
+    write_pairs_file,
+)
 from ..features.retrieval import GlobalIndex, build_index, index_constants
 from ..features.spatial_pairs import spatial_pairs
 from ..features.verification import (
@@ -493,9 +504,68 @@ def _timings(timer: Timer, tally: _Tally) -> dict[str, float]:
 
 
 # --- the stage ----------------------------------------------------------------------------
+@dataclass
+class _Rounds:
+    """The pairs of every round (the selected ones, then each transitive round's) and what
+    was computed, re-used and resumed of them."""
+
+    pairs: list[Pair] = field(default_factory=list)
+    verified: list[Pair] = field(default_factory=list)
+    per_round: list[int] = field(default_factory=list)
+    computed: int = 0
+    reused: int = 0
+    resumed: int = 0
+    jobs: int = 1
+
+
+def _transitive(features: _Features, rounds: _Rounds, mopts: MatchOptions) -> list[Pair]:
+    """The next round's pairs: those the verified pairs so far suggest
+    (:func:`sfm_cli.features.pairs.transitive_pairs`), in the order of the sorted names."""
+    names = sorted(features.names)
+    index = {name: i for i, name in enumerate(names)}
+    found = transitive_pairs(len(names), [(index[a], index[b]) for a, b in rounds.verified],
+                             [(index[a], index[b]) for a, b in rounds.pairs],
+                             mopts.transitive_per_image)
+    return [(names[i], names[j]) for i, j in found]
+
+
+def _all_rounds(ws: Workspace, features: _Features, pairs: list[Pair], num_rounds: int,
+                mopts: MatchOptions, match_opts: dict[str, Any], ctx: StageContext,
+                timer: Timer, tally: _Tally, rounds: _Rounds) -> Iterator[PairMatches]:
+    """Every pair's result: the selected ``pairs``, then up to ``num_rounds`` rounds of
+    transitive pairs, each chosen once the previous round is verified; each round re-uses
+    the pairs of matches.h5 and of the checkpoints whose key is unchanged."""
+    checkpoints = _Checkpoints(ws.match_checkpoint_dir, match_opts, features.features_hash)
+    for number in range(num_rounds + 1):
+        if number:
+            with timer("pairs"):
+                pairs = _transitive(features, rounds, mopts)
+            if not pairs:
+                break
+            log.info("pairs: transitive round %d, %d more", number, len(pairs))
+        rounds.pairs += pairs
+        rounds.per_round.append(len(pairs))
+        with timer("reuse"):
+            plan = _plan(ws, features, pairs, mopts, match_opts)
+        rounds.computed += len(plan.tasks)
+        rounds.resumed += plan.resumed
+        rounds.reused += len(plan.reused) - plan.resumed
+        jobs = resolve_jobs(mopts.jobs, len(plan.tasks)) if ctx.executor is None else \
+            ctx.executor.workers
+        rounds.jobs = max(rounds.jobs, jobs)
+        label = "match" if number == 0 else f"match (transitive {number})"
+        bar = progress_task(ctx.progress, label, len(pairs))
+        with contextlib.closing(_computed(ws.features_path, plan.tasks, jobs, ctx.executor)
+                                ) as computed:
+            for pm in _in_pair_order(pairs, plan, computed, tally, timer, bar, checkpoints):
+                if pm.verified:
+                    rounds.verified.append((pm.name0, pm.name1))
+                yield pm
+
+
 def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> dict[str, Any]:
     """Match the images of ``ws.features_path`` into ``ws.matches_path``: read, pairs, reuse,
-    match and verify, write."""
+    match and verify (then the transitive rounds, for retrieval), write."""
     timer, t_start = Timer(), time.perf_counter()
     mopts = opts.match
     mopts.check()
@@ -505,35 +575,33 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         features = _read_features(ws.features_path)
     with timer("pairs"):
         pairs, pairs_info = _pairs(ws, features, mopts, timer)
-    with timer("reuse"):
-        plan = _plan(ws, features, pairs, mopts, match_opts)
-    num_computed, num_resumed = len(plan.tasks), plan.resumed
-    num_reused = len(plan.reused) - num_resumed
-    jobs = resolve_jobs(mopts.jobs, num_computed) if ctx.executor is None else \
-        ctx.executor.workers
-    tally = _Tally()
-    bar = progress_task(ctx.progress, "match", len(pairs))
-    checkpoints = _Checkpoints(ws.match_checkpoint_dir, match_opts, features.features_hash)
-    with timer("write"), atomic_path(ws.matches_path) as tmp, \
-            contextlib.closing(_computed(ws.features_path, plan.tasks, jobs, ctx.executor)
-                               ) as computed:
-        ordered = _in_pair_order(pairs, plan, computed, tally, timer, bar, checkpoints)
+    num_rounds = mopts.transitive_rounds if pairs_info["mode"] == "retrieval" else 0
+    tally, rounds = _Tally(), _Rounds()
+    with timer("write"), atomic_path(ws.matches_path) as tmp:
+        ordered = _all_rounds(ws, features, pairs, num_rounds, mopts, match_opts, ctx, timer,
+                              tally, rounds)
         written = write_matches(tmp, ordered, match_opts, features.features_hash,
                                 attrs={"pairs_mode": mopts.pairs})
-    with timer("write"):  # matches.h5 is in place: the checkpoints are not needed any more
+    with timer("write"):  # every pair matched: WS/pairs.txt lists them all
+        if len(rounds.per_round) > 1:
+            with atomic_path(ws.pairs_path) as tmp:
+                write_pairs_file(tmp, rounds.pairs)
+        # matches.h5 is in place: the checkpoints are not needed any more
         remove_checkpoints(ws.match_checkpoint_dir)
+    n = len(features.names)
+    pairs_info["per_round"] = rounds.per_round
+    pairs_info["fraction_of_all"] = len(rounds.pairs) / (n * (n - 1) // 2)
     report = {
         "matches_path": str(ws.matches_path),
         "features_hash": features.features_hash,
-        "jobs": jobs,
+        "jobs": rounds.jobs,
         "executor": "local" if ctx.executor is None else "dask",
         "pairs": pairs_info,
         "options": opts.as_dict(("match",)),
         "verification": {**ESTIMATORS, "max_h_inlier_ratio": MAX_H_INLIER_RATIO,
                          "max_ransac_iterations": MAX_RANSAC_ITERATIONS,
                          "max_depth_baselines": MAX_DEPTH_BASELINES},
-        "counts": _counts(len(features.names), written, num_computed, num_reused, num_resumed,
-                          tally),
+        "counts": _counts(n, written, rounds.computed, rounds.reused, rounds.resumed, tally),
         "timings": _timings(timer, tally),
         "timings_nested": timer.nested,
         "seconds_total": time.perf_counter() - t_start,
