@@ -84,6 +84,7 @@ _SPARSE_SOLVE_MIN_UNKNOWNS = 600
 _SPARSE_SOLVE_MAX_FILL = 0.15
 # B B^T's co-visible observation pairs are gathered this many at a time (18 doubles each
 # side per pair at most): the memory stays bounded when tracks are long.
+_OBSERVATIONS_PER_CHUNK = 1 << 16  # of the coupling blocks E computed at once
 _PAIRS_PER_CHUNK = 200_000
 
 
@@ -585,17 +586,21 @@ def _coupling_blocks(lin: _Linearization, lay: _Layout, L: np.ndarray) -> np.nda
     """E (M, 3, W): per observation its block of B^T, rows the point's 3 coordinates (after
     L), columns the image's unknowns (``image_cols``); zero for fixed points."""
     m, width = len(lay.obs_image), lay.width
-    L_obs = L[:, lay.obs_free_point]
-    # Row k of J_p L is (L^T (row k of J_p)^T)^T: (3, M) per pixel coordinate k. The products
-    # run over contiguous (3, W, M) rows; one strided copy then makes each E_o contiguous.
-    E_t = lay.work("E_t", (3, width, m))
-    product = lay.work("E_product", (3, width, m))
-    for k in range(2):
-        J_points_L = _times_upper(L_obs, lin.J_points[k], transpose=True)
-        np.multiply(lin.J_cams[k][None], J_points_L[:, None], out=E_t if k == 0 else product)
-    E_t += product
     E = lay.work("E", (m, 3, width))
-    E[...] = E_t.transpose(2, 0, 1)
+    # Row k of J_p L is (L^T (row k of J_p)^T)^T: (3, M) per pixel coordinate k. The products
+    # run over contiguous (3, W, chunk) rows; one strided copy then makes each E_o contiguous.
+    # By chunks of observations: two (3, W, M) temporaries would double E's memory.
+    chunk = max(1, min(m, _OBSERVATIONS_PER_CHUNK))
+    E_t, product = lay.work("E_t", (3, width, chunk)), lay.work("E_product", (3, width, chunk))
+    for start in range(0, m, chunk):
+        obs = slice(start, min(start + chunk, m))
+        n = obs.stop - start
+        L_obs = L[:, lay.obs_free_point[obs]]
+        for k, out in enumerate((E_t[:, :, :n], product[:, :, :n])):
+            J_points_L = _times_upper(L_obs, lin.J_points[k][:, obs], transpose=True)
+            np.multiply(lin.J_cams[k][None, :, obs], J_points_L[:, None], out=out)
+        E_t[:, :, :n] += product[:, :, :n]
+        E[obs] = E_t[:, :, :n].transpose(2, 0, 1)
     return E
 
 
