@@ -84,8 +84,8 @@ _SPARSE_SOLVE_MIN_UNKNOWNS = 600
 _SPARSE_SOLVE_MAX_FILL = 0.15
 # B B^T's co-visible observation pairs are gathered this many at a time (18 doubles each
 # side per pair at most): the memory stays bounded when tracks are long.
-_OBSERVATIONS_PER_CHUNK = 1 << 16  # of the coupling blocks E computed at once
 _PAIRS_PER_CHUNK = 200_000
+_OBSERVATIONS_PER_CHUNK = 1 << 16  # of the coupling blocks E computed at once
 
 
 def _sparse():

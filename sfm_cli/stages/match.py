@@ -27,8 +27,8 @@ The phases, in order (each a part of the report's ``timings``):
   memory); each computed pair is also kept for the next batch of checkpoints, saved at least
   every CHECKPOINT_SECONDS, at most 5% of the time so far and CHECKPOINT_PAIRS pairs apart.
 - transitive rounds (retrieval only, ``transitive_rounds``): once the selected pairs are
-  verified, the pairs of images with two or more verified partners in common
-  (:func:`sfm_cli.features.pairs.transitive_pairs`) are matched the same way, appended to
+  verified, the pairs of images with a verified partner in common, the most shared first
+  (:func:`sfm_cli.features.pairs.transitive_pairs`), are matched the same way, appended to
   matches.h5 and WS/pairs.txt, and so on for each round. They depend only on the verified
   pairs before them, so a rerun or a resumed run chooses the same ones and re-uses them.
 
