@@ -108,7 +108,7 @@ def load_correspondence_graph(ws: Workspace, cache: GraphCache | None = None,
 
 def _read_correspondence_graph(ws: Workspace, max_rotation_error: float
                                ) -> CorrespondenceGraph:
-    features = read_features(ws.features_path)
+    features = read_features(ws.features_path, descriptors=False)  # the graph needs none
     matches = read_matches(ws.matches_path)
     names = sorted(features.images)
     index = {name: i for i, name in enumerate(names)}
