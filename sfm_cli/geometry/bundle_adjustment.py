@@ -351,7 +351,8 @@ def _build_layout(problem: BAProblem) -> _Layout:
         obs_xy=np.ascontiguousarray(np.asarray(problem.obs_xy, dtype=np.float64)[order].T),
         model_groups=_model_groups(list(problem.camera_models), obs_camera),
         image_start=image_start, num_cols=num_cols, pose_cols=pose_cols, intr_cols=intr_cols,
-        refine_index=refine_index, image_cols=image_cols, obs_cols=image_cols[obs_image],
+        refine_index=refine_index, image_cols=image_cols,
+        obs_cols=image_cols[obs_image].astype(np.int32),  # (M, W): half the memory of int64
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
         fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
         pair_first=pair_first, pair_second=pair_second, group_start=group_start,
@@ -647,6 +648,7 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     # B (L^T g_p): per observation E_o^T h_p, summed into the image's columns.
     E_h = np.einsum("obw,bo->ow", E, h[:, lay.obs_free_point])
     B_h = np.bincount(lay.obs_cols.ravel(), E_h.ravel(), minlength=n_cols + 1)[:-1]
+    del E_h  # (M, W): not to be alive beside the products below, the step's memory peak
     rhs = B_h - lin.g_cams
     blocks = _coupling_product(E, lay).ravel()
     U = lin.U
