@@ -117,6 +117,23 @@ def test_transitive_pairs_rank_the_partners_in_common():
     assert transitive_pairs(3, [], [], per_image=5) == []
 
 
+def test_query_expansion_only_without_transitive_rounds():
+    # q at 0 deg; a, b, c on one side of it (-10, -11, -12), d on the other (+10.5) with e, f,
+    # g beyond it (19-20): q's plain ranking is a, d, b; expanded by its three best (a, b, c),
+    # q's query turns away from d, and d's (by e, f, g) away from q
+    angles = np.radians([0.0, -10.0, -11.0, -12.0, 10.5, 19.0, 19.5, 20.0, 90.0])
+    vectors = np.column_stack([np.cos(angles), np.sin(angles)]).astype(np.float32)
+    names = ["0q", "1a", "2b", "3c", "4d", "5e", "6f", "7g", "8far"]  # sorted, as features.h5
+    index = GlobalIndex(names, np.zeros((1, 2), np.float32), vectors)
+    assert index.neighbors(3, queries=[0], expand=False)[0].tolist() == [1, 4, 2]
+    assert index.neighbors(3, queries=[0])[0].tolist() == [1, 2, 3]
+    with_rounds = select_pairs(names, MatchOptions(pairs="retrieval", num_neighbors=3),
+                               index=lambda: index)
+    without = select_pairs(names, MatchOptions(pairs="retrieval", num_neighbors=3,
+                                               transitive_rounds=0), index=lambda: index)
+    assert ("0q", "4d") in with_rounds and ("0q", "4d") not in without
+
+
 def test_a_damaged_retrieval_file_is_made_again(ring, tmp_path):
     ws = Workspace(tmp_path / "ws")
     ws.root.mkdir()

@@ -51,9 +51,11 @@ def sequential_pairs(n: int, overlap: int, quadratic: bool = False) -> list[Inde
     return sorted(pairs)
 
 
-def retrieval_pairs(index: GlobalIndex, num_neighbors: int) -> list[IndexPair]:
-    """Each image with its ``num_neighbors`` most similar ones, (i, j) and (j, i) merged."""
-    return _merged(index.neighbors(num_neighbors))
+def retrieval_pairs(index: GlobalIndex, num_neighbors: int, expand: bool = True
+                    ) -> list[IndexPair]:
+    """Each image with its ``num_neighbors`` most similar ones, (i, j) and (j, i) merged; with
+    ``expand``, by query expansion (:meth:`GlobalIndex.neighbors`)."""
+    return _merged(index.neighbors(num_neighbors, expand=expand))
 
 
 def loop_closure_pairs(index: GlobalIndex, num_neighbors: int, period: int, overlap: int
@@ -185,7 +187,9 @@ def select_pairs(names: list[str], opts: MatchOptions,
             if gi.names != names:
                 raise ValueError("the global descriptors are not of these images")
         if mode == "retrieval":
-            found = retrieval_pairs(gi, opts.num_neighbors)
+            # The transitive rounds find what query expansion would, without turning a
+            # query away from one side of it (docs/DECISIONS.md): expansion only without them.
+            found = retrieval_pairs(gi, opts.num_neighbors, expand=opts.transitive_rounds == 0)
         else:
             found = sequential_pairs(len(names), opts.overlap, opts.quadratic_overlap)
             if gi is not None:

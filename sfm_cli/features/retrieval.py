@@ -12,10 +12,11 @@ Arandjelovic and Zisserman, CVPR 2013: no single burst of repeated texture domin
 whole vector L2-normalised, so that an inner product is a cosine. The vocabulary is learnt by
 k-means (faiss, seeded, so a run is reproducible) on a sample of the images' own descriptors:
 no training data ships with the package, and the words fit the scene at hand. Neighbours are an
-exact inner-product search (faiss ``IndexFlatIP``), refined by average query expansion (Chum et
-al., ICCV 2007): each image's vector is averaged with those of its best neighbours and the
-search is run again, which finds the images that share the view of its neighbours but less of
-its own.
+exact inner-product search (faiss ``IndexFlatIP``), optionally refined by average query
+expansion (Chum et al., ICCV 2007): each image's vector is averaged with those of its best
+neighbours and the search is run again, which finds the images that share the view of its
+neighbours but less of its own. Retrieval pairs followed by transitive rounds (the default)
+search without it: the rounds find those images from verified pairs.
 docs/DECISIONS.md has the measurements behind the constants.
 """
 
@@ -53,14 +54,18 @@ class GlobalIndex:
                                # descriptors)
 
     def neighbors(self, k: int, queries: Sequence[int] | None = None,
-                  exclude: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
+                  exclude: Sequence[tuple[int, int]] | None = None,
+                  expand: bool = True) -> np.ndarray:
         """The ``k`` most similar rows of each query row (all rows by default), best first,
         the query itself left out; with ``exclude``, query q does not look at the rows
         ``exclude[q][0] <= row < exclude[q][1]``. -1 where fewer than ``k`` rows qualify.
 
-        Average query expansion: the first search (over all rows) finds the query's
-        ``QUERY_EXPANSION`` best rows, the query's vector is averaged with theirs, and the
-        second search, with the expanded vector, gives the neighbours."""
+        With ``expand``, average query expansion: the first search (over all rows) finds the
+        query's ``QUERY_EXPANSION`` best rows, the query's vector is averaged with theirs, and
+        the second search, with the expanded vector, gives the neighbours. It finds more of
+        the images that share the view of the query's neighbours, but where the query's best
+        rows all lie on one side of it (the last frame before the street turns), the
+        expanded query turns away from the other side."""
         import faiss  # imported on use: only retrieval needs it
 
         rows = np.arange(len(self.names)) if queries is None else np.asarray(queries, int)
@@ -69,9 +74,11 @@ class GlobalIndex:
         with _one_thread():
             index = faiss.IndexFlatIP(self.vectors.shape[1])
             index.add(np.ascontiguousarray(self.vectors, np.float32))
-            first = _search(index, self.vectors[rows], rows, QUERY_EXPANSION)
-            expanded = _expanded(self.vectors, rows, first)
-            return _search(index, expanded, rows, k, exclude)
+            vectors = self.vectors[rows]
+            if expand:
+                first = _search(index, vectors, rows, QUERY_EXPANSION)
+                vectors = _expanded(self.vectors, rows, first)
+            return _search(index, vectors, rows, k, exclude)
 
 
 def _search(index: Any, queries: np.ndarray, rows: np.ndarray, k: int,
