@@ -182,12 +182,24 @@ def accuracy(model: Path, gt: Path) -> dict[str, Any]:
             "auc": {str(k): v for k, v in ev["auc"].items()}, "points": rec.num_points}
 
 
-def run_ours(entry: dict[str, Any], ws: Path, timeout: float) -> dict[str, Any]:
+def _run_sfm(command: str, entry: dict[str, Any], ws: Path, extra: list[str],
+             timeout: float) -> dict[str, Any]:
+    """`sfm COMMAND` (run or reference) on the set's images in a fresh workspace ``ws``."""
     if ws.exists():
         shutil.rmtree(ws)
-    cmd = [sys.executable, "-m", "sfm_cli", "run", str(entry["images"]), "-w", str(ws),
-           *entry["camera"], "--camera-model", "PINHOLE", "--pairs", entry["pairs"], "-q"]
-    result = run_measured(cmd, timeout)
+    cmd = [sys.executable, "-m", "sfm_cli", command, str(entry["images"]), "-w", str(ws),
+           *entry["camera"], "--camera-model", "PINHOLE", *extra, "-q"]
+    return run_measured(cmd, timeout)
+
+
+def _add_accuracy(result: dict[str, Any], model: Path, entry: dict[str, Any]) -> dict[str, Any]:
+    if "error" not in result and model.is_dir():
+        result["accuracy"] = accuracy(model, Path(entry["gt"]))
+    return result
+
+
+def run_ours(entry: dict[str, Any], ws: Path, timeout: float) -> dict[str, Any]:
+    result = _run_sfm("run", entry, ws, ["--pairs", entry["pairs"]], timeout)
     run = _report(ws, "run")
     result["stages"] = {s: sum(_report(ws, s).get("timings", {}).values()) for s in STAGES
                         if _report(ws, s)}
@@ -197,25 +209,17 @@ def run_ours(entry: dict[str, Any], ws: Path, timeout: float) -> dict[str, Any]:
                        "count": match.get("counts", {}).get("pairs"),
                        "verified": match.get("counts", {}).get("verified_pairs")}
     result["models"] = len(_report(ws, "bundle_adjust").get("models", []))
-    if "error" not in result and (ws / "sparse" / "0").is_dir():
-        result["accuracy"] = accuracy(ws / "sparse" / "0", Path(entry["gt"]))
-    return result
+    return _add_accuracy(result, ws / "sparse" / "0", entry)
 
 
 def run_pycolmap(entry: dict[str, Any], ws: Path, timeout: float) -> dict[str, Any]:
-    if ws.exists():
-        shutil.rmtree(ws)
-    cmd = [sys.executable, "-m", "sfm_cli", "reference", str(entry["images"]), "-w", str(ws),
-           *entry["camera"], "--camera-model", "PINHOLE", "-q"]
-    result = run_measured(cmd, timeout)
+    result = _run_sfm("reference", entry, ws, [], timeout)
     report = _report(ws, "reference")
     result["stages"] = report.get("timings", {})
     result["stages_cpu"] = report.get("cpu_seconds", {})
     if report.get("failed"):
         result.setdefault("error", report.get("message", "failed")[:300])
-    if "error" not in result and (ws / "reference" / "sparse" / "0").is_dir():
-        result["accuracy"] = accuracy(ws / "reference" / "sparse" / "0", Path(entry["gt"]))
-    return result
+    return _add_accuracy(result, ws / "reference" / "sparse" / "0", entry)
 
 
 def cached_run(work: Path, name: str, system: str, run: Any) -> dict[str, Any]:
