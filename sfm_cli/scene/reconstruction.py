@@ -18,6 +18,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def index_groups(keys: np.ndarray) -> dict[int, np.ndarray]:
+    """Per distinct key, the indices of its entries in increasing order: one sort for a loop
+    over the keys (a mask of every entry per key would grow as keys x entries)."""
+    keys = np.asarray(keys)
+    order = np.argsort(keys, kind="stable")
+    ids, starts = np.unique(keys[order], return_index=True)
+    return dict(zip(ids.tolist(), np.split(order, starts[1:])))
+
+
 @dataclass
 class Camera:
     """Intrinsics of one physical camera, in COLMAP's model names and parameter order."""
@@ -118,11 +127,8 @@ class Reconstruction:
         self.obs_keypoint = self.obs_keypoint[obs_keep]
 
     def observations_by_image(self) -> dict[int, np.ndarray]:
-        """Per image id, the indices of its observations: one sort for a loop over the images
-        (a scan of every observation per image would grow as images x observations)."""
-        order = np.argsort(self.obs_image, kind="stable")
-        ids, starts = np.unique(self.obs_image[order], return_index=True)
-        return dict(zip(ids.tolist(), np.split(order, starts[1:])))
+        """Per image id, the indices of its observations (see :func:`index_groups`)."""
+        return index_groups(self.obs_image)
 
     def point3d_ids_of(self, image_id: int, obs: np.ndarray | None = None) -> np.ndarray:
         """Per keypoint of the image, the id of the 3D point it observes, or -1; ``obs``: the

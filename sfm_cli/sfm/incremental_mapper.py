@@ -47,7 +47,7 @@ from ..geometry.triangulation import (
 from ..geometry.two_view import estimate_essential, pose_from_essential, prefer_homography_pose
 from ..options import BundleAdjustOptions, MapperOptions
 from ..scene.correspondence_graph import CorrespondenceGraph
-from ..scene.reconstruction import Camera, Image, Reconstruction
+from ..scene.reconstruction import Camera, Image, Reconstruction, index_groups
 
 # A local adjustment only polishes a neighbourhood that the next global one revisits; as in
 # COLMAP, a few iterations give most of its benefit (measured in docs/DECISIONS.md).
@@ -173,9 +173,7 @@ class IncrementalMapper:
             sel = self.elems_of_images(i)
             self.elem_xy[sel] = graph.keypoints[i][tr.elem_kp[sel]]
         self.elem_camera = graph.image_camera[tr.elem_image]
-        by_camera = np.argsort(self.elem_camera, kind="stable")
-        bounds = np.searchsorted(self.elem_camera[by_camera], sorted(self.cameras), "right")
-        self.camera_elems = dict(zip(sorted(self.cameras), np.split(by_camera, bounds[:-1])))
+        self.camera_elems = index_groups(self.elem_camera)  # a camera without any: absent
         # The images each image shares a verified pair with (find_next_images' frontier).
         ij = np.array([p.images for p in graph.pairs], np.int64).reshape(-1, 2)
         ends = np.r_[ij, ij[:, ::-1]]
@@ -200,7 +198,7 @@ class IncrementalMapper:
             self.elem_y = np.zeros_like(self.elem_xy)
         for cid in self.cameras if cameras is None else cameras:
             cam = self.cameras[cid]
-            sel = self.camera_elems[cid]
+            sel = self.camera_elems.get(cid, ())
             if len(sel):
                 self.elem_y[sel] = camera_models.pixel_to_normalized(
                     cam.model, cam.params, self.elem_xy[sel])
@@ -243,13 +241,10 @@ class IncrementalMapper:
         Xc = np.einsum("mij,mj->mi", self.R[img], self.xyz[tr.elem_track[elems]]) + self.t[img]
         err = np.full(len(elems), np.inf)
         front = Xc[:, 2] > 1e-9
-        # The elements grouped by camera with one sort: with a camera per image, a mask of
-        # every element per camera would cost cameras x elements per call.
-        elem_camera = self.elem_camera[elems]
-        by_camera = np.argsort(elem_camera, kind="stable")
-        cids, starts = np.unique(elem_camera[by_camera], return_index=True)
-        for cid, group in zip(cids, np.split(by_camera, starts[1:])):
-            cam = self.cameras[int(cid)]
+        # Grouped by camera with one sort: with a camera per image, a mask of every element
+        # per camera would cost cameras x elements per call.
+        for cid, group in index_groups(self.elem_camera[elems]).items():
+            cam = self.cameras[cid]
             sel = group[front[group]]
             if len(sel):
                 uv = camera_models.project(cam.model, cam.params, Xc[sel])
@@ -820,11 +815,7 @@ class IncrementalMapper:
         n = len(track_ids)
         counts = np.bincount(obs_point, minlength=n)
         colors = np.zeros((len(obs), 3))
-        obs_image = tr.elem_image[obs]
-        by_image = np.argsort(obs_image, kind="stable")
-        starts = np.searchsorted(obs_image[by_image], np.arange(self.graph.num_images + 1))
-        for i in np.unique(obs_image):
-            sel = by_image[starts[i]:starts[i + 1]]
+        for i, sel in index_groups(tr.elem_image[obs]).items():
             colors[sel] = self.graph.colors[i][tr.elem_kp[obs[sel]]]
         rgb = np.stack([np.bincount(obs_point, weights=colors[:, k], minlength=n)
                         for k in range(3)], axis=1) / np.maximum(counts, 1)[:, None]
