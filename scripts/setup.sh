@@ -21,3 +21,6 @@ fi
 # An editable install leaves our own modules uncompiled, and where PYTHONDONTWRITEBYTECODE is
 # set every `sfm` command would compile them again (~0.1 s of each start-up).
 .venv/bin/python -m compileall -q sfm_cli
+# Bundle adjustment's compiled loops (numba), cached beside their module: compiled here once,
+# not by the first reconstruction.
+.venv/bin/python -c "from sfm_cli.geometry import ba_kernels; ba_kernels.compile_all()"

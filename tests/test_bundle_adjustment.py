@@ -306,15 +306,13 @@ def numeric_normal_equations(problem: BAProblem, options: BAOptions):
     return J.T @ J, J.T @ (r * weight).T.ravel(), lay, state
 
 
-@pytest.mark.parametrize("path", ["dense", "sparse", "chunked"])
+@pytest.mark.parametrize("path", ["dense", "sparse"])
 @pytest.mark.parametrize("loss", ["trivial", "cauchy", "soft_l1"])
 def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
                                                       loss: str) -> None:
     dense = path != "sparse"
     if not dense:  # the path of many unknowns: sparse S and SuperLU
         monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
-    if path == "chunked":  # co-visible pairs gathered a few groups at a time
-        monkeypatch.setattr(ba, "_PAIRS_PER_CHUNK", 3)
     problem = small_mixed_problem()
     options = BAOptions(loss=loss, loss_scale=2.0)
     H, g, lay, state = numeric_normal_equations(problem, options)
@@ -528,3 +526,39 @@ def test_a_sparsely_coupled_reduced_system_goes_to_superlu_with_the_dense_step(m
                                atol=1e-8 * np.abs(dense_cams).max())
     np.testing.assert_allclose(sparse_points, dense_points, rtol=1e-8,
                                atol=1e-8 * np.abs(dense_points).max())
+
+
+# --- the compiled kernels ----------------------------------------------------------------------
+
+def test_kernels_compile_once_for_every_kind_of_problem(monkeypatch) -> None:
+    """compile_all (what setup runs) gives each kernel the argument types of every
+    adjustment: dense and sparse, held points and intrinsics add no compilation."""
+    from sfm_cli.geometry import ba_kernels
+
+    ba_kernels.compile_all()
+    kernels = [getattr(ba_kernels, name) for name in dir(ba_kernels)
+               if name.startswith("_") and hasattr(getattr(ba_kernels, name), "signatures")]
+    assert len(kernels) == 5
+    before = {k.py_func.__name__: list(k.signatures) for k in kernels}
+    assert all(len(s) == 1 for s in before.values())
+    bundle_adjust(small_mixed_problem(), BAOptions(max_iterations=3))
+    monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
+    bundle_adjust(small_mixed_problem(seed=1), BAOptions(max_iterations=3))
+    assert {k.py_func.__name__: list(k.signatures) for k in kernels} == before
+
+
+def test_adjustment_does_not_depend_on_the_number_of_threads() -> None:
+    import numba
+
+    results = []
+    for threads in (1, numba.config.NUMBA_NUM_THREADS):
+        numba.set_num_threads(threads)
+        try:
+            problem = small_mixed_problem(seed=2)
+            summary = bundle_adjust(problem, BAOptions(max_iterations=10))
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        results.append((summary.final_cost, problem.R.copy(), problem.points.copy()))
+    assert results[0][0] == results[1][0]
+    np.testing.assert_array_equal(results[0][1], results[1][1])
+    np.testing.assert_array_equal(results[0][2], results[1][2])

@@ -55,6 +55,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import camera_models
+from .ba_kernels import (
+    camera_points,
+    coupling,
+    coupling_times_cameras,
+    coupling_times_points,
+    normal_blocks,
+)
 from .rotation import angle_axis_to_rotmat
 
 if TYPE_CHECKING:
@@ -82,10 +89,6 @@ _MIN_RELATIVE_DECREASE = 1e-3
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
 _SPARSE_SOLVE_MIN_UNKNOWNS = 600
 _SPARSE_SOLVE_MAX_FILL = 0.15
-# B B^T's co-visible observation pairs are gathered this many at a time (18 doubles each
-# side per pair at most): the memory stays bounded when tracks are long.
-_PAIRS_PER_CHUNK = 200_000
-_OBSERVATIONS_PER_CHUNK = 1 << 16  # of the coupling blocks E computed at once
 
 
 def _sparse():
@@ -193,7 +196,6 @@ class _Layout:
     obs_cols: np.ndarray  # (M, 6 + Kr): image_cols of each observation's image
     free_point_ids: np.ndarray  # (Pf,) point index of each free point
     obs_free_point: np.ndarray  # (M,) free point of each observation, Pf for fixed ones
-    fixed_point_obs: np.ndarray | None  # (M,) bool, None when every point is free
     # B B^T's structure. Pairs (first, second) of observations of one free point, first
     # before second, sorted by (first's image, second's image): a run of pairs with the same
     # two images is a group, whose products sum into one block of B B^T.
@@ -329,7 +331,6 @@ def _build_layout(problem: BAProblem) -> _Layout:
     n_free = len(free_point_ids)
     point_index = np.where(free, np.cumsum(free) - 1, n_free)
     obs_free_point = point_index[obs_point]
-    fixed_point_obs = obs_free_point == n_free
 
     image_cols = np.concatenate([pose_cols, intr_cols[image_camera]], axis=1)
     image_start = np.searchsorted(obs_image, np.arange(n_images + 1))
@@ -354,7 +355,6 @@ def _build_layout(problem: BAProblem) -> _Layout:
         refine_index=refine_index, image_cols=image_cols,
         obs_cols=image_cols[obs_image].astype(np.int32),  # (M, W): half the memory of int64
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
-        fixed_point_obs=fixed_point_obs if fixed_point_obs.any() else None,
         pair_first=pair_first, pair_second=pair_second, group_start=group_start,
         block_index=block_index, dense=dense)
 
@@ -407,12 +407,10 @@ def _image_slices(lay: _Layout):
 
 
 def _camera_points(state: _State, lay: _Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Per observation R X (3, M) and R X + t (3, M): one 3 x m product per image."""
-    X = state.points.T[:, lay.obs_point]
-    RX = np.empty_like(X)
-    for i, obs in _image_slices(lay):
-        RX[:, obs] = state.R[i] @ X[:, obs]
-    return RX, RX + state.t.T[:, lay.obs_image]
+    """Per observation R X (3, M) and R X + t (3, M), in work arrays (the next call's)."""
+    m = len(lay.obs_image)
+    return camera_points(state.R, state.t, state.points, lay.obs_point, lay.image_start,
+                         lay.work("RX", (3, m)), lay.work("x_cam", (3, m)))
 
 
 def _group_params(state: _State, lay: _Layout, model: str, idx, single: int) -> np.ndarray:
@@ -467,7 +465,6 @@ class _Linearization:
                          np.max(np.abs(self.g_points), initial=0.0)))
 
 
-_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3x3 as 6 entries
 
 
 def _fill_camera_jacobians(J_cams: np.ndarray, state: _State, lay: _Layout,
@@ -496,12 +493,6 @@ def _fill_camera_jacobians(J_cams: np.ndarray, state: _State, lay: _Layout,
     return xy
 
 
-def _per_point_sums(values: np.ndarray, lay: _Layout) -> np.ndarray:
-    """Rows (n, M) summed per free point (and the dummy): (n, Pf + 1)."""
-    n = lay.num_free_points + 1
-    return np.stack([np.bincount(lay.obs_free_point, row, minlength=n) for row in values])
-
-
 def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearization:
     RX, x_cam = _camera_points(state, lay)
     behind = _clamp_depth(x_cam)
@@ -513,24 +504,13 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
     r *= weight
     weight[behind] = 0.0  # behind the camera the derivative means nothing
     J_cams[:, 3:] *= weight
-    # x_cam = exp([dw]x) R X + t: d x_cam / d dw = -[R X]x, so a row j maps to (R X) x j.
-    for k in range(2):  # over the pixel's coordinates
-        j0, j1, j2 = J_cams[k, 3], J_cams[k, 4], J_cams[k, 5]
-        J_cams[k, 0] = RX[1] * j2 - RX[2] * j1
-        J_cams[k, 1] = RX[2] * j0 - RX[0] * j2
-        J_cams[k, 2] = RX[0] * j1 - RX[1] * j0
-
-    # Each observation touches one image: U is a sum of per-image (W x W) blocks. And
-    # d x_cam / d X = R: the point Jacobian's rows are R^T times those w.r.t. x_cam.
-    n_cols, n_images = lay.num_cols + 1, len(lay.image_start) - 1
-    U_blocks, g_blocks = np.zeros((n_images, width, width)), np.zeros((n_images, width))
+    # The rotation's columns, J_points, and the blocks of the normal equations: each
+    # observation touches one image, so U is a sum of per-image (W x W) blocks.
     J_points = lay.work("J_points", (2, 3, m))
-    for i, obs in _image_slices(lay):
-        for k in range(2):
-            J_k = J_cams[k, :, obs]
-            U_blocks[i] += J_k @ J_k.T
-            g_blocks[i] += J_k @ r[k, obs]
-            J_points[k, :, obs] = state.R[i].T @ J_cams[k, 3:6, obs]
+    U_blocks, g_blocks, V, g_points = normal_blocks(
+        J_cams, r, RX, state.R, lay.image_start, lay.obs_free_point, lay.num_free_points,
+        J_points)
+    n_cols = lay.num_cols + 1
     rows = np.repeat(lay.image_cols, width, axis=1).ravel()
     cols = np.tile(lay.image_cols, (1, width)).ravel()
     g_cams = np.bincount(lay.image_cols.ravel(), g_blocks.ravel(), minlength=n_cols)[:-1]
@@ -539,13 +519,7 @@ def _linearize(state: _State, lay: _Layout, options: BAOptions) -> _Linearizatio
         U = U.reshape(n_cols, n_cols)[:-1, :-1]
     else:
         U = _sparse().csr_matrix((U_blocks.ravel(), (rows, cols)), shape=(n_cols, n_cols))[:-1, :-1]
-
-    if lay.fixed_point_obs is not None:
-        J_points[:, :, lay.fixed_point_obs] = 0.0
-    V = _per_point_sums(np.stack([np.sum(J_points[:, a] * J_points[:, b], axis=0)
-                                  for a, b in _UPPER]), lay)
     V[:, -1] = (1.0, 0.0, 0.0, 1.0, 0.0, 1.0)  # the dummy point: identity, harmless
-    g_points = _per_point_sums(np.sum(J_points * r[:, None, :], axis=0), lay)
     return _Linearization(0.5 * float(np.sum(rho)), r, J_cams, J_points, U, g_cams, V,
                           g_points)
 
@@ -583,54 +557,20 @@ def _damped(diagonal: np.ndarray, lam: float) -> np.ndarray:
     return lam * np.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL)
 
 
-def _coupling_blocks(lin: _Linearization, lay: _Layout, L: np.ndarray) -> np.ndarray:
+def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
     """E (M, 3, W): per observation its block of B^T, rows the point's 3 coordinates (after
-    L), columns the image's unknowns (``image_cols``); zero for fixed points."""
+    L), columns the image's unknowns (``image_cols``), zero for fixed points; and B B^T's
+    blocks ((I_obs + 2 G), W, W) in the order of ``lay.block_index``: an image's own
+    observations, then per group of co-visible pairs sum E_first^T E_second (and its
+    transpose for the mirrored place). One compiled pass over the observations and one over
+    the pairs (:func:`sfm_cli.geometry.ba_kernels.coupling`)."""
     m, width = len(lay.obs_image), lay.width
-    E = lay.work("E", (m, 3, width))
-    # Row k of J_p L is (L^T (row k of J_p)^T)^T: (3, M) per pixel coordinate k. The products
-    # run over contiguous (3, W, chunk) rows; one strided copy then makes each E_o contiguous.
-    # By chunks of observations: two (3, W, M) temporaries would double E's memory.
-    chunk = max(1, min(m, _OBSERVATIONS_PER_CHUNK))
-    E_t, product = lay.work("E_t", (3, width, chunk)), lay.work("E_product", (3, width, chunk))
-    for start in range(0, m, chunk):
-        obs = slice(start, min(start + chunk, m))
-        n = obs.stop - start
-        L_obs = L[:, lay.obs_free_point[obs]]
-        for k, out in enumerate((E_t[:, :, :n], product[:, :, :n])):
-            J_points_L = _times_upper(L_obs, lin.J_points[k][:, obs], transpose=True)
-            np.multiply(lin.J_cams[k][None, :, obs], J_points_L[:, None], out=out)
-        E_t[:, :, :n] += product[:, :, :n]
-        E[obs] = E_t[:, :, :n].transpose(2, 0, 1)
-    return E
-
-
-def _coupling_product(E: np.ndarray, lay: _Layout) -> np.ndarray:
-    """B B^T's blocks ((I_obs + 2 G), W, W) in the order of ``lay.block_index``: an image's
-    own observations, then per group of co-visible pairs sum E_first^T E_second (and its
-    transpose for the mirrored place)."""
-    width = lay.width
     observed = np.flatnonzero(np.diff(lay.image_start))
-    n_groups = len(lay.group_start) - 1
-    blocks = lay.work("blocks", (len(observed) + 2 * n_groups, width, width))
-    for k, i in enumerate(observed):  # per image: its observations are contiguous
-        own = E[lay.image_start[i]:lay.image_start[i + 1]].reshape(-1, width)
-        np.dot(own.T, own, out=blocks[k])
-    pair_blocks = blocks[len(observed):len(observed) + n_groups]
-    starts = lay.group_start
-    g = 0
-    while g < n_groups:  # chunks of whole groups, so that memory stays bounded
-        last = max(int(np.searchsorted(starts, starts[g] + _PAIRS_PER_CHUNK, "right")) - 1,
-                   g + 1)
-        pairs = slice(starts[g], starts[last])
-        first = E.take(lay.pair_first[pairs], axis=0).reshape(-1, width)
-        second = E.take(lay.pair_second[pairs], axis=0).reshape(-1, width)
-        for k in range(g, last):  # per image pair: one product over its shared points
-            rows = slice(3 * (starts[k] - starts[g]), 3 * (starts[k + 1] - starts[g]))
-            np.dot(first[rows].T, second[rows], out=pair_blocks[k])
-        g = last
-    blocks[len(observed) + n_groups:] = pair_blocks.transpose(0, 2, 1)
-    return blocks
+    n_blocks = len(observed) + 2 * (len(lay.group_start) - 1)
+    return coupling(lin.J_cams, lin.J_points, L, lay.obs_free_point, observed,
+                    lay.image_start, lay.pair_first, lay.pair_second, lay.group_start,
+                    lay.work("E", (m, 3, width)), lay.work("blocks", (n_blocks, width, width)))
 
 
 def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
@@ -644,13 +584,10 @@ def _reduced_system(lin: _Linearization, lay: _Layout, lam: float):
     h = _times_upper(L, lin.g_points, transpose=True)  # L^T g_p
     if n_cols == 0:
         return None, np.zeros(0), L, h, None
-    E = _coupling_blocks(lin, lay, L)
+    E, blocks = _coupling(lin, lay, L)
     # B (L^T g_p): per observation E_o^T h_p, summed into the image's columns.
-    E_h = np.einsum("obw,bo->ow", E, h[:, lay.obs_free_point])
-    B_h = np.bincount(lay.obs_cols.ravel(), E_h.ravel(), minlength=n_cols + 1)[:-1]
-    del E_h  # (M, W): not to be alive beside the products below, the step's memory peak
-    rhs = B_h - lin.g_cams
-    blocks = _coupling_product(E, lay).ravel()
+    rhs = coupling_times_points(E, h, lay.obs_free_point, lay.obs_cols, n_cols) - lin.g_cams
+    blocks = blocks.ravel()
     U = lin.U
     if lay.dense:
         n = n_cols + 1
@@ -682,7 +619,8 @@ def _solve(lin: _Linearization, lay: _Layout, lam: float) -> tuple[np.ndarray, n
         return np.zeros(0), -_times_upper(L, h)
     delta_cams = _solve_spd(S, rhs)
     # B^T dc per point: its observations' E_o dc_(image), summed.
-    E_dc = np.einsum("obw,ow->bo", E, np.append(delta_cams, 0.0)[lay.obs_cols])
+    E_dc = coupling_times_cameras(E, np.append(delta_cams, 0.0), lay.obs_cols,
+                                  lay.work("E_dc", (3, len(lay.obs_image))))
     B_dc = np.stack([np.bincount(lay.obs_free_point, row, minlength=lay.num_free_points + 1)
                      for row in E_dc])
     return delta_cams, -_times_upper(L, h + B_dc)
