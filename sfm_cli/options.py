@@ -131,6 +131,12 @@ class MatchOptions:
     max_error: float = opt(4.0, "RANSAC inlier threshold in pixels")
     confidence: float = opt(0.9999, "RANSAC confidence")
     min_inliers: int = opt(15, "pairs with fewer verified inliers are dropped")
+    preemptive_features: int = opt(
+        1200, "exhaustive pairs: match a pair fully only when the N largest-scale features "
+        "of each image give at least preemptive_matches putative matches (VisualSFM's "
+        "preemptive matching); images with at most N features, and other pair modes, are "
+        "matched fully; 0: every pair fully")
+    preemptive_matches: int = opt(8, "preemptive matching: the putative matches a pair needs")
     jobs: int = opt(0, "worker threads for matching and verification (0: the number of cores)")
 
     def check(self) -> None:
@@ -140,6 +146,8 @@ class MatchOptions:
             raise SfmError(f"--pairs {self.pairs}: neither {', '.join(PAIR_MODES)} nor a file")
         if self.overlap < 1 or self.max_error <= 0 or self.min_inliers < 5:
             raise SfmError("overlap >= 1, max_error > 0 and min_inliers >= 5 are required")
+        if self.preemptive_features < 0 or self.preemptive_matches < 1:
+            raise SfmError("preemptive_features >= 0 and preemptive_matches >= 1 are required")
         if self.num_neighbors < 1 or self.loop_closure_period < 1 \
                 or self.exhaustive_max_images < 2 or self.transitive_rounds < 0 \
                 or self.transitive_per_image < 1:

@@ -384,6 +384,10 @@ def test_match_rerun_reuses_pairs(scene, tmp_path):
         assert progress.tasks[0].completed == again["counts"]["pairs"]
     assert again["counts"]["pairs_computed"] == 0
     assert again["counts"]["pairs_reused"] == scene["match"]["counts"]["pairs"]
+    # A pair the preemptive test could skip depends on its options, and sequential pairs
+    # take no test: matched fully, exhaustive pairs are those sequential ones re-use.
+    full = match.run(ws, opts_with(match__jobs=1, match__preemptive_features=0))
+    assert 0 < full["counts"]["pairs_computed"] < full["counts"]["pairs"]
     seq = match.run(ws, opts_with(match__jobs=1, match__pairs="sequential",
                                         match__overlap=1))
     assert seq["counts"]["pairs"] == scene["detect"]["counts"]["images"] - 1
@@ -391,6 +395,32 @@ def test_match_rerun_reuses_pairs(scene, tmp_path):
     other = match.run(ws, opts_with(match__jobs=1, match__pairs="sequential",
                                           match__overlap=1, match__ratio=0.7))
     assert other["counts"]["pairs_computed"] == other["counts"]["pairs"]
+
+
+def test_preemptive_matching_skips_the_pairs_whose_largest_features_disagree(tmp_path):
+    images = tmp_path / "images"
+    tex = texture()
+    write_rgb(images / "a.png", tex)
+    write_rgb(images / "b.png", cv2.warpPerspective(tex, H_TRUE, (W, H),
+                                                    borderMode=cv2.BORDER_REFLECT))
+    write_rgb(images / "c.png", texture(seed=7))  # shares nothing with a and b
+    ws = Workspace(tmp_path / "ws")
+    plain = opts_with(detect__jobs=1, match__jobs=1, match__preemptive_features=0)
+    detect_images(ws, images, plain)
+    full = match.run(ws, plain)
+    before = read_matches(ws.matches_path)
+    preemptive = opts_with(match__jobs=1, match__preemptive_features=150,
+                           match__preemptive_matches=8)
+    report = match.run(ws, preemptive)
+    assert report["counts"]["pairs_computed"] == 3  # the options are part of the pairs' key
+    assert report["counts"]["pairs_preempted"] == 2 and full["counts"]["pairs_preempted"] == 0
+    after = read_matches(ws.matches_path)
+    assert before[("a.png", "b.png")].num_inliers > 100
+    assert np.array_equal(after[("a.png", "b.png")].inliers, before[("a.png", "b.png")].inliers)
+    for pair in (("a.png", "c.png"), ("b.png", "c.png")):
+        assert before[pair].num_putative > 0 and after[pair].num_putative == 0
+        assert not after[pair].verified
+    assert match.run(ws, preemptive)["counts"]["pairs_reused"] == 3
 
 
 @pytest.mark.parametrize("workers", ["threads", "processes"])
@@ -485,6 +515,44 @@ def test_match_descriptors_ratio_and_mutual():
     assert np.array_equal(m[:, 1], inverse[m[:, 0]])  # every kept match is the right one
     assert len(m) == 498 and perm[10] not in m[:, 0] and perm[11] not in m[:, 0]
     assert len(np.unique(m[:, 1])) == len(m)
+
+
+def test_match_descriptors_equals_the_brute_force_definition():
+    """Blocks of rows, ties of the best and of the column maxima, rows of zeros: the same
+    matches as the definition over the whole similarity matrix (descriptors of entries
+    0 and 1/8, so that every product is exact in float32)."""
+    rng = np.random.default_rng(5)
+
+    def unit_rows(n: int) -> np.ndarray:
+        d = np.zeros((n, 128), np.float32)
+        for row in d:
+            row[rng.choice(128, 64, replace=False)] = 0.125
+        return d
+
+    d0, d1 = unit_rows(300), unit_rows(280)
+    d1[:100] = d0[rng.permutation(300)[:100]]
+    d1[:100, :8] = d1[:100, 8:16]  # near, not equal: a ratio to pass
+    d1[100:110] = d1[90:100]  # ties of the best
+    d0[5] = 0.0
+    for ratio, mutual in ((0.8, True), (0.95, False)):
+        got = match_descriptors(d0, d1, ratio, mutual, block=37)
+        sim = d0 @ d1.T
+        best = sim.argmax(axis=1)
+        s1 = sim[np.arange(len(sim)), best]
+        masked = sim.copy()
+        masked[np.arange(len(sim)), best] = -np.inf
+        s2 = masked.max(axis=1)
+        dist = lambda s: np.sqrt(np.maximum(2 - 2 * s, 0))  # noqa: E731
+        keep = dist(s1) < ratio * dist(s2)
+        if mutual:
+            keep &= s1 >= sim.max(axis=0)[best]
+        i = np.flatnonzero(keep)
+        j = best[i]
+        if mutual:
+            _, first = np.unique(j, return_index=True)
+            i, j = i[np.sort(first)], j[np.sort(first)]
+        assert len(i) > 20
+        np.testing.assert_array_equal(got, np.stack([i, j], axis=1))
 
 
 def synthetic_pair(t: np.ndarray, n: int = 400, seed: int = 0):

@@ -54,6 +54,12 @@ def nearest_two(f0: np.ndarray, f1T: np.ndarray, block: int, buffer: np.ndarray,
     return best, s1, s2, colmax
 
 
+def largest_scale(keypoints: np.ndarray, count: int) -> np.ndarray:
+    """Indices of the ``count`` keypoints (N, >= 3: x, y, scale) of largest scale, largest
+    first (ties in index order); all of them when there are fewer."""
+    return np.argsort(-np.asarray(keypoints)[:, 2], kind="stable")[:count]
+
+
 def unit_distance(similarity: np.ndarray) -> np.ndarray:
     """L2 distance of unit vectors from their dot product: ``sqrt(2 - 2 dot)``."""
     return np.sqrt(np.maximum(2.0 - 2.0 * similarity, 0.0))

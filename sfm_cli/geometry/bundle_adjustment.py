@@ -35,13 +35,14 @@ block) and B = W blockdiag(L_p), the points are eliminated by
 B has the sparsity of W: an observation o of point p in image i contributes a block E_o
 (3 x (6 + refined intrinsics)) to the columns of image i and of its camera. B B^T is summed
 block by block, as Ceres' Schur complement does: per image pair (i, j) the products E_o^T E_o'
-over the points both see, one BLAS product each; its cost grows with the co-visible pairs of
-observations, not with images x points. The reduced system is solved by dense Cholesky, or
-for many unknowns, or few coupled image pairs, by sparse SuperLU. The trust region is
-Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the diagonal of J^T J clamped to
-[1e-6, 1e32], the radius grown by 1 / max(1/3, 1 - (2 rho - 1)^3) on success and shrunk by
-a doubling factor on failure; termination by Ceres' function, gradient and parameter
-tolerances.
+over the points both see; its cost grows with the co-visible pairs of observations, not with
+images x points. The passes over the observations (Jacobian blocks, E, B B^T, the products
+with E) are compiled loops on every core (``ba_kernels``); the rest is numpy. The reduced
+system is solved by dense Cholesky, or for many unknowns, or few coupled image pairs, by
+sparse SuperLU. The trust region is Ceres' Levenberg-Marquardt: lambda = 1 / radius, D the
+diagonal of J^T J clamped to [1e-6, 1e32], the radius grown by 1 / max(1/3, 1 - (2 rho -
+1)^3) on success and shrunk by a doubling factor on failure; termination by Ceres' function,
+gradient and parameter tolerances.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ this process, which writes matches.h5 as above.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import json
@@ -56,13 +57,19 @@ from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 
 from ..errors import SfmError
-from ..features.matching import BLOCK_ROWS, MATCHER, match_descriptors, normalized_descriptors
+from ..features.matching import (
+    BLOCK_ROWS,
+    MATCHER,
+    largest_scale,
+    match_descriptors,
+    normalized_descriptors,
+)
 from ..features.pairs import (
     Pair,
     pair_mode,
@@ -251,6 +258,8 @@ class _PairTask:
     mutual: bool
     verify: VerifyOptions
     seed: int
+    preemptive_features: int = 0  # 0: matched fully
+    preemptive_matches: int = 0
 
 
 @dataclass
@@ -271,9 +280,17 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
     verify = VerifyOptions(max_error=mopts.max_error, confidence=mopts.confidence,
                            min_inliers=mopts.min_inliers)
     plan = _Plan([], {})
+    # The preemptive test can skip a pair only when both images have more features than it
+    # takes: those pairs' results, and keys, depend on its options; the others' do not.
+    preemptive = {(a, b): mopts.preemptive_features if min(
+        features.images[a].num_keypoints, features.images[b].num_keypoints
+    ) > mopts.preemptive_features else 0 for a, b in pairs}
+    preemptive_opts = {**match_opts, "preemptive": [mopts.preemptive_features,
+                                                    mopts.preemptive_matches]}
     keys = {(a, b): pair_key(a, b, features.images[a].source_hash,
                              features.images[b].source_hash, features.camera(a),
-                             features.camera(b), features.detect_options, match_opts)
+                             features.camera(b), features.detect_options,
+                             preemptive_opts if preemptive[a, b] else match_opts)
             for a, b in pairs}
     with contextlib.ExitStack() as stack:
         old = _old_matches(ws, stack)
@@ -291,7 +308,8 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
         if (a, b) not in plan.reused:
             plan.tasks.append(_PairTask(a, b, features.camera(a), features.camera(b), key,
                                         mopts.ratio, mopts.mutual, verify,
-                                        pair_seed(a, b, PAIR_SEED)))
+                                        pair_seed(a, b, PAIR_SEED), preemptive[a, b],
+                                        mopts.preemptive_matches))
     return plan
 
 
@@ -334,42 +352,77 @@ def _old_matches(ws: Workspace, stack: contextlib.ExitStack) -> MatchFile | None
 
 
 # --- match and verify (in worker threads) ---------------------------------------------------
+@dataclass
+class _CachedImage:
+    keypoints: np.ndarray
+    descriptors: np.ndarray  # unit rows (N, 128)
+    descriptors_T: np.ndarray  # their transpose, contiguous
+    largest: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def largest_features(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """The descriptors of the ``count`` largest-scale keypoints, and their transpose."""
+        if count not in self.largest:
+            f = self.descriptors[largest_scale(self.keypoints, count)]
+            self.largest[count] = (f, np.ascontiguousarray(f.T))
+        return self.largest[count]
+
+
+class _PairResult(NamedTuple):
+    matches: PairMatches
+    matching_s: float
+    verification_s: float
+    preempted: bool  # skipped by the preemptive test: no matches, no verification
+
+
 class _PairWorker:
     """Matches and verifies pairs, reading features.h5 itself (an LRU cache of images)."""
 
     def __init__(self, features_path: Path, cache_size: int = 16):
         self.features = FeatureFile(features_path)
-        self.cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self.cache: OrderedDict[str, _CachedImage] = OrderedDict()
         self.cache_size = cache_size
         self.buffer = np.empty(0, np.float32)
 
-    def image(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def image(self, name: str) -> _CachedImage:
         if name in self.cache:
             self.cache.move_to_end(name)
             return self.cache[name]
         im = self.features.image(name, descriptors=True)
         f = normalized_descriptors(im.descriptors)
-        entry = (im.keypoints, f, np.ascontiguousarray(f.T))
+        entry = _CachedImage(im.keypoints, f, np.ascontiguousarray(f.T))
         self.cache[name] = entry
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
         return entry
 
-    def run(self, task: _PairTask) -> tuple[PairMatches, float, float]:
-        """The pair's verified matches, and the seconds of matching and of verification."""
+    def preempted(self, task: _PairTask, im0: _CachedImage, im1: _CachedImage) -> bool:
+        """VisualSFM's preemptive test: the ``preemptive_features`` largest-scale features
+        of each image give fewer than ``preemptive_matches`` putative matches (0: no test)."""
+        count = task.preemptive_features
+        if not count:
+            return False
+        f0, _ = im0.largest_features(count)
+        f1, f1T = im1.largest_features(count)
+        found = match_descriptors(f0, f1, task.ratio, task.mutual, f1T=f1T)
+        return len(found) < task.preemptive_matches
+
+    def run(self, task: _PairTask) -> _PairResult:
+        """The pair's verified matches, the seconds of matching and of verification."""
         t0 = time.perf_counter()
-        kp0, f0, _ = self.image(task.name0)
-        kp1, f1, f1T = self.image(task.name1)
-        need = min(BLOCK_ROWS, max(len(f0), 1)) * len(f1)
+        im0, im1 = self.image(task.name0), self.image(task.name1)
+        if self.preempted(task, im0, im1):
+            pm = PairMatches(task.name0, task.name1, key=task.key)
+            return _PairResult(pm, time.perf_counter() - t0, 0.0, True)
+        need = min(BLOCK_ROWS, max(len(im0.descriptors), 1)) * len(im1.descriptors)
         if self.buffer.size < need:
             self.buffer = np.empty(need, np.float32)
-        putative = match_descriptors(f0, f1, task.ratio, task.mutual, f1T=f1T,
-                                     buffer=self.buffer)
+        putative = match_descriptors(im0.descriptors, im1.descriptors, task.ratio, task.mutual,
+                                     f1T=im1.descriptors_T, buffer=self.buffer)
         t1 = time.perf_counter()
-        pm = verify_pair(kp0, kp1, putative, task.cam0, task.cam1, task.verify, task.seed,
-                         task.name0, task.name1)
+        pm = verify_pair(im0.keypoints, im1.keypoints, putative, task.cam0, task.cam1,
+                         task.verify, task.seed, task.name0, task.name1)
         pm.key = task.key
-        return pm, t1 - t0, time.perf_counter() - t1
+        return _PairResult(pm, t1 - t0, time.perf_counter() - t1, False)
 
     def close(self) -> None:
         self.features.close()
@@ -383,7 +436,7 @@ class _ThreadWorkers:
         self.local = threading.local()
         self.workers: list[_PairWorker] = []
 
-    def __call__(self, task: _PairTask) -> tuple[PairMatches, float, float]:
+    def __call__(self, task: _PairTask) -> _PairResult:
         if not hasattr(self.local, "worker"):
             self.local.worker = _PairWorker(self.features_path)
             self.workers.append(self.local.worker)
@@ -395,7 +448,7 @@ class _ThreadWorkers:
 
 
 def _match_chunk(features_path: str, tasks: list[_PairTask]
-                 ) -> list[tuple[PairMatches, float, float]]:
+                 ) -> list[_PairResult]:
     """The results of a chunk of pairs, on a Dask worker (one feature cache per chunk)."""
     worker = _PairWorker(Path(features_path))
     try:
@@ -405,7 +458,7 @@ def _match_chunk(features_path: str, tasks: list[_PairTask]
 
 
 def _computed(features_path: Path, tasks: list[_PairTask], jobs: int, executor: Any = None
-              ) -> Iterator[tuple[PairMatches, float, float]]:
+              ) -> Iterator[_PairResult]:
     """The results of ``tasks`` in their order, computed by ``jobs`` threads or by the
     workers of ``executor``; closing the iterator early cancels the queued tasks."""
     if not tasks:
@@ -433,6 +486,7 @@ class _Tally:
         ("putative", "inliers", "verified", "with_pose"), 0))
     worker_seconds: dict[str, float] = field(default_factory=lambda: {"matching": 0.0,
                                                                        "verification": 0.0})
+    preempted: int = 0  # pairs the preemptive test skipped
 
     def add(self, pm: PairMatches) -> None:
         self.configs[pm.config] += 1
@@ -471,7 +525,7 @@ class _Checkpoints:
 
 
 def _in_pair_order(pairs: list[Pair], plan: _Plan,
-                   computed: Iterator[tuple[PairMatches, float, float]], tally: _Tally,
+                   computed: Iterator[_PairResult], tally: _Tally,
                    timer: Timer, bar: Any, checkpoints: _Checkpoints) -> Iterator[PairMatches]:
     """Every pair's result in pair order: re-used ones from ``plan``, the others as the
     workers deliver them (the time waited for them is the timer's ``wait``), each of those
@@ -482,9 +536,10 @@ def _in_pair_order(pairs: list[Pair], plan: _Plan,
                 pm = plan.reused.pop(pair)
         else:
             with timer("wait"):
-                pm, t_match, t_verify = next(computed)
+                pm, t_match, t_verify, preempted = next(computed)
             tally.worker_seconds["matching"] += t_match
             tally.worker_seconds["verification"] += t_verify
+            tally.preempted += int(preempted)
             with timer("checkpoint"):
                 checkpoints.add(pm)
         tally.add(pm)
@@ -570,11 +625,14 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     mopts = opts.match
     mopts.check()
     ws.require(ws.features_path, "detect")
-    match_opts = matching_options(mopts, PAIR_SEED)
     with timer("read"):
         features = _read_features(ws.features_path)
     with timer("pairs"):
         pairs, pairs_info = _pairs(ws, features, mopts, timer)
+    if pairs_info["mode"] != "exhaustive":  # chosen pairs are worth matching in full
+        mopts = dataclasses.replace(mopts, preemptive_features=0)
+    pairs_info["preemptive_features"] = mopts.preemptive_features
+    match_opts = matching_options(mopts, PAIR_SEED)
     num_rounds = mopts.transitive_rounds if pairs_info["mode"] == "retrieval" else 0
     tally, rounds = _Tally(), _Rounds()
     with timer("write"), atomic_path(ws.matches_path) as tmp:
@@ -620,6 +678,7 @@ def _counts(images: int, written: int, computed: int, reused: int, resumed: int,
         "pairs_computed": computed,
         "pairs_reused": reused,
         "pairs_resumed": resumed,
+        "pairs_preempted": tally.preempted,
         "verified_pairs": totals["verified"],
         "pairs_with_pose": totals["with_pose"],
         "putative_total": totals["putative"],
