@@ -384,10 +384,6 @@ def test_match_rerun_reuses_pairs(scene, tmp_path):
         assert progress.tasks[0].completed == again["counts"]["pairs"]
     assert again["counts"]["pairs_computed"] == 0
     assert again["counts"]["pairs_reused"] == scene["match"]["counts"]["pairs"]
-    # A pair the preemptive test could skip depends on its options, and sequential pairs
-    # take no test: matched fully, exhaustive pairs are those sequential ones re-use.
-    full = match.run(ws, opts_with(match__jobs=1, match__preemptive_features=0))
-    assert 0 < full["counts"]["pairs_computed"] < full["counts"]["pairs"]
     seq = match.run(ws, opts_with(match__jobs=1, match__pairs="sequential",
                                         match__overlap=1))
     assert seq["counts"]["pairs"] == scene["detect"]["counts"]["images"] - 1
@@ -412,7 +408,8 @@ def test_preemptive_matching_skips_the_pairs_whose_largest_features_disagree(tmp
     preemptive = opts_with(match__jobs=1, match__preemptive_features=150,
                            match__preemptive_matches=8)
     report = match.run(ws, preemptive)
-    assert report["counts"]["pairs_computed"] == 3  # the options are part of the pairs' key
+    # the full result of a-b is kept (it passes the test), the two others are skipped
+    assert report["counts"]["pairs_reused"] == 1 and report["counts"]["pairs_computed"] == 2
     assert report["counts"]["pairs_preempted"] == 2 and full["counts"]["pairs_preempted"] == 0
     after = read_matches(ws.matches_path)
     assert before[("a.png", "b.png")].num_inliers > 100
@@ -421,6 +418,12 @@ def test_preemptive_matching_skips_the_pairs_whose_largest_features_disagree(tmp
         assert before[pair].num_putative > 0 and after[pair].num_putative == 0
         assert not after[pair].verified
     assert match.run(ws, preemptive)["counts"]["pairs_reused"] == 3
+    # The full results are shared: without the test, only the two skipped pairs are redone;
+    # with it again, a full result is kept where the pair passes, as a fresh run would.
+    again = match.run(ws, plain)
+    assert again["counts"]["pairs_computed"] == 2 and again["counts"]["pairs_reused"] == 1
+    assert match.run(ws, preemptive)["counts"]["pairs_preempted"] == 2
+    assert read_matches(ws.matches_path)[("a.png", "c.png")].num_putative == 0
 
 
 @pytest.mark.parametrize("workers", ["threads", "processes"])

@@ -260,6 +260,9 @@ class _PairTask:
     seed: int
     preemptive_features: int = 0  # 0: matched fully
     preemptive_matches: int = 0
+    skipped_key: str = ""  # the key of the pair when the preemptive test skips it
+    stored: PairMatches | None = None  # its full result, kept if it passes the test
+    stored_from: str = ""  # "reused" (matches.h5) or "resumed" (the checkpoints)
 
 
 @dataclass
@@ -276,40 +279,55 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
           match_opts: dict[str, Any]) -> _Plan:
     """Which pairs the existing matches.h5 or the checkpoints hold with an unchanged key (read
     now: a damaged pair is computed again rather than failing later), and the tasks of the
-    others."""
+    others.
+
+    A pair's key is that of its full matching, whatever the pair mode. A pair the preemptive
+    test can skip (both images with more features than it takes) has a second key, of the
+    test's options, under which a skipped pair is stored. A stored full result of such a pair
+    goes to a task that runs the test again and keeps it only if the pair passes: the pairs
+    then are those a fresh run gives, and the full results are shared between modes."""
     verify = VerifyOptions(max_error=mopts.max_error, confidence=mopts.confidence,
                            min_inliers=mopts.min_inliers)
-    plan = _Plan([], {})
-    # The preemptive test can skip a pair only when both images have more features than it
-    # takes: those pairs' results, and keys, depend on its options; the others' do not.
-    preemptive = {(a, b): mopts.preemptive_features if min(
-        features.images[a].num_keypoints, features.images[b].num_keypoints
-    ) > mopts.preemptive_features else 0 for a, b in pairs}
     preemptive_opts = {**match_opts, "preemptive": [mopts.preemptive_features,
                                                     mopts.preemptive_matches]}
-    keys = {(a, b): pair_key(a, b, features.images[a].source_hash,
-                             features.images[b].source_hash, features.camera(a),
-                             features.camera(b), features.detect_options,
-                             preemptive_opts if preemptive[a, b] else match_opts)
-            for a, b in pairs}
+    plan = _Plan([], {})
+    keys: dict[Pair, str] = {}
+    skipped_keys: dict[Pair, str] = {}  # the key of a skipped pair, where the test applies
+    for a, b in pairs:
+        names = (a, b, features.images[a].source_hash, features.images[b].source_hash,
+                 features.camera(a), features.camera(b), features.detect_options)
+        keys[a, b] = pair_key(*names, match_opts)
+        if min(features.images[a].num_keypoints, features.images[b].num_keypoints) \
+                > mopts.preemptive_features > 0:
+            skipped_keys[a, b] = pair_key(*names, preemptive_opts)
+    stored: dict[Pair, PairMatches] = {}
     with contextlib.ExitStack() as stack:
         old = _old_matches(ws, stack)
-        for (a, b), key in keys.items():
-            if old is not None and old.pair_key(a, b) == key:
+        for pair, key in keys.items():
+            if old is not None and old.pair_key(*pair) in (key, skipped_keys.get(pair)):
                 try:
-                    plan.reused[a, b] = old.pair(a, b)
+                    stored[pair] = old.pair(*pair)
                 except SfmError as err:
-                    log.warning("recomputing pair %s %s: %s", a, b, err)
-    left = {key: pair for pair, key in keys.items() if pair not in plan.reused}
-    for key, pm in _resume(ws.match_checkpoint_dir, left).items():
-        plan.reused[left[key]] = pm
-        plan.resumed += 1
-    for (a, b), key in keys.items():
-        if (a, b) not in plan.reused:
-            plan.tasks.append(_PairTask(a, b, features.camera(a), features.camera(b), key,
-                                        mopts.ratio, mopts.mutual, verify,
-                                        pair_seed(a, b, PAIR_SEED), preemptive[a, b],
-                                        mopts.preemptive_matches))
+                    log.warning("recomputing pair %s %s: %s", *pair, err)
+    left = {key: pair for pair, key in [*keys.items(), *skipped_keys.items()]
+            if pair not in stored}
+    resumed = _resume(ws.match_checkpoint_dir, left)
+    for key, pm in resumed.items():
+        stored[left[key]] = pm
+    for pair in pairs:
+        pm = stored.get(pair)
+        if pm is not None and (pair not in skipped_keys or pm.key == skipped_keys[pair]):
+            plan.reused[pair] = pm  # a full result the test cannot touch, or a skipped pair
+            plan.resumed += int(pm.key in resumed)
+            continue
+        a, b = pair
+        origin = "" if pm is None else "resumed" if pm.key in resumed else "reused"
+        plan.tasks.append(_PairTask(a, b, features.camera(a), features.camera(b), keys[pair],
+                                    mopts.ratio, mopts.mutual, verify,
+                                    pair_seed(a, b, PAIR_SEED),
+                                    mopts.preemptive_features if pair in skipped_keys else 0,
+                                    mopts.preemptive_matches, skipped_keys.get(pair, ""), pm,
+                                    origin))
     return plan
 
 
@@ -372,6 +390,7 @@ class _PairResult(NamedTuple):
     matching_s: float
     verification_s: float
     preempted: bool  # skipped by the preemptive test: no matches, no verification
+    kept: str = ""  # the task's stored full result kept after the test: where it was from
 
 
 class _PairWorker:
@@ -411,8 +430,11 @@ class _PairWorker:
         t0 = time.perf_counter()
         im0, im1 = self.image(task.name0), self.image(task.name1)
         if self.preempted(task, im0, im1):
-            pm = PairMatches(task.name0, task.name1, key=task.key)
+            pm = PairMatches(task.name0, task.name1, key=task.skipped_key)
             return _PairResult(pm, time.perf_counter() - t0, 0.0, True)
+        if task.stored is not None:
+            return _PairResult(task.stored, time.perf_counter() - t0, 0.0, False,
+                               task.stored_from)
         need = min(BLOCK_ROWS, max(len(im0.descriptors), 1)) * len(im1.descriptors)
         if self.buffer.size < need:
             self.buffer = np.empty(need, np.float32)
@@ -487,6 +509,8 @@ class _Tally:
     worker_seconds: dict[str, float] = field(default_factory=lambda: {"matching": 0.0,
                                                                        "verification": 0.0})
     preempted: int = 0  # pairs the preemptive test skipped
+    # stored full results kept after the preemptive test: re-used, or resumed
+    kept: dict[str, int] = field(default_factory=lambda: {"reused": 0, "resumed": 0})
 
     def add(self, pm: PairMatches) -> None:
         self.configs[pm.config] += 1
@@ -536,10 +560,12 @@ def _in_pair_order(pairs: list[Pair], plan: _Plan,
                 pm = plan.reused.pop(pair)
         else:
             with timer("wait"):
-                pm, t_match, t_verify, preempted = next(computed)
+                pm, t_match, t_verify, preempted, kept = next(computed)
             tally.worker_seconds["matching"] += t_match
             tally.worker_seconds["verification"] += t_verify
             tally.preempted += int(preempted)
+            if kept:
+                tally.kept[kept] += 1
             with timer("checkpoint"):
                 checkpoints.add(pm)
         tally.add(pm)
@@ -675,9 +701,10 @@ def _counts(images: int, written: int, computed: int, reused: int, resumed: int,
     return {
         "images": images,
         "pairs": written,
-        "pairs_computed": computed,
-        "pairs_reused": reused,
-        "pairs_resumed": resumed,
+        # a stored full result kept after the preemptive test counts where it came from
+        "pairs_computed": computed - sum(tally.kept.values()),
+        "pairs_reused": reused + tally.kept["reused"],
+        "pairs_resumed": resumed + tally.kept["resumed"],
         "pairs_preempted": tally.preempted,
         "verified_pairs": totals["verified"],
         "pairs_with_pose": totals["with_pose"],
