@@ -22,7 +22,10 @@ The phases, in order (each a part of the report's ``timings``):
 - matching, verification: the other pairs, over ``match.jobs`` threads, one pair per task:
   :func:`sfm_cli.features.matching.match_descriptors`, then
   :func:`sfm_cli.features.verification.verify_pair`. The wait for the workers' results is
-  split between the two in proportion of the workers' times (``worker_seconds``).
+  split between the two in proportion of the workers' times (``worker_seconds``). Exhaustive
+  pairs first pass the preemptive test (``preemptive_features``, see :func:`_plan` for their
+  keys): a pair whose images' largest features do not match is written without matches
+  (``counts.pairs_preempted``).
 - write, checkpoint: the pairs, in pair order, written to matches.h5 as they come (bounded
   memory); each computed pair is also kept for the next batch of checkpoints, saved at least
   every CHECKPOINT_SECONDS, at most 5% of the time so far and CHECKPOINT_PAIRS pairs apart.
