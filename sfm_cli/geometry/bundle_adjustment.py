@@ -466,8 +466,6 @@ class _Linearization:
                          np.max(np.abs(self.g_points), initial=0.0)))
 
 
-
-
 def _fill_camera_jacobians(J_cams: np.ndarray, state: _State, lay: _Layout,
                            x_cam: np.ndarray) -> np.ndarray:
     """Pixels (2, M); d pixel / d x_cam into J_cams[:, 3:6], refined intrinsics into [:, 6:]."""
