@@ -123,7 +123,7 @@ def _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_f
                 E[o, 1, w] += q1 * c
                 E[o, 2, w] += q2 * c
     n_own, n_groups = len(observed), len(group_start) - 1
-    # Each observed image's own block: the sum of E_o^T E_o over its observations.
+    # Each image of ``observed``: its own block, the sum of E_o^T E_o over its observations.
     for k in numba.prange(n_own):
         i = observed[k]
         blocks[k] = 0.0
@@ -154,9 +154,10 @@ def coupling(J_cams: np.ndarray, J_points: np.ndarray, L: np.ndarray,
              pair_first: np.ndarray, pair_second: np.ndarray, group_start: np.ndarray,
              E: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E (M, 3, W) and the blocks ((I_obs + 2 G), W, W) of B B^T, written into ``E`` and
-    ``blocks``: an observed image's own block, then per group of co-visible observation
-    pairs (pair_first[q], pair_second[q]) for q in [group_start[g], group_start[g + 1]) the
-    sum of E_first^T E_second, then those transposed. L (6, P + 1): the points' factors."""
+    ``blocks``: the own block of each image of ``observed``, then per group of co-visible
+    observation pairs (pair_first[q], pair_second[q]) for q in [group_start[g],
+    group_start[g + 1]) the sum of E_first^T E_second, then those transposed. L (6, P + 1):
+    the points' factors."""
     with _LOCK:
         _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_first,
                   pair_second, group_start, E, blocks)

@@ -197,16 +197,18 @@ class _Layout:
     obs_cols: np.ndarray  # (M, 6 + Kr): image_cols of each observation's image
     free_point_ids: np.ndarray  # (Pf,) point index of each free point
     obs_free_point: np.ndarray  # (M,) free point of each observation, Pf for fixed ones
-    # B B^T's structure. Pairs (first, second) of observations of one free point, first
-    # before second, sorted by (first's image, second's image): a run of pairs with the same
-    # two images is a group, whose products sum into one block of B B^T.
+    # B B^T's structure, over the images with a free unknown (``block_images``). Pairs
+    # (first, second) of their observations of one free point, first before second, sorted
+    # by (first's image, second's image): a run of pairs with the same two images is a
+    # group, whose products sum into one block of B B^T.
+    block_images: np.ndarray  # (I_b,) observed images with a free unknown
     pair_first: np.ndarray  # (Q,) observation
     pair_second: np.ndarray  # (Q,)
     group_start: np.ndarray  # (G + 1,) first pair of each group
     # Where the blocks land in the (num_cols + 1)^2 matrix, raveled (the dummy row and
-    # column last): each observed image's own block, then every group's block, then its
+    # column last): each of block_images' own block, then every group's block, then its
     # transpose.
-    block_index: np.ndarray  # ((I_obs + 2 G) W^2,)
+    block_index: np.ndarray  # ((I_b + 2 G) W^2,)
     dense: bool  # the reduced system dense
 
     # Large work arrays, reused from one iteration to the next: fresh ones of this size cost
@@ -294,12 +296,12 @@ def _camera_columns(problem: BAProblem):
     return num_cols, pose_cols, intr_cols, refine_index
 
 
-def _covisible_pairs(obs_image: np.ndarray, obs_free_point: np.ndarray, n_free: int,
+def _covisible_pairs(obs_image: np.ndarray, obs_free_point: np.ndarray, coupled: np.ndarray,
                      n_images: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every pair (first, second) of observations of one free point, first < second, sorted
-    by (image of first, image of second), and where each run of one image pair starts
+    """Every pair (first, second) of ``coupled`` observations of one point, first < second,
+    sorted by (image of first, image of second), and where each run of one image pair starts
     (G + 1,). Observations are sorted by image, so first's image <= second's."""
-    free_obs = np.flatnonzero(obs_free_point < n_free)
+    free_obs = np.flatnonzero(coupled)
     by_point = free_obs[np.argsort(obs_free_point[free_obs], kind="stable")]
     point = obs_free_point[by_point]
     end = np.searchsorted(point, point, side="right")
@@ -335,17 +337,20 @@ def _build_layout(problem: BAProblem) -> _Layout:
 
     image_cols = np.concatenate([pose_cols, intr_cols[image_camera]], axis=1)
     image_start = np.searchsorted(obs_image, np.arange(n_images + 1))
-    pair_first, pair_second, group_start = _covisible_pairs(obs_image, obs_free_point, n_free,
-                                                            n_images)
+    # An image whose unknowns are all held (a local adjustment's fixed neighbours) has no
+    # place in B B^T: its blocks, alone or paired, would land in the dummy row and column.
+    free_image = np.any(image_cols < num_cols, axis=1)
+    pair_first, pair_second, group_start = _covisible_pairs(
+        obs_image, obs_free_point, (obs_free_point < n_free) & free_image[obs_image], n_images)
     groups = group_start[:-1]
-    observed = np.flatnonzero(np.diff(image_start))
-    rows = np.concatenate([observed, obs_image[pair_first[groups]],
+    block_images = np.flatnonzero((np.diff(image_start) > 0) & free_image)
+    rows = np.concatenate([block_images, obs_image[pair_first[groups]],
                            obs_image[pair_second[groups]]])
-    cols = np.concatenate([observed, obs_image[pair_second[groups]],
+    cols = np.concatenate([block_images, obs_image[pair_second[groups]],
                            obs_image[pair_first[groups]]])
     n = num_cols + 1
     block_index = (image_cols[rows][:, :, None] * n + image_cols[cols][:, None, :]).ravel()
-    fill = len(rows) / max(len(observed), 1) ** 2  # of the image pairs, those coupled
+    fill = len(rows) / max(len(block_images), 1) ** 2  # of the image pairs, those coupled
     dense = num_cols <= _DENSE_SOLVE_MAX_UNKNOWNS and not (
         num_cols >= _SPARSE_SOLVE_MIN_UNKNOWNS and fill <= _SPARSE_SOLVE_MAX_FILL)
     return _Layout(
@@ -356,8 +361,8 @@ def _build_layout(problem: BAProblem) -> _Layout:
         refine_index=refine_index, image_cols=image_cols,
         obs_cols=image_cols[obs_image].astype(np.int32),  # (M, W): half the memory of int64
         free_point_ids=free_point_ids, obs_free_point=obs_free_point,
-        pair_first=pair_first, pair_second=pair_second, group_start=group_start,
-        block_index=block_index, dense=dense)
+        block_images=block_images, pair_first=pair_first, pair_second=pair_second,
+        group_start=group_start, block_index=block_index, dense=dense)
 
 
 # --- the parameters being optimised ------------------------------------------------------------
@@ -408,10 +413,16 @@ def _image_slices(lay: _Layout):
 
 
 def _camera_points(state: _State, lay: _Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Per observation R X (3, M) and R X + t (3, M), in work arrays (the next call's)."""
+    """Per observation R X (3, M) and R X + t (3, M), in work arrays (the next call's),
+    computed once per state: a trial step's residuals and, once the step is accepted, the
+    linearisation at it use the same points."""
     m = len(lay.obs_image)
-    return camera_points(state.R, state.t, state.points, lay.obs_point, lay.image_start,
-                         lay.work("RX", (3, m)), lay.work("x_cam", (3, m)))
+    RX, x_cam = lay.work("RX", (3, m)), lay.work("x_cam", (3, m))
+    if lay.scratch.get("camera_points_of") is not state:
+        camera_points(state.R, state.t, state.points, lay.obs_point, lay.image_start, RX,
+                      x_cam)
+        lay.scratch["camera_points_of"] = state
+    return RX, x_cam
 
 
 def _group_params(state: _State, lay: _Layout, model: str, idx, single: int) -> np.ndarray:
@@ -560,14 +571,13 @@ def _coupling(lin: _Linearization, lay: _Layout, L: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
     """E (M, 3, W): per observation its block of B^T, rows the point's 3 coordinates (after
     L), columns the image's unknowns (``image_cols``), zero for fixed points; and B B^T's
-    blocks ((I_obs + 2 G), W, W) in the order of ``lay.block_index``: an image's own
+    blocks ((I_b + 2 G), W, W) in the order of ``lay.block_index``: a block image's own
     observations, then per group of co-visible pairs sum E_first^T E_second (and its
     transpose for the mirrored place). One compiled pass over the observations and one over
     the pairs (:func:`sfm_cli.geometry.ba_kernels.coupling`)."""
     m, width = len(lay.obs_image), lay.width
-    observed = np.flatnonzero(np.diff(lay.image_start))
-    n_blocks = len(observed) + 2 * (len(lay.group_start) - 1)
-    return coupling(lin.J_cams, lin.J_points, L, lay.obs_free_point, observed,
+    n_blocks = len(lay.block_images) + 2 * (len(lay.group_start) - 1)
+    return coupling(lin.J_cams, lin.J_points, L, lay.obs_free_point, lay.block_images,
                     lay.image_start, lay.pair_first, lay.pair_second, lay.group_start,
                     lay.work("E", (m, 3, width)), lay.work("blocks", (n_blocks, width, width)))
 
