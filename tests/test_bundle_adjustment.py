@@ -538,7 +538,7 @@ def test_kernels_compile_once_for_every_kind_of_problem(monkeypatch) -> None:
     ba_kernels.compile_all()
     kernels = [getattr(ba_kernels, name) for name in dir(ba_kernels)
                if name.startswith("_") and hasattr(getattr(ba_kernels, name), "signatures")]
-    assert len(kernels) == 5
+    assert len(kernels) == 6
     before = {k.py_func.__name__: list(k.signatures) for k in kernels}
     assert all(len(s) == 1 for s in before.values())
     bundle_adjust(small_mixed_problem(), BAOptions(max_iterations=3))

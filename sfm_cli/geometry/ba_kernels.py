@@ -8,6 +8,7 @@ the observations that numpy would make a dozen times each: here once, on every c
                          pair_first, pair_second, group_start, E, blocks)
     rhs = coupling_times_points(E, h, obs_free_point, obs_cols, n_cols)
     E_dc = coupling_times_cameras(E, dc, obs_cols, E_dc)
+    decrease = model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out)
 
 The arrays are those of :mod:`sfm_cli.geometry.bundle_adjustment` (its docstring has the
 algebra), observations sorted by image (``image_start``): J_cams (2, W, M) and J_points
@@ -101,6 +102,20 @@ def _coupling_times_cameras(E, dc, obs_cols, out):  # pragma: no cover - compile
             for w in range(E.shape[2]):
                 acc += E[o, b, w] * dc[obs_cols[o, w]]
             out[b, o] = acc
+
+
+@numba.njit(cache=True, parallel=True)
+def _model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out):  # pragma: no cover
+    for o in numba.prange(J_cams.shape[2]):
+        p = obs_free_point[o]
+        acc = 0.0
+        for k in range(2):
+            jd = J_points[k, 0, o] * dp[0, p] + J_points[k, 1, o] * dp[1, p] \
+                + J_points[k, 2, o] * dp[2, p]
+            for w in range(J_cams.shape[1]):
+                jd += J_cams[k, w, o] * dc[obs_cols[o, w]]
+            acc -= r[k, o] * jd + 0.5 * jd * jd
+        out[o] = acc
 
 
 @numba.njit(cache=True, parallel=True)
@@ -208,6 +223,16 @@ def coupling_times_cameras(E: np.ndarray, dc: np.ndarray, obs_cols: np.ndarray,
     return out
 
 
+def model_decrease(J_cams: np.ndarray, J_points: np.ndarray, r: np.ndarray, dc: np.ndarray,
+                   dp: np.ndarray, obs_cols: np.ndarray, obs_free_point: np.ndarray,
+                   out: np.ndarray) -> float:
+    """0.5 |r|^2 - 0.5 |r + J d|^2 for the step d = (dc with the dummy column's 0 appended,
+    dp (3, P + 1)): per observation into ``out`` (M,), then summed in a fixed order."""
+    with _LOCK:
+        _model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out)
+    return float(np.sum(out))
+
+
 def compile_all() -> None:
     """Compile (or load from the cache) every kernel, with the argument types bundle
     adjustment passes: `scripts/setup.sh` runs it so that no command pays the compilation."""
@@ -225,3 +250,5 @@ def compile_all() -> None:
     obs_cols = np.zeros((m, width), np.int32)
     coupling_times_points(E, np.ones((3, 3)), index, obs_cols, 1)
     coupling_times_cameras(E, np.zeros(2), obs_cols, np.empty((3, m)))
+    model_decrease(J_cams, J_points, r, np.zeros(2), np.zeros((3, 3)), obs_cols, index,
+                   np.empty(m))

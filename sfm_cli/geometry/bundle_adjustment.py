@@ -61,6 +61,7 @@ from .ba_kernels import (
     coupling,
     coupling_times_cameras,
     coupling_times_points,
+    model_decrease,
     normal_blocks,
 )
 from .rotation import angle_axis_to_rotmat
@@ -406,12 +407,6 @@ class _State:
                              + np.count_nonzero(np.any(free_pose[:, :3], axis=1))))
 
 
-def _image_slices(lay: _Layout):
-    """(image, slice of its observations) for every observed image."""
-    for i in np.flatnonzero(np.diff(lay.image_start)):  # per image, not per observation
-        yield i, slice(lay.image_start[i], lay.image_start[i + 1])
-
-
 def _camera_points(state: _State, lay: _Layout) -> tuple[np.ndarray, np.ndarray]:
     """Per observation R X (3, M) and R X + t (3, M), in work arrays (the next call's),
     computed once per state: a trial step's residuals and, once the step is accepted, the
@@ -677,13 +672,9 @@ def _spd_solver(S: np.ndarray | scipy.sparse.csc_matrix) -> Callable[[np.ndarray
 def _model_cost_change(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray,
                        delta_points: np.ndarray) -> float:
     """0.5 |r|^2 - 0.5 |r + J delta|^2 of the weighted, linearised problem."""
-    delta_obs = delta_points[:, lay.obs_free_point]  # (3, M)
-    J_delta = np.sum(lin.J_points * delta_obs, axis=1)
-    delta = np.append(delta_cams, 0.0)[lay.image_cols]  # (I, W)
-    for i, obs in _image_slices(lay):  # an image's unknowns are shared by its observations
-        for k in range(2):
-            J_delta[k, obs] += delta[i] @ lin.J_cams[k, :, obs]
-    return float(-np.sum(lin.r * J_delta) - 0.5 * np.sum(J_delta**2))
+    return model_decrease(lin.J_cams, lin.J_points, lin.r, np.append(delta_cams, 0.0),
+                          delta_points, lay.obs_cols, lay.obs_free_point,
+                          lay.work("decrease", (len(lay.obs_image),)))
 
 
 # --- the solver --------------------------------------------------------------------------------
