@@ -265,8 +265,9 @@ def test_point_behind_a_camera_keeps_the_cost_finite(scene: Scene) -> None:
 # --- pieces --------------------------------------------------------------------------------------
 
 def small_mixed_problem(seed: int = 0) -> BAProblem:
-    """Three camera models, a held image and scale, held points, a point seen twice by one
-    image, noise and outliers: every bookkeeping path of the Schur complement."""
+    """Three camera models, a held image and scale, an image with every unknown held (image
+    3: its camera's intrinsics are held too), held points, a point seen twice by one image,
+    noise and outliers: every bookkeeping path of the Schur complement."""
     scene = make_scene(n_images=5, n_points=40, outlier_ratio=0.1, noise=2.0, seed=seed)
     problem = perturbed_problem(scene, seed=seed + 1)
     problem.camera_models = ["SIMPLE_RADIAL", "OPENCV", "PINHOLE"]
@@ -275,6 +276,7 @@ def small_mixed_problem(seed: int = 0) -> BAProblem:
                              np.array([1290.0, 1295, 800, 600])]
     problem.refine_params = [np.array([0, 3]), np.array([0, 1, 4, 5, 6, 7]), np.zeros(0, int)]
     problem.image_camera = np.array([0, 1, 1, 2, 0])
+    problem.fixed_images[3] = True
     problem.fixed_points = np.zeros(len(scene.points), dtype=bool)
     problem.fixed_points[[2, 9]] = True
     problem.obs_image = np.append(problem.obs_image, [1, 3])
@@ -318,6 +320,7 @@ def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
     H, g, lay, state = numeric_normal_equations(problem, options)
     views = np.unique(lay.obs_image * len(problem.points) + lay.obs_point)
     assert lay.dense == dense and len(views) < len(lay.obs_image)  # repeated views
+    assert 3 not in lay.block_images and 0 in lay.block_images  # held, with free intrinsics
     lam = 1e-3
     expected = np.linalg.solve(H + lam * np.diag(np.clip(np.diag(H), 1e-6, None)), -g)
     lin = ba._linearize(state, lay, options)
