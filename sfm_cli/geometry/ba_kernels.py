@@ -4,7 +4,7 @@ the observations that numpy would make a dozen times each: here once, on every c
     RX, x_cam = camera_points(R, t, X, obs_point, image_start, RX, x_cam)
     U_blocks, g_blocks, V, g_points = normal_blocks(J_cams, r, RX, R, image_start,
                                                     obs_free_point, num_free_points, J_points)
-    E, blocks = coupling(J_cams, J_points, L, obs_free_point, observed, image_start,
+    E, blocks = coupling(J_cams, J_points, L, obs_free_point, block_images, image_start,
                          pair_first, pair_second, group_start, E, blocks)
     rhs = coupling_times_points(E, h, obs_free_point, obs_cols, n_cols)
     E_dc = coupling_times_cameras(E, dc, obs_cols, E_dc)
@@ -119,7 +119,7 @@ def _model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out):
 
 
 @numba.njit(cache=True, parallel=True)
-def _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_first,
+def _coupling(J_cams, J_points, L, obs_free_point, block_images, image_start, pair_first,
               pair_second, group_start, E, blocks):  # pragma: no cover - compiled
     width, m = J_cams.shape[1], J_cams.shape[2]
     # E_o = sum over the pixel's two rows k of (L_p^T J_p[k]^T) J_c[k]: (3, W).
@@ -137,10 +137,10 @@ def _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_f
                 E[o, 0, w] += q0 * c
                 E[o, 1, w] += q1 * c
                 E[o, 2, w] += q2 * c
-    n_own, n_groups = len(observed), len(group_start) - 1
-    # Each image of ``observed``: its own block, the sum of E_o^T E_o over its observations.
+    n_own, n_groups = len(block_images), len(group_start) - 1
+    # Each image of ``block_images``: its own block, the sum of E_o^T E_o over its observations.
     for k in numba.prange(n_own):
-        i = observed[k]
+        i = block_images[k]
         blocks[k] = 0.0
         for o in range(image_start[i], image_start[i + 1]):
             for b in range(3):
@@ -165,16 +165,16 @@ def _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_f
 
 
 def coupling(J_cams: np.ndarray, J_points: np.ndarray, L: np.ndarray,
-             obs_free_point: np.ndarray, observed: np.ndarray, image_start: np.ndarray,
+             obs_free_point: np.ndarray, block_images: np.ndarray, image_start: np.ndarray,
              pair_first: np.ndarray, pair_second: np.ndarray, group_start: np.ndarray,
              E: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """E (M, 3, W) and the blocks ((I_obs + 2 G), W, W) of B B^T, written into ``E`` and
-    ``blocks``: the own block of each image of ``observed``, then per group of co-visible
+    """E (M, 3, W) and the blocks ((I_b + 2 G), W, W) of B B^T, written into ``E`` and
+    ``blocks``: the own block of each image of ``block_images``, then per group of co-visible
     observation pairs (pair_first[q], pair_second[q]) for q in [group_start[g],
     group_start[g + 1]) the sum of E_first^T E_second, then those transposed. L (6, P + 1):
     the points' factors."""
     with _LOCK:
-        _coupling(J_cams, J_points, L, obs_free_point, observed, image_start, pair_first,
+        _coupling(J_cams, J_points, L, obs_free_point, block_images, image_start, pair_first,
                   pair_second, group_start, E, blocks)
     return E, blocks
 

@@ -302,8 +302,8 @@ def _covisible_pairs(obs_image: np.ndarray, obs_free_point: np.ndarray, coupled:
     """Every pair (first, second) of ``coupled`` observations of one point, first < second,
     sorted by (image of first, image of second), and where each run of one image pair starts
     (G + 1,). Observations are sorted by image, so first's image <= second's."""
-    free_obs = np.flatnonzero(coupled)
-    by_point = free_obs[np.argsort(obs_free_point[free_obs], kind="stable")]
+    coupled_obs = np.flatnonzero(coupled)
+    by_point = coupled_obs[np.argsort(obs_free_point[coupled_obs], kind="stable")]
     point = obs_free_point[by_point]
     end = np.searchsorted(point, point, side="right")
     later = end - np.arange(len(by_point)) - 1  # observations of the same point after it
