@@ -33,30 +33,6 @@ from rich.table import Table
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-
-def _keep_freed_memory() -> None:
-    """Have glibc serve every block from its heap and keep freed blocks there.
-
-    Its default gives each block over 32 MB (a global adjustment's arrays from a few hundred
-    views on) its own mapping, unmapped at free, so the next iteration's arrays fault in fresh
-    pages that the kernel must zero: a fifth of register's CPU time at 400 views, and growing
-    with the model. Kept in the heap, the pages are reused. Peak memory is unchanged; the
-    results are the same bit for bit. Elsewhere than glibc this does nothing.
-    """
-    import ctypes
-    import ctypes.util
-
-    try:
-        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
-    except (OSError, AttributeError):
-        return
-    m_trim_threshold, m_mmap_max = -1, -4  # <malloc.h>
-    mallopt(m_mmap_max, 0)
-    mallopt(m_trim_threshold, 2**31 - 1)  # the top of the heap goes back above 2 GB free
-
-
-_keep_freed_memory()
-
 from . import __version__  # noqa: E402
 from .commands import EXPORT_FORMATS  # noqa: E402
 from .errors import (  # noqa: E402
@@ -69,9 +45,11 @@ from .errors import (  # noqa: E402
     user_message,
 )
 from .options import SECTIONS, Options, load_config, save_config  # noqa: E402
-from .stages.common import StageContext  # noqa: E402
+from .stages.common import StageContext, keep_heap  # noqa: E402
 from .stages.registry import STAGES, Stage  # noqa: E402
 from .workspace import Workspace  # noqa: E402
+
+keep_heap()  # the mapper's large arrays reuse their pages (see keep_heap)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Structure from motion, one plain command per stage.",

@@ -94,6 +94,35 @@ def cpu_seconds() -> float:
 
 
 # --- workers --------------------------------------------------------------------------------
+def keep_heap() -> None:
+    """Have glibc serve every block from its heap and keep freed blocks there.
+
+    By default glibc maps each large block (from 128 kB, rising to 32 MB) on its own and
+    unmaps it at free, so the next block of that size faults in fresh pages that the kernel
+    must zero. That is about as much system time as the work itself for SIFT's pyramid
+    buffers of a large image, and a fifth of register's CPU time at 400 views, where each
+    iteration of a global adjustment allocates arrays over 32 MB. With mmap disabled and
+    trimming above 2 GB the pages are reused; the process stays near its peak memory until it
+    exits, and results do not change. The CLI calls it at start, each detection worker process
+    again. No-op outside glibc.
+    """
+    global _HEAP_KEPT
+    if _HEAP_KEPT:
+        return
+    _HEAP_KEPT = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX: serve large blocks from the heap
+        libc.mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: give the heap's top back above 2 GB
+    except (OSError, AttributeError):
+        pass
+
+
+_HEAP_KEPT = False
+
+
 def resolve_jobs(jobs: int, tasks: int) -> int:
     """The workers to start for ``tasks`` tasks: ``jobs``, 0 meaning one per core, at most one
     per task and at least one."""

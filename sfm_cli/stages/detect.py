@@ -92,6 +92,7 @@ from .common import (
     DEFAULT_CONTEXT,
     StageContext,
     Timer,
+    keep_heap,
     progress_task,
     remove_checkpoints,
     resolve_jobs,
@@ -132,31 +133,6 @@ def detected_pixels(header: Header | None, max_image_size: int) -> float:
     width, height = header[2], header[3]
     scale = min(1.0, max_image_size / max(width, height, 1))
     return width * height * scale * scale
-
-
-def keep_heap() -> None:
-    """In a worker process: keep freed memory in the heap instead of returning it to the OS.
-
-    SIFT of a large image allocates its pyramid buffers anew for every image; glibc maps and
-    unmaps such blocks each time, and faulting the fresh pages in again costs as much system
-    time as the detection itself. With mmap disabled and no trimming the pages stay mapped
-    between images (the worker's memory stays at its peak until it exits). No-op outside glibc.
-    """
-    global _HEAP_KEPT
-    if _HEAP_KEPT:
-        return
-    _HEAP_KEPT = True
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-4, 0)  # M_MMAP_MAX: serve large blocks from the heap
-        libc.mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: never give the heap back
-    except (OSError, AttributeError):
-        pass
-
-
-_HEAP_KEPT = False
 
 
 _Task = tuple[str, str, dict[str, Any], int, Header | None, str]  # ..., the mask file or ""
