@@ -123,6 +123,21 @@ def keep_heap() -> None:
 _HEAP_KEPT = False
 
 
+def release_heap() -> None:
+    """Give the heap's free pages back to the system (glibc ``malloc_trim``).
+
+    :func:`keep_heap` keeps up to 2 GB of freed blocks for reuse within a stage; between the
+    stages of `sfm run` they are of no use to the next stage, whose peak they would add to.
+    No-op outside glibc.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def resolve_jobs(jobs: int, tasks: int) -> int:
     """The workers to start for ``tasks`` tasks: ``jobs``, 0 meaning one per core, at most one
     per task and at least one."""

@@ -21,7 +21,7 @@ from ..io.images import list_images
 from ..options import Options
 from ..scene.correspondence_graph import GraphCache
 from ..workspace import Workspace
-from .common import StageContext, cpu_seconds
+from .common import StageContext, cpu_seconds, release_heap
 from .frames import images_folder
 from .registry import Stage, pipeline_stages, writes_same
 
@@ -145,6 +145,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
                                              graphs=graphs, executor=ctx.executor))
             cpu[stage.report] = cpu_seconds() - cpu_start
             ran.append(stage.report)
+            release_heap()
         reports[stage.report] = ws.read_report(stage.report) or {}
     timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}
     parts = {name: r.get("timings", {}) if name in ran else {} for name, r in reports.items()}
