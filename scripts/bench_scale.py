@@ -19,9 +19,10 @@ kept in DIR/results/<set>-<system>.json and not run again (a long benchmark is c
 running the same command again; delete a file to redo that run).
 
 With 800 in ``--views``, the retrieval check: the pairs that exhaustive verification finds
-with >= 100 inliers (the pairs of overlaps.txt, verified by `sfm match` in
-DIR/ws/street800-overlaps; pairs that share no content cannot have 100 true inliers) and the
-share of them that ours proposed (WS/pairs.txt), with the share of all pairs proposed.
+with >= 100 inliers (the pairs of overlaps.txt, verified: those ours matched as ours' matches.h5
+has them, the others by `sfm match` in DIR/ws/street800-overlaps; pairs that share no content
+cannot have 100 true inliers) and the share of them that ours proposed (WS/pairs.txt), with the
+share of all pairs proposed.
 
 Writes ``--output``/scale.json, scale.md (tables, the log-log slope of each stage's time
 against N over the Ns from 200 to 1600 that ran, the peak memory at the largest N) and
@@ -256,27 +257,41 @@ def _read_pairs(path: Path) -> set[tuple[str, str]]:
 
 
 def recall_check(work: Path, n: int, timeout: float) -> dict[str, Any]:
-    """Verify the overlapping pairs of streetN in a workspace of their own (ours' features) and
-    compare them with the pairs ours proposed."""
+    """The overlapping pairs of streetN verified, and compared with the pairs ours proposed.
+
+    A pair's verification depends only on its two images' features and its RANSAC seed, which
+    comes from the pair's names (sfm_cli.stages.match.pair_seed): the overlapping pairs that
+    ours matched are read from its matches.h5, and only the others are matched, in a workspace
+    of their own with ours' features.
+    """
     from sfm_cli.io.matches import read_matches
 
     ours, data = work / "ws" / f"street{n}-ours", work / "data" / f"street{n}"
-    check = work / "ws" / f"street{n}-overlaps"
     if not (ours / "pairs.txt").is_file():
         return {"error": f"no {ours / 'pairs.txt'}: ours did not match street{n}"}
-    if not (check / "matches.h5").is_file():
-        check.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(ours / "features.h5", check / "features.h5")
-        pairs = check / "overlapping-pairs.txt"
-        pairs.write_text("".join(" ".join(line.split()[:2]) + "\n" for line in
-                                 (data / "overlaps.txt").read_text().splitlines()))
-        run = run_measured([sys.executable, "-m", "sfm_cli", "match", "-w", str(check),
-                            "--pairs", str(pairs), "-q"], timeout)
-        if "error" in run:
-            return {"error": run["error"]}
-    inliers = {tuple(sorted(k)): pm.num_inliers for k, pm in
-               read_matches(check / "matches.h5").items() if pm.verified}
-    return {"views": n, **retrieval_recall(_read_pairs(ours / "pairs.txt"), inliers, n)}
+    overlapping = _read_pairs(data / "overlaps.txt")
+    proposed = _read_pairs(ours / "pairs.txt")
+
+    def verified_inliers(path: Path) -> dict[tuple[str, str], int]:
+        return {key: pm.num_inliers for k, pm in read_matches(path).items()
+                if pm.verified and (key := tuple(sorted(k))) in overlapping}
+
+    inliers = verified_inliers(ours / "matches.h5")
+    unmatched = sorted(overlapping - proposed)
+    if unmatched:
+        check = work / "ws" / f"street{n}-overlaps"
+        if not (check / "matches.h5").is_file():
+            check.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ours / "features.h5", check / "features.h5")
+            pairs = check / "unproposed-overlapping-pairs.txt"
+            pairs.write_text("".join(f"{a} {b}\n" for a, b in unmatched))
+            run = run_measured([sys.executable, "-m", "sfm_cli", "match", "-w", str(check),
+                                "--pairs", str(pairs), "-q"], timeout)
+            if "error" in run:
+                return {"error": run["error"]}
+        inliers.update(verified_inliers(check / "matches.h5"))
+    return {"views": n, "overlapping_pairs": len(overlapping), "matched_apart": len(unmatched),
+            **retrieval_recall(proposed, inliers, n)}
 
 
 # --- summary -------------------------------------------------------------------------------------
