@@ -110,14 +110,10 @@ def keep_heap() -> None:
     if _HEAP_KEPT:
         return
     _HEAP_KEPT = True
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
+    libc = _glibc()
+    if libc is not None:
         libc.mallopt(-4, 0)  # M_MMAP_MAX: serve large blocks from the heap
         libc.mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: give the heap's top back above 2 GB
-    except (OSError, AttributeError):
-        pass
 
 
 _HEAP_KEPT = False
@@ -130,12 +126,21 @@ def release_heap() -> None:
     stages of `sfm run` they are of no use to the next stage, whose peak they would add to.
     No-op outside glibc.
     """
-    try:
-        import ctypes
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
+
+def _glibc():
+    """glibc through ctypes, or None where the C library is another (no mallopt or
+    malloc_trim to call)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
 
 
 def resolve_jobs(jobs: int, tasks: int) -> int:
