@@ -279,16 +279,22 @@ def recall_check(work: Path, n: int, timeout: float) -> dict[str, Any]:
     inliers = verified_inliers(ours / "matches.h5")
     unmatched = sorted(overlapping - proposed)
     if unmatched:
+        # `sfm match` runs every time: it reuses the pairs it verified before under the same
+        # features (its pair keys hold the images' hashes), so a changed list or features.h5
+        # cannot leave stale results behind.
         check = work / "ws" / f"street{n}-overlaps"
-        if not (check / "matches.h5").is_file():
-            check.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ours / "features.h5", check / "features.h5")
-            pairs = check / "unproposed-overlapping-pairs.txt"
-            pairs.write_text("".join(f"{a} {b}\n" for a, b in unmatched))
-            run = run_measured([sys.executable, "-m", "sfm_cli", "match", "-w", str(check),
-                                "--pairs", str(pairs), "-q"], timeout)
-            if "error" in run:
-                return {"error": run["error"]}
+        check.mkdir(parents=True, exist_ok=True)
+        features = ours / "features.h5"
+        copy = check / "features.h5"
+        if not copy.is_file() or (copy.stat().st_size, copy.stat().st_mtime_ns) != (
+                features.stat().st_size, features.stat().st_mtime_ns):
+            shutil.copy2(features, copy)
+        pairs = check / "unproposed-overlapping-pairs.txt"
+        pairs.write_text("".join(f"{a} {b}\n" for a, b in unmatched))
+        run = run_measured([sys.executable, "-m", "sfm_cli", "match", "-w", str(check),
+                            "--pairs", str(pairs), "-q"], timeout)
+        if "error" in run:
+            return {"error": run["error"]}
         inliers.update(verified_inliers(check / "matches.h5"))
     return {"views": n, "overlapping_pairs": len(overlapping), "matched_apart": len(unmatched),
             **retrieval_recall(proposed, inliers, n)}
