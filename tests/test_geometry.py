@@ -25,8 +25,11 @@ from sfm_cli.geometry.two_view import (
     decompose_essential,
     essential_from_pose,
     estimate_essential,
+    evenly_spaced,
+    fractions_fitting_rotations,
     pose_from_essential,
     refine_relative_pose,
+    rotations_from_essentials,
 )
 from sfm_cli.scene.tracks import build_tracks, connected_components
 
@@ -81,6 +84,56 @@ def test_cheirality_picks_the_true_pose_with_noise_and_outliers():
     t_est = t_ref
     assert np.degrees(np.arccos(t_est @ t / np.linalg.norm(t))) < 1.0
     assert in_front.mean() > 0.95
+
+
+def test_evenly_spaced_takes_every_kth_of_each_pair():
+    index, pair = evenly_spaced(np.array([5, 0, 12, 3]), 4)
+    # steps 1, 1, 3, 1: 0..4 of the first; none of the empty one; 0, 3, 6, 9 of the third
+    assert index.tolist() == [0, 1, 2, 3, 4, 5, 8, 11, 14, 17, 18, 19]
+    assert pair.tolist() == [0] * 5 + [2] * 4 + [3] * 3
+
+
+def noisy_pairs(rng, n_pairs: int, n_points: int = 150):
+    """Pairs of views of random scenes, each with its own pose, laid end to end."""
+    Rs, ts, y0s, y1s = [], [], [], []
+    for _ in range(n_pairs):
+        X = rng.uniform([-2, -2, 4], [2, 2, 8], size=(n_points, 3))
+        R = angle_axis_to_rotmat(rng.normal(0, 0.3, 3))
+        t = -R @ rng.uniform([-1.5, -0.3, -0.3], [1.5, 0.3, 0.3])
+        Rs.append(R)
+        ts.append(t)
+        y0s.append(project(np.eye(3), np.zeros(3), X) + rng.normal(0, 0.5 / FOCAL, (n_points, 2)))
+        y1s.append(project(R, t, X) + rng.normal(0, 0.5 / FOCAL, (n_points, 2)))
+    pair = np.repeat(np.arange(n_pairs), n_points)
+    return np.array(Rs), np.array(ts), np.concatenate(y0s), np.concatenate(y1s), pair
+
+
+def test_rotations_from_essentials_pick_each_pairs_pose_as_the_cheirality_test_does():
+    rng = np.random.default_rng(11)
+    R, t, y0, y1, pair = noisy_pairs(rng, 6)
+    E = np.array([essential_from_pose(R[k], t[k]) for k in range(6)])
+    E[1] *= -1.0  # E is defined up to sign: the choice must not depend on it
+    R_batch = rotations_from_essentials(E, y0, y1, pair)
+    for k in range(6):
+        sel = pair == k
+        assert rotation_angle_deg(R_batch[k], R[k]) < 1e-6
+        np.testing.assert_allclose(R_batch[k], pose_from_essential(E[k], y0[sel], y1[sel])[0],
+                                   atol=1e-12)
+
+
+def test_fractions_fitting_rotations_tell_the_true_rotation_from_a_wrong_one():
+    rng = np.random.default_rng(12)
+    R, _, y0, y1, pair = noisy_pairs(rng, 4)
+    wrong = angle_axis_to_rotmat(np.array([0.0, 0.35, 0.0])) @ R  # 20 deg off
+    threshold = np.full(4, 3.0 / FOCAL)  # 0.5 px noise: all fit ...
+    threshold[2] = 0.3 / FOCAL  # ... but a part within 0.3 px, each pair its own threshold
+    right = fractions_fitting_rotations(R, y0, y1, pair, threshold)
+    assert right[[0, 1, 3]].min() > 0.95
+    assert 0.2 < right[2] < 0.7
+    assert fractions_fitting_rotations(wrong, y0, y1, pair, threshold).max() < 0.3
+    # Fewer than 3 correspondences: nothing to fit.
+    few = np.r_[np.flatnonzero(pair == 0)[:2], np.flatnonzero(pair == 1)]
+    assert fractions_fitting_rotations(R[:2], y0[few], y1[few], pair[few], threshold[:2])[0] == 0.0
 
 
 def test_essential_is_reproducible_with_a_seed():

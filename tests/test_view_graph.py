@@ -48,6 +48,19 @@ def relative_errors_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
                               R_true[b] @ np.swapaxes(R_true[a], 1, 2))
 
 
+def test_graphs_averaged_together_equal_each_averaged_alone():
+    """Several graphs of the same edges and weights (the view graph's focal scales) at once:
+    each as alone, including the ones that converge at another iteration."""
+    rng = np.random.default_rng(5)
+    _, edges, R_rel, weights, _ = view_graph(rng, n=12)
+    stacked = np.stack([R_rel, noisy(R_rel, rng, 3.0), noisy(R_rel, rng, 0.01)])
+    together, reached = average_rotations(12, edges, stacked, weights)
+    assert together.shape == (3, 12, 3, 3) and reached.all()
+    for graph, R_together in zip(stacked, together):
+        np.testing.assert_allclose(R_together, average_rotations(12, edges, graph, weights)[0],
+                                   atol=1e-12)
+
+
 def test_maximum_spanning_tree_takes_the_heaviest_edges_and_spans_each_component():
     edges = np.array([(0, 1), (1, 2), (0, 2), (3, 4)])
     in_tree = maximum_spanning_tree(5, edges, np.array([5.0, 1.0, 3.0, 2.0]))

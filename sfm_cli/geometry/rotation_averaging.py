@@ -63,8 +63,9 @@ def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray
 def tree_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray, in_tree: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Rotations chained along the forest's edges from the smallest node of each tree (the
-    identity there), and per node the root of its tree (-1 for a node on no edge)."""
-    R = np.tile(np.eye(3), (num_nodes, 1, 1))
+    identity there), and per node the root of its tree (-1 for a node on no edge). R_rel
+    (..., E, 3, 3): graphs of the same edges, each chained alike."""
+    R = np.tile(np.eye(3), (*R_rel.shape[:-3], num_nodes, 1, 1))
     root_of = np.full(num_nodes, -1)
     neighbours: list[list[tuple[int, int]]] = [[] for _ in range(num_nodes)]
     for k in np.flatnonzero(in_tree):
@@ -82,7 +83,9 @@ def tree_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray, in_tree
                 if root_of[b] >= 0:
                     continue
                 # R_j = R_rel R_i along (i, j); R_i = R_rel^T R_j against it.
-                R[b] = R_rel[k] @ R[a] if edges[k, 0] == a else R_rel[k].T @ R[a]
+                step = R_rel[..., k, :, :]
+                R[..., b, :, :] = (step if edges[k, 0] == a else np.swapaxes(step, -1, -2)) \
+                    @ R[..., a, :, :]
                 root_of[b] = start
                 stack.append(b)
     return R, root_of
@@ -90,13 +93,13 @@ def tree_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray, in_tree
 
 def rotation_residuals_deg(R: np.ndarray, edges: np.ndarray, R_rel: np.ndarray) -> np.ndarray:
     """Per edge, the angle (deg) between its relative rotation and the one of ``R``."""
-    return np.degrees(np.linalg.norm(_edge_errors(R, edges, R_rel), axis=1))
+    return np.degrees(np.linalg.norm(_edge_errors(R, edges, R_rel), axis=-1))
 
 
 def _edge_errors(R: np.ndarray, edges: np.ndarray, R_rel: np.ndarray) -> np.ndarray:
-    """log(R_j^T R_rel R_i) per edge, (E, 3): zero where the edge agrees with ``R``."""
+    """log(R_j^T R_rel R_i) per edge, (..., E, 3): zero where the edge agrees with ``R``."""
     i, j = edges[:, 0], edges[:, 1]
-    return rotmat_to_angle_axis(np.swapaxes(R[j], 1, 2) @ R_rel @ R[i])
+    return rotmat_to_angle_axis(np.swapaxes(R[..., j, :, :], -1, -2) @ R_rel @ R[..., i, :, :])
 
 
 def average_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray,
@@ -104,7 +107,9 @@ def average_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray,
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Global rotations (N, 3, 3) that best agree with the edges' relative rotations under a
     Cauchy loss, and per node whether an edge reaches it (the others keep the identity).
-    Each tree of the graph has its own gauge: its smallest node keeps the identity.
+    Each tree of the graph has its own gauge: its smallest node keeps the identity. R_rel
+    (S, E, 3, 3) averages S graphs of the same edges and weights at once: (S, N, 3, 3), each
+    as it would be alone.
 
     Two iterations start from the maximum spanning tree: one with the final, narrow loss
     (it keeps the tree's strong pairs, right when the strongest pairs are the true ones) and
@@ -112,65 +117,79 @@ def average_rotations(num_nodes: int, edges: np.ndarray, R_rel: np.ndarray,
     The second replaces the first only when it costs GRADUATED_MIN_GAIN times less."""
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     weights = np.asarray(weights, np.float64)
+    R_rel = np.asarray(R_rel, np.float64)
+    single = R_rel.ndim == 3
+    R_rel = R_rel[None] if single else R_rel
     R, root_of = tree_rotations(num_nodes, edges, R_rel,
                                 maximum_spanning_tree(num_nodes, edges, weights))
     reached = root_of >= 0
     free = reached & (root_of != np.arange(num_nodes))
-    if not free.any():
-        return R, reached
-    scale = np.radians(robust_scale_deg)
+    if free.any():
+        scale = np.radians(robust_scale_deg)
 
-    def cost(R: np.ndarray) -> float:
-        r = np.linalg.norm(_edge_errors(R, edges, R_rel), axis=1)
-        return float(np.sum(weights * np.log1p((r / scale) ** 2)))
+        def cost(R: np.ndarray) -> np.ndarray:
+            r = np.linalg.norm(_edge_errors(R, edges, R_rel), axis=-1)
+            return np.sum(weights * np.log1p((r / scale) ** 2), axis=-1)
 
-    narrow = _refine(R.copy(), free, edges, R_rel, weights, robust_scale_deg, robust_scale_deg)
-    graduated = _refine(R.copy(), free, edges, R_rel, weights, INITIAL_SCALE_DEG,
-                        robust_scale_deg)
-    return (graduated if GRADUATED_MIN_GAIN * cost(graduated) < cost(narrow) else narrow), reached
+        narrow = _refine(R.copy(), free, edges, R_rel, weights, robust_scale_deg,
+                         robust_scale_deg)
+        graduated = _refine(R.copy(), free, edges, R_rel, weights, INITIAL_SCALE_DEG,
+                            robust_scale_deg)
+        better = GRADUATED_MIN_GAIN * cost(graduated) < cost(narrow)
+        R = np.where(better[:, None, None, None], graduated, narrow)
+    return (R[0] if single else R), reached
 
 
 def _refine(R: np.ndarray, free: np.ndarray, edges: np.ndarray, R_rel: np.ndarray,
             weights: np.ndarray, initial_scale_deg: float, final_scale_deg: float
             ) -> np.ndarray:
-    """IRLS on the free nodes' rotations from ``R``, the Cauchy scale halving from the
-    initial to the final one."""
+    """IRLS on the free nodes' rotations from ``R`` (S, N, 3, 3), the Cauchy scale halving
+    from the initial to the final one; each of the S graphs stops when it converged."""
     # Unknowns: a correction w_n of every free node (R_n <- R_n Exp(w_n)); an edge (i, j)
     # asks for w_j - w_i = log(R_j^T R_rel R_i).
     unknown = np.cumsum(free) - 1
-    n = int(free.sum())
+    n, n_graphs = int(free.sum()), len(R)
     i, j = edges[:, 0], edges[:, 1]
+    # Normal equations: the weighted graph Laplacian over the free nodes, the same for the
+    # three coordinates (the Jacobian's blocks are +-identity). Its entries (row, col) with
+    # their edge and sign: each free end on the diagonal, each edge between free nodes off it;
+    # and the right-hand side's, each free end with the sign of its edge's error.
+    both = free[i] & free[j]
+    end_node = np.concatenate([unknown[i[free[i]]], unknown[j[free[j]]]])
+    end_edge = np.concatenate([np.flatnonzero(free[i]), np.flatnonzero(free[j])])
+    end_sign = np.repeat([-1.0, 1.0], [free[i].sum(), free[j].sum()])
+    rows = np.concatenate([end_node, unknown[i[both]], unknown[j[both]]])
+    cols = np.concatenate([end_node, unknown[j[both]], unknown[i[both]]])
+    entry_edge = np.concatenate([end_edge, np.flatnonzero(both), np.flatnonzero(both)])
+    entry_sign = np.repeat([1.0, -1.0], [len(end_node), 2 * both.sum()])
+    graph_offset = np.arange(n_graphs)[:, None]
+    active = np.arange(n_graphs)  # the graphs still iterating
     if n > DENSE_MAX_NODES:
         from scipy.sparse import coo_matrix
         from scipy.sparse.linalg import spsolve
     for iteration in range(MAX_ITERATIONS):
         scale_deg = max(final_scale_deg, initial_scale_deg / 2**iteration)
-        err = _edge_errors(R, edges, R_rel)
-        w = weights / (1.0 + (np.linalg.norm(err, axis=1) / np.radians(scale_deg)) ** 2)
-        # Normal equations: the weighted graph Laplacian over the free nodes, the same for
-        # the three coordinates (the Jacobian's blocks are +-identity).
-        rows, cols, vals = [], [], []
-        rhs = np.zeros((n, 3))
-        for a, sign in ((i, -1.0), (j, 1.0)):
-            sel = free[a]
-            np.add.at(rhs, unknown[a[sel]], sign * w[sel, None] * err[sel])
-            rows.append(unknown[a[sel]])
-            cols.append(unknown[a[sel]])
-            vals.append(w[sel])
-        both = free[i] & free[j]
-        for a, b in ((i, j), (j, i)):
-            rows.append(unknown[a[both]])
-            cols.append(unknown[b[both]])
-            vals.append(-w[both])
-        rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
+        R_active = R[active]
+        err = _edge_errors(R_active, edges, R_rel[active])  # (A, E, 3)
+        w = weights / (1.0 + (np.linalg.norm(err, axis=-1) / np.radians(scale_deg)) ** 2)
+        n_active = len(active)
+        # rhs (A, n, 3) and the Laplacians' entries, every graph's in its own block.
+        rhs_index = (graph_offset[:n_active] * n + end_node).ravel()
+        weighted = (end_sign * w[:, end_edge])[:, :, None] * err[:, end_edge]
+        rhs = np.stack([np.bincount(rhs_index, weighted[..., c].ravel(), minlength=n_active * n)
+                        for c in range(3)], axis=-1).reshape(n_active, n, 3)
+        vals = entry_sign * w[:, entry_edge]
         if n <= DENSE_MAX_NODES:
-            laplacian = np.zeros((n, n))
-            np.add.at(laplacian, (rows, cols), vals)
-            step = np.linalg.solve(laplacian, rhs)
+            index = (graph_offset[:n_active] * n * n + rows * n + cols).ravel()
+            laplacian = np.bincount(index, vals.ravel(), minlength=n_active * n * n)
+            step = np.linalg.solve(laplacian.reshape(n_active, n, n), rhs)
         else:
-            laplacian = coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsc()
-            step = spsolve(laplacian, rhs).reshape(n, 3)
-        R[free] = R[free] @ angle_axis_to_rotmat(step)
-        if np.abs(step).max() < CONVERGED_RAD and scale_deg <= final_scale_deg:
+            step = np.stack([spsolve(coo_matrix((v, (rows, cols)), shape=(n, n)).tocsc(), b)
+                             .reshape(n, 3) for v, b in zip(vals, rhs)])
+        R_active[:, free] = R_active[:, free] @ angle_axis_to_rotmat(step)
+        R[active] = R_active
+        done = (np.abs(step).max(axis=(1, 2)) < CONVERGED_RAD) & (scale_deg <= final_scale_deg)
+        active = active[~done]
+        if not len(active):
             break
     return R

@@ -9,8 +9,9 @@ image points y (z = 1).
     R, t, in_front = pose_from_essential(E, y0[inliers], y1[inliers])
     R, t = refine_relative_pose(R, t, y0[inliers][in_front], y1[inliers][in_front])
     F = fundamental_8point(y0, y1)                  # rank 2, algebraic fit
-    R = rotation_from_essential(E, y0, y1)          # the cheirality choice, cheaply
-    fraction_fitting_rotation(R, y0, y1, threshold) # how many fit E = [t]x R, some t
+    # for many pairs at once, their correspondences laid end to end (pair: index of each)
+    R = rotations_from_essentials(E, y0, y1, pair)    # the cheirality choice, cheaply
+    fractions_fitting_rotations(R, y0, y1, pair, thr) # how many fit E = [t]x R, some t
 """
 
 from __future__ import annotations
@@ -89,11 +90,14 @@ def estimate_essential(y0: np.ndarray, y1: np.ndarray, threshold: float, seed: i
 
 
 def sampson_error(E: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
-    """First-order geometric error of each correspondence (normalised units)."""
+    """First-order geometric error of each correspondence (normalised units), under one E
+    (3, 3) or one per correspondence (N, 3, 3)."""
     h0 = np.column_stack([y0, np.ones(len(y0))])
     h1 = np.column_stack([y1, np.ones(len(y1))])
-    Ey0 = h0 @ E.T
-    Ety1 = h1 @ E
+    if E.ndim == 2:
+        Ey0, Ety1 = h0 @ E.T, h1 @ E
+    else:
+        Ey0, Ety1 = np.einsum("nab,nb->na", E, h0), np.einsum("nab,na->nb", E, h1)
     num = np.einsum("ij,ij->i", h1, Ey0) ** 2
     den = Ey0[:, 0] ** 2 + Ey0[:, 1] ** 2 + Ety1[:, 0] ** 2 + Ety1[:, 1] ** 2
     return np.sqrt(num / np.maximum(den, 1e-300))
@@ -212,48 +216,68 @@ def fundamental_8point(y0: np.ndarray, y1: np.ndarray) -> np.ndarray | None:
     return T1.T @ F @ T0
 
 
-def rotation_from_essential(E: np.ndarray, y0: np.ndarray, y1: np.ndarray,
-                            max_points: int = 100) -> np.ndarray:
-    """The rotation of the pose of E that puts most correspondences (about ``max_points``
-    of them, evenly spaced) in front of both cameras. Depths from the two rays'
+def evenly_spaced(counts: np.ndarray, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """For pairs of ``counts`` correspondences laid end to end, about ``max_points`` of each
+    (every k-th, k = count // max_points): their indices in the whole and their pair's."""
+    counts = np.asarray(counts, np.int64)
+    steps = np.maximum(1, counts // max_points)
+    taken = -(-counts // steps)  # ceil: indices 0, k, 2k, ... below the count
+    pair = np.repeat(np.arange(len(counts)), taken)
+    first = np.cumsum(taken) - taken
+    index = (np.cumsum(counts) - counts)[pair] + (np.arange(len(pair)) - first[pair]) * steps[pair]
+    return index, pair
+
+
+def rotations_from_essentials(E: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                              pair: np.ndarray) -> np.ndarray:
+    """Per essential matrix E (P, 3, 3), the rotation of its pose that puts most of its
+    correspondences (those of ``pair`` index k, in y0 and y1) in front of both cameras; the
+    first such pose of ``decompose_essential``'s order. Depths from the two rays'
     least-squares intersection: the same choice as ``pose_from_essential`` at a fraction of
-    the cost, for callers that need the rotation of many essential matrices."""
-    y0, y1 = _evenly_spaced(y0, y1, max_points)
+    the cost, for callers with many essential matrices."""
+    U, _, Vt = np.linalg.svd(E)
+    # An SVD may return reflections; E is only defined up to sign, so flip to rotations.
+    U = U * np.sign(np.linalg.det(U))[:, None, None]
+    Vt = Vt * np.sign(np.linalg.det(Vt))[:, None, None]
+    W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R1, R2 = U @ W @ Vt, U @ W.T @ Vt
+    t = U[:, :, 2] / np.linalg.norm(U[:, :, 2], axis=1, keepdims=True)
+    R = np.stack([R1, R1, R2, R2], axis=1)  # (P, 4, 3, 3): decompose_essential's order
+    t = np.stack([t, -t, t, -t], axis=1)
     h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
-    best, best_count = None, -1
-    for R, t in decompose_essential(E):
-        # z0 R h0 - z1 h1 = -t for the depths z0, z1, in the least-squares sense.
-        a, b = h0 @ R.T, -h1
-        aa, ab, bb = (a * a).sum(1), (a * b).sum(1), (b * b).sum(1)
-        ra, rb = -a @ t, -b @ t
-        det = aa * bb - ab * ab
-        z0, z1 = (bb * ra - ab * rb) / det, (aa * rb - ab * ra) / det
-        count = int(((z0 > 0) & (z1 > 0)).sum())
-        if count > best_count:
-            best, best_count = R, count
-    return best
+    # z0 R h0 - z1 h1 = -t for the depths z0, z1, in the least-squares sense.
+    a, b = np.einsum("nkab,nb->nka", R[pair], h0), -h1[:, None, :]
+    aa, ab, bb = (a * a).sum(2), (a * b).sum(2), (b * b).sum(2)
+    ra, rb = -(a * t[pair]).sum(2), -(b * t[pair]).sum(2)
+    det = aa * bb - ab * ab
+    with np.errstate(divide="ignore", invalid="ignore"):
+        in_front = ((bb * ra - ab * rb) / det > 0) & ((aa * rb - ab * ra) / det > 0)
+    counts = np.stack([np.bincount(pair, in_front[:, k], minlength=len(E)) for k in range(4)],
+                      axis=1)
+    return R[np.arange(len(E)), np.argmax(counts, axis=1)]
 
 
-def fraction_fitting_rotation(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
-                              threshold: float, max_points: int = 200) -> float:
-    """The fraction of correspondences (about ``max_points`` of them, evenly spaced) within
-    ``threshold`` (Sampson error, normalised units) of the best epipolar geometry with
-    rotation R: E = [t]x R, t the least-squares null vector of the constraints
-    (R y0 x y1) . t = 0, refitted once on those that fit."""
-    y0, y1 = _evenly_spaced(y0, y1, max_points)
+def fractions_fitting_rotations(R: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                                pair: np.ndarray, threshold: np.ndarray) -> np.ndarray:
+    """Per rotation R (P, 3, 3), the fraction of its correspondences (those of ``pair`` index
+    k) within ``threshold[k]`` (Sampson error, normalised units) of the best epipolar
+    geometry with that rotation: E = [t]x R, t the least-squares null vector of the
+    constraints (R y0 x y1) . t = 0, refitted once on those that fit. 0 for a pair with
+    fewer than 3 correspondences that fit."""
+    n_pairs = len(R)
     h0, h1 = np.c_[y0, np.ones(len(y0))], np.c_[y1, np.ones(len(y1))]
-    A = np.cross(h0 @ R.T, h1)
+    A = np.cross(np.einsum("nab,nb->na", R[pair], h0), h1)
     fit = np.ones(len(A), bool)
+    alive = np.ones(n_pairs, bool)
     for _ in range(2):
-        if fit.sum() < 3:
-            return 0.0
-        t = np.linalg.eigh(A[fit].T @ A[fit])[1][:, 0]
-        fit = sampson_error(essential_from_pose(R, t), y0, y1) <= threshold
-    return float(fit.mean())
+        alive &= np.bincount(pair, fit, minlength=n_pairs) >= 3
+        products = (A[:, :, None] * A[:, None, :]).reshape(-1, 9) * fit[:, None]
+        AtA = np.stack([np.bincount(pair, column, minlength=n_pairs) for column in products.T],
+                       axis=1).reshape(n_pairs, 3, 3)
+        t = np.linalg.eigh(AtA)[1][:, :, 0]
+        E = skew(t) @ R
+        fit = sampson_error(E[pair], y0, y1) <= threshold[pair]
+    fraction = np.bincount(pair, fit, minlength=n_pairs) / np.maximum(
+        np.bincount(pair, minlength=n_pairs), 1)
+    return np.where(alive, fraction, 0.0)
 
-
-def _evenly_spaced(y0: np.ndarray, y1: np.ndarray, count: int
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """About ``count`` of the correspondences, evenly spaced through them."""
-    step = max(1, len(y0) // count)
-    return y0[::step], y1[::step]

@@ -41,9 +41,10 @@ import numpy as np
 from ..geometry import camera_models
 from ..geometry.rotation_averaging import average_rotations, rotation_residuals_deg
 from ..geometry.two_view import (
-    fraction_fitting_rotation,
+    evenly_spaced,
+    fractions_fitting_rotations,
     fundamental_8point,
-    rotation_from_essential,
+    rotations_from_essentials,
 )
 
 # Scales of the prior focal lengths tried: 2^(k/4) for k in -4..6, from half to 2.8 times
@@ -60,6 +61,9 @@ RECHECK_MIN_FRACTION = 0.8
 CHEIRALITY_POINTS = 100
 # ... and about this many tell how many of them fit a rotation.
 FIT_POINTS = 200
+# The scales are judged together, as many as keep their samples of correspondences under
+# this many: a few hundred MB of work arrays at most.
+JUDGE_MAX_POINTS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -94,59 +98,88 @@ def find_inconsistent_pairs(pair_images: np.ndarray, pair_R: np.ndarray,
         prior_pair[:] = False
         if not judged.any():
             return keep_all
-    F = [fundamental_8point(*pair_points[k]) if prior_pair[k] else None for k in range(P)]
+    F = np.full((P, 3, 3), np.nan)
+    for k in np.flatnonzero(prior_pair):
+        F_k = fundamental_8point(*pair_points[k])
+        if F_k is not None:
+            F[k] = F_k
+    essential_pair = prior_pair & np.isfinite(F).reshape(P, -1).all(axis=1)
+    judged &= ~prior_pair | essential_pair
+    # The pairs' correspondences laid end to end; a sample of each for the cheirality test
+    # (of the pairs whose rotation comes from F) and for counting the fitting matches.
+    counts = np.array([len(y0) for y0, _ in pair_points], np.int64)
+    y0_all = np.concatenate([y0 for y0, _ in pair_points]) if P else np.zeros((0, 2))
+    y1_all = np.concatenate([y1 for _, y1 in pair_points]) if P else np.zeros((0, 2))
+    cheirality_index, cheirality_pair = evenly_spaced(counts, CHEIRALITY_POINTS)
+    from_F = essential_pair[cheirality_pair]
+    cheirality_index = cheirality_index[from_F]
+    cheirality_pair = (np.cumsum(essential_pair) - 1)[cheirality_pair[from_F]]
+    fit_index, fit_pair = evenly_spaced(counts, FIT_POINTS)
 
-    def scales_of(k: int, scale: float) -> np.ndarray:
-        return np.where(prior_image[edges[k]], scale, 1.0)
+    def judge(scales: list[float]) -> dict[float, tuple[float, np.ndarray, np.ndarray]]:
+        """Per scale, with the prior focal lengths times it: how much of the graph the
+        averaged rotations explain (the inlier-weighted fraction of every pair's matches
+        that fit an epipolar geometry with its averaged rotation, within
+        RECHECK_MAX_ERROR_PX), the rotations' residuals and those fractions. The scales are
+        judged together, as many at a time as keep the samples under JUDGE_MAX_POINTS."""
+        per_call = max(1, JUDGE_MAX_POINTS // max(1, len(fit_index) + len(cheirality_index)))
+        out = {}
+        for first in range(0, len(scales), per_call):
+            chunk = np.array(scales[first:first + per_call], np.float64)
+            out.update(zip(chunk.tolist(), zip(*_judge_scales(chunk))))
+        return out
 
-    def judge(scale: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-        """With the prior focal lengths times ``scale``: how much of the graph the averaged
-        rotations explain (the inlier-weighted fraction of every pair's matches that fit an
-        epipolar geometry with its averaged rotation, within RECHECK_MAX_ERROR_PX), the
-        rotations' residuals, those fractions and the averaged rotations."""
-        R = np.array(pair_R, np.float64)
-        ok = judged.copy()
-        for k in np.flatnonzero(prior_pair):
-            if F[k] is None:
-                ok[k] = False
-                continue
-            # Coordinates normalised by the prior are scale times the true ones: the
-            # essential matrix under the scaled focal is D1 F D0, D = diag(s, s, 1).
-            d0, d1 = scales_of(k, scale)
-            E = np.diag([d1, d1, 1.0]) @ F[k] @ np.diag([d0, d0, 1.0])
-            y0, y1 = pair_points[k]
-            R[k] = rotation_from_essential(E, y0 / d0, y1 / d1, CHEIRALITY_POINTS)
-        residual = np.full(P, np.nan)
-        global_R, _ = average_rotations(num_images, edges[ok], R[ok], pair_weights[ok])
-        residual[ok] = rotation_residuals_deg(global_R, edges[ok], R[ok])
-        fits = np.zeros(P)
-        for k in np.flatnonzero(ok):
-            i, j = edges[k]
-            d0, d1 = scales_of(k, scale)
-            y0, y1 = pair_points[k]
-            threshold = RECHECK_MAX_ERROR_PX / (pair_focals[k] * np.sqrt(d0 * d1))
-            fits[k] = fraction_fitting_rotation(global_R[j] @ global_R[i].T, y0 / d0,
-                                                y1 / d1, threshold, FIT_POINTS)
-        return float(np.sum(pair_weights * fits)), residual, fits, global_R
+    def _judge_scales(scales: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        S = len(scales)
+        # Coordinates normalised by the prior are scale times the true ones: per scale and
+        # pair the focal scales d0, d1 of its images, and the essential matrix under the
+        # scaled focal lengths D1 F D0, D = diag(d, d, 1).
+        d = np.where(prior_image[edges], scales[:, None, None], 1.0)  # (S, P, 2)
+        R = np.repeat(np.asarray(pair_R, np.float64)[None], S, axis=0)
+        if essential_pair.any():
+            D = np.concatenate([d[:, :, :, None].repeat(2, axis=3), np.ones((S, P, 2, 1))],
+                               axis=3)  # (S, P, image, 3)
+            E = F * D[:, :, 1, :, None] * D[:, :, 0, None, :]
+            E = E[:, essential_pair].reshape(-1, 3, 3)
+            n_essential = int(essential_pair.sum())
+            k = (cheirality_pair + n_essential * np.arange(S)[:, None]).ravel()
+            d_points = d[:, essential_pair].reshape(-1, 2)[k]
+            R[:, essential_pair] = rotations_from_essentials(
+                E, np.tile(y0_all[cheirality_index], (S, 1)) / d_points[:, :1],
+                np.tile(y1_all[cheirality_index], (S, 1)) / d_points[:, 1:], k
+            ).reshape(S, n_essential, 3, 3)
+        residual = np.full((S, P), np.nan)
+        global_R, _ = average_rotations(num_images, edges[judged], R[:, judged],
+                                        pair_weights[judged])
+        residual[:, judged] = rotation_residuals_deg(global_R, edges[judged], R[:, judged])
+        threshold = RECHECK_MAX_ERROR_PX / (pair_focals * np.sqrt(d[:, :, 0] * d[:, :, 1]))
+        k = (fit_pair + P * np.arange(S)[:, None]).ravel()
+        d_points = d.reshape(-1, 2)[k]
+        R_fit = global_R[:, edges[:, 1]] @ np.swapaxes(global_R[:, edges[:, 0]], -1, -2)
+        fits = fractions_fitting_rotations(
+            R_fit.reshape(-1, 3, 3), np.tile(y0_all[fit_index], (S, 1)) / d_points[:, :1],
+            np.tile(y1_all[fit_index], (S, 1)) / d_points[:, 1:], k, threshold.ravel()
+        ).reshape(S, P)
+        fits[:, ~judged] = 0.0
+        return np.sum(pair_weights * fits, axis=1), residual, fits
 
     # The scale under which the averaged rotations explain the most matches, measured in
     # pixels (not in the rotations' own residuals, which shrink towards small focal lengths
     # wherever the motion leaves the focal length free). A best scale at the end of the
     # range is no measurement (the truth is beyond it, or the graph cannot tell): the prior.
-    results = {1.0: judge(1.0)}
+    # Of equal ones, the first judged.
+    coarse = [float(s) for s in FOCAL_SCALES if s != 1.0] if prior_pair.any() else []
+    results = judge([1.0, *coarse])
     if prior_pair.any():
-        for s in FOCAL_SCALES:
-            results.setdefault(float(s), judge(float(s)))
         for step in FINE_STEPS:
             best = max(results, key=lambda s: results[s][0])
             if best in (FOCAL_SCALES[0], FOCAL_SCALES[-1]):
                 break
-            for s in (best / step, best * step):
-                results.setdefault(s, judge(s))
+            results.update(judge([s for s in (best / step, best * step) if s not in results]))
     scale = max(results, key=lambda s: results[s][0])
     if scale in (FOCAL_SCALES[0], FOCAL_SCALES[-1]):
         scale = 1.0
-    _, residual, fits, _ = results[scale]
+    _, residual, fits = results[scale]
     # A pair may disagree for its pose alone, its matches being right (a plane that allows
     # two poses, a short baseline): it stays when its matches fit the averaged rotation.
     kept = ~(residual > max_rotation_error) | (fits >= RECHECK_MIN_FRACTION)
