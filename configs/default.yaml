@@ -36,7 +36,7 @@ match:
   max_error: 4.0  # RANSAC inlier threshold in pixels
   confidence: 0.9999  # RANSAC confidence
   min_inliers: 15  # pairs with fewer verified inliers are dropped
-  preemptive_features: 1200  # exhaustive pairs: match a pair fully only when the N largest-scale features of each image give at least preemptive_matches putative matches (VisualSFM's preemptive matching); images with at most N features, and other pair modes, are matched fully; 0: every pair fully
+  preemptive_features: 1200  # exhaustive pairs: match a pair fully only when the N largest-scale features of each image give at least preemptive_matches putative matches (VisualSFM's preemptive matching); a pair whose images have at most N features, or under 2 N in geometric mean (the test would cost over a quarter of the full matching), and other pair modes, are matched fully; 0: every pair fully
   preemptive_matches: 8  # preemptive matching: the putative matches a pair needs
   jobs: 0  # worker threads for matching and verification (0: the number of cores)
 

@@ -134,8 +134,9 @@ class MatchOptions:
     preemptive_features: int = opt(
         1200, "exhaustive pairs: match a pair fully only when the N largest-scale features "
         "of each image give at least preemptive_matches putative matches (VisualSFM's "
-        "preemptive matching); images with at most N features, and other pair modes, are "
-        "matched fully; 0: every pair fully")
+        "preemptive matching); a pair whose images have at most N features, or under 2 N "
+        "in geometric mean (the test would cost over a quarter of the full matching), and "
+        "other pair modes, are matched fully; 0: every pair fully")
     preemptive_matches: int = opt(8, "preemptive matching: the putative matches a pair needs")
     jobs: int = opt(0, "worker threads for matching and verification (0: the number of cores)")
 

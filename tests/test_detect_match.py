@@ -426,6 +426,16 @@ def test_preemptive_matching_skips_the_pairs_whose_largest_features_disagree(tmp
     assert read_matches(ws.matches_path)[("a.png", "c.png")].num_putative == 0
 
 
+def test_preemptive_test_applies_only_where_it_costs_a_fraction_of_the_full_matching():
+    applies = match._preemptive_test_applies
+    assert applies(4800, 4800, 1200) and applies(8192, 1300, 1200)
+    assert not applies(1600, 1800, 1200)  # kermit's images: the test is half the full cost
+    assert not applies(1000, 8192, 1200)  # fewer features than the test takes
+    assert not applies(8192, 8192, 0)  # no test
+    # the bound: twice the test's features in geometric mean
+    assert applies(300, 300, 150) and not applies(299, 301, 150) and applies(200, 450, 150)
+
+
 @pytest.mark.parametrize("workers", ["threads", "processes"])
 def test_parallel_runs_are_identical(scene, tmp_path, monkeypatch, workers):
     # The scene's images are small: detected in threads, unless the limit says otherwise.

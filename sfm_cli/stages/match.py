@@ -128,6 +128,7 @@ VERIFIER_VERSION = 2
 CHECKPOINT_PAIRS = 2000
 CHECKPOINT_SECONDS = 1.0
 CHECKPOINT_SHARE = 0.05
+PREEMPTIVE_MAX_COST = 0.25  # of a pair's full matching (see _preemptive_test_applies)
 
 
 # --- what a pair's result depends on --------------------------------------------------------
@@ -278,6 +279,16 @@ class _Plan:
     resumed: int = 0                            # how many of them from the checkpoints
 
 
+def _preemptive_test_applies(num_features0: int, num_features1: int, test_features: int
+                             ) -> bool:
+    """Whether a pair of images with these many features goes through the preemptive test
+    of ``test_features``: both have more, and the test costs at most PREEMPTIVE_MAX_COST of
+    their full matching. Below, a pair the test keeps (all, on images of 1,200-1,900
+    features: kermit, the temple) pays for both: templeSparseRing's matching 0.67 -> 0.92 s."""
+    return min(num_features0, num_features1) > test_features > 0 and \
+        test_features**2 <= PREEMPTIVE_MAX_COST * num_features0 * num_features1
+
+
 def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOptions,
           match_opts: dict[str, Any]) -> _Plan:
     """Which pairs the existing matches.h5 or the checkpoints hold with an unchanged key (read
@@ -285,7 +296,7 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
     others.
 
     A pair's key is that of its full matching, whatever the pair mode. A pair the preemptive
-    test can skip (both images with more features than it takes) has a second key, of the
+    test can skip (see :func:`_preemptive_test_applies`) has a second key, of the
     test's options, under which a skipped pair is stored. A stored full result of such a pair
     goes to a task that runs the test again and keeps it only if the pair passes: the pairs
     then are those a fresh run gives, and the full results are shared between modes."""
@@ -300,8 +311,8 @@ def _plan(ws: Workspace, features: _Features, pairs: list[Pair], mopts: MatchOpt
         names = (a, b, features.images[a].source_hash, features.images[b].source_hash,
                  features.camera(a), features.camera(b), features.detect_options)
         keys[a, b] = pair_key(*names, match_opts)
-        if min(features.images[a].num_keypoints, features.images[b].num_keypoints) \
-                > mopts.preemptive_features > 0:
+        if _preemptive_test_applies(features.images[a].num_keypoints,
+                                    features.images[b].num_keypoints, mopts.preemptive_features):
             skipped_keys[a, b] = pair_key(*names, preemptive_opts)
     stored: dict[Pair, PairMatches] = {}
     with contextlib.ExitStack() as stack:
