@@ -719,3 +719,23 @@ def test_weakly_textured_image_is_detected_again_down_to_the_floor():
     a = extract(textured, detection_options(DetectOptions(min_num_features=0)))[0]
     b = extract(textured, detection_options(DetectOptions(min_num_features=floor)))[0]
     assert len(a) > floor and np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("max_num_features", [8192, 300])
+def test_one_detection_pass_gives_the_features_of_two(monkeypatch, max_num_features):
+    """Small images are detected and described in one pass, large ones described after the
+    choice of the largest scales: the same keypoints and descriptors either way, with and
+    without more keypoints than the cap."""
+    from sfm_cli.features import sift
+    from sfm_cli.options import DetectOptions
+
+    textured = np.random.default_rng(2).integers(0, 255, (480, 640)).astype(np.uint8)
+    textured = cv2.GaussianBlur(textured, (0, 0), 1.5)
+    params = sift.detection_options(DetectOptions(max_num_features=max_num_features))
+    one = sift.extract(textured, params)
+    monkeypatch.setattr(sift, "ONE_PASS_MAX_PIXELS_PER_FEATURE", 0)
+    two = sift.extract(textured, params)
+    # the cap of 300 chooses among more; 8192 keeps them all
+    assert len(one[0]) == 300 if max_num_features == 300 else 300 < len(one[0]) < 8192
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a, b)

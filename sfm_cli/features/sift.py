@@ -43,6 +43,11 @@ N_OCTAVE_LAYERS = 3
 # first octave's blur, where lower ones start to pick grain.
 MIN_PEAK_THRESHOLD_FACTOR = 0.1
 DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale largest-scales"
+# Up to this many pixels per wanted feature, an image is detected and described in one pass
+# (see _detect_and_compute): 640 x 480 images of 1,500 keypoints 0.18 -> 0.14 s. Above, it
+# would describe every keypoint of a busy image for the cap's few (sceaux-castle's 2832 x
+# 2128: 49,186 keypoints, two passes 2.4 s, one 3.7 s).
+ONE_PASS_MAX_PIXELS_PER_FEATURE = 256
 
 
 def detection_options(opts: DetectOptions) -> dict[str, Any]:
@@ -118,15 +123,22 @@ def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
     if not largest:
         kps, desc = detector.detectAndCompute(gray, None)
         return kps or (), desc
-    kps = detector.detect(gray, None)
+    # Described in the pass that detects them where the image is likely to give at most n_max
+    # keypoints: a separate pass would build the Gaussian pyramid again. A larger image is
+    # described after the choice, only its kept keypoints. The descriptors are the same.
+    one_pass = gray.size <= n_max * ONE_PASS_MAX_PIXELS_PER_FEATURE
+    kps, desc = detector.detectAndCompute(gray, None) if one_pass else \
+        (detector.detect(gray, None), None)
     if len(kps) > n_max:
         rows = np.array([(k.size, k.response, k.pt[0], k.pt[1]) for k in kps])
         # ties broken by response and position, so that the choice never depends on threads
         keep = np.lexsort((rows[:, 3], rows[:, 2], -rows[:, 1], -rows[:, 0]))[:n_max]
         kps = [kps[i] for i in keep]
+        desc = None if desc is None else desc[keep]
     if not kps:
         return (), None
-    kps, desc = detector.compute(gray, kps)
+    if desc is None:
+        kps, desc = detector.compute(gray, kps)
     return kps or (), desc
 
 
