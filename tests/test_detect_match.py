@@ -730,8 +730,9 @@ def test_one_detection_pass_gives_the_features_of_two(monkeypatch, max_num_featu
     from sfm_cli.options import DetectOptions
 
     textured = np.random.default_rng(2).integers(0, 255, (480, 640)).astype(np.uint8)
-    textured = cv2.GaussianBlur(textured, (0, 0), 1.5)
-    params = sift.detection_options(DetectOptions(max_num_features=max_num_features))
+    textured = cv2.GaussianBlur(textured, (0, 0), 2.5)  # 2,343 keypoints
+    params = sift.detection_options(DetectOptions(max_num_features=max_num_features,
+                                                  min_num_features=0))
     one = sift.extract(textured, params)
     monkeypatch.setattr(sift, "ONE_PASS_MAX_PIXELS_PER_FEATURE", 0)
     two = sift.extract(textured, params)
