@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import os
 import resource
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -119,17 +118,6 @@ def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: flo
     }
 
 
-def _load_mapping_kernels() -> None:
-    """Imports bundle adjustment's compiled kernels and loads their machine code (numba):
-    about 0.7 s of a process, which the first adjustment would otherwise wait for."""
-    try:
-        from ..geometry import ba_kernels
-
-        ba_kernels.compile_all()
-    except Exception as err:  # noqa: BLE001 - the first adjustment loads them, and reports
-        log.debug("loading the compiled kernels ahead failed: %s", err)
-
-
 def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
         ) -> dict[str, Any]:
     """Every stage of the table in order on the images of ``ctx.images`` (a folder, or a video
@@ -144,18 +132,12 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     ran, skipped = [], []
     cpu: dict[str, float] = {}  # CPU seconds of each stage that ran (its reports time wall only)
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
-    loader: threading.Thread | None = None
     for stage in stages:
         inputs = stage_inputs(ws, stage, images, image_files, opts)
         if not force and is_up_to_date(ws, stage, inputs, opts):
             log.info("%s is up to date: skipped", stage.name)
             skipped.append(stage.report)
         else:
-            if loader is None and stage.phase != "mapping":
-                # The mapping stages will run after this one: their compiled kernels load
-                # meanwhile, on the CPU that detection and matching leave idle.
-                loader = threading.Thread(target=_load_mapping_kernels, daemon=True)
-                loader.start()
             log.info("running %s", stage.name)
             progress = ctx.progress if stage.shows_progress else None
             cpu_start = cpu_seconds()
@@ -165,8 +147,6 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
             ran.append(stage.report)
             release_heap()
         reports[stage.report] = ws.read_report(stage.report) or {}
-    if loader is not None:
-        loader.join()
     timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}
     parts = {name: r.get("timings", {}) if name in ran else {} for name, r in reports.items()}
     final, registered = reports["bundle_adjust"], reports["register"]
