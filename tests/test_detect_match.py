@@ -740,3 +740,33 @@ def test_one_detection_pass_gives_the_features_of_two(monkeypatch, max_num_featu
     assert len(one[0]) == 300 if max_num_features == 300 else 300 < len(one[0]) < 8192
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a, b)
+
+
+def test_largest_scales_of_a_large_image_come_from_the_halved_image(monkeypatch):
+    """An image with many more keypoints than the cap keeps its largest scales from the
+    octaves at and above its own resolution, detected on the image halved and described on
+    the image: they are the full detection's choice up to the pyramid's rounding (most
+    within a quarter pixel, with the same size and descriptor)."""
+    from scipy.spatial import cKDTree
+
+    from sfm_cli.features import sift
+    from sfm_cli.options import DetectOptions
+
+    textured = np.random.default_rng(3).integers(0, 255, (600, 800)).astype(np.uint8)
+    textured = cv2.GaussianBlur(textured, (0, 0), 2.0)
+    params = sift.detection_options(DetectOptions(max_num_features=500, min_num_features=0))
+    coarse, coarse_desc = sift.opencv_sift(textured, params)
+    monkeypatch.setattr(sift, "_coarse_keypoints", lambda *args: None)
+    full, full_desc = sift.opencv_sift(textured, params)
+    assert len(coarse) == len(full) == 500
+    distance, nearest = cKDTree(full[:, :2]).query(coarse[:, :2])
+    close = distance < 0.25
+    assert close.mean() > 0.7
+    size_change = np.abs(coarse[close, 2] / full[nearest[close], 2] - 1)
+    assert np.median(size_change) < 0.01 and size_change.max() < 0.1
+    same = np.linalg.norm(coarse_desc[close] - full_desc[nearest[close]], axis=1)
+    other = np.linalg.norm(coarse_desc[close] - full_desc[nearest[close]][::-1], axis=1)
+    assert np.median(same) < 0.1 * np.median(other)
+    # the halved image's keypoints are in the image's pixels: the smallest kept scale is the
+    # full choice's
+    assert coarse[:, 2].min() == pytest.approx(full[:, 2].min(), rel=0.05)

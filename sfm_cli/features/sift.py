@@ -42,7 +42,7 @@ N_OCTAVE_LAYERS = 3
 # peak_threshold: a tenth still finds extrema well above the noise of 8-bit images after the
 # first octave's blur, where lower ones start to pick grain.
 MIN_PEAK_THRESHOLD_FACTOR = 0.1
-DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale largest-scales"
+DETECTOR = f"opencv-sift {cv2.__version__} precise-upscale largest-scales coarse-from-half"
 # Up to this many pixels per wanted feature, an image is detected and described in one pass
 # (see _detect_and_compute): 640 x 480 images of 1,500 keypoints 0.18 -> 0.14 s. Above, it
 # would describe every keypoint of a busy image for the cap's few (sceaux-castle's 2832 x
@@ -126,13 +126,14 @@ def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
     # Described in the pass that detects them where the image is likely to give at most n_max
     # keypoints: a separate pass would build the Gaussian pyramid again. A larger image is
     # described after the choice, only its kept keypoints. The descriptors are the same.
-    one_pass = gray.size <= n_max * ONE_PASS_MAX_PIXELS_PER_FEATURE
-    kps, desc = detector.detectAndCompute(gray, None) if one_pass else \
-        (detector.detect(gray, None), None)
+    if gray.size <= n_max * ONE_PASS_MAX_PIXELS_PER_FEATURE:
+        kps, desc = detector.detectAndCompute(gray, None)
+    else:
+        kps, desc = _coarse_keypoints(detector, gray, n_max), None
+        if kps is None:
+            kps = detector.detect(gray, None)
     if len(kps) > n_max:
-        rows = np.array([(k.size, k.response, k.pt[0], k.pt[1]) for k in kps])
-        # ties broken by response and position, so that the choice never depends on threads
-        keep = np.lexsort((rows[:, 3], rows[:, 2], -rows[:, 1], -rows[:, 0]))[:n_max]
+        keep = _largest_scales(kps, n_max)
         kps = [kps[i] for i in keep]
         desc = None if desc is None else desc[keep]
     if not kps:
@@ -140,6 +141,37 @@ def _detect_and_compute(gray: np.ndarray, n_max: int, peak_threshold: float,
     if desc is None:
         kps, desc = detector.compute(gray, kps)
     return kps or (), desc
+
+
+def _largest_scales(kps, count: int) -> np.ndarray:
+    """Indices of the ``count`` keypoints of largest size, ties broken by response and
+    position so that the choice never depends on threads."""
+    rows = np.array([(k.size, k.response, k.pt[0], k.pt[1]) for k in kps])
+    return np.lexsort((rows[:, 3], rows[:, 2], -rows[:, 1], -rows[:, 0]))[:count]
+
+
+def _coarse_keypoints(detector: Any, gray: np.ndarray, n_max: int) -> list | None:
+    """The keypoints of the octaves at and above the image's own resolution, detected on the
+    image halved (whose doubled first octave is that resolution): OpenCV always doubles the
+    image first, and that octave holds three quarters of the pyramid's pixels but only the
+    smallest scales, which the largest-scale choice drops whenever the coarser octaves hold
+    ``n_max`` keypoints. Then the ``n_max`` largest in the image's pixels, their octave one
+    up, to be described on the image itself; None when the halved image has fewer."""
+    h, w = gray.shape[:2]
+    half = cv2.resize(gray, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA)
+    coarse = detector.detect(half, None)
+    if len(coarse) < n_max:
+        return None
+    sx, sy = w / half.shape[1], h / half.shape[0]
+    kps = []
+    for i in _largest_scales(coarse, n_max):
+        k = coarse[i]
+        octave = (k.octave & 255) - 256 if k.octave & 128 else k.octave & 255
+        # OpenCV packs octave (signed byte), layer and sub-layer offset into one int
+        packed = (k.octave & ~255) | ((octave + 1) & 255)
+        kps.append(cv2.KeyPoint((k.pt[0] + 0.5) * sx - 0.5, (k.pt[1] + 0.5) * sy - 0.5,
+                                k.size * (sx + sy) / 2, k.angle, k.response, packed))
+    return kps
 
 
 def colmap_keypoints(raw: np.ndarray, sx: float, sy: float) -> np.ndarray:
