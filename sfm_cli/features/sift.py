@@ -18,7 +18,9 @@ definitions:
 computed for those only). OpenCV's own ``nfeatures`` keeps the strongest responses instead,
 which in a busy image (foliage, gravel) are its finest grain: on sceaux-castle's 100_7110,
 88013 keypoints of which the 8192 strongest matched 100_7109 with 31 inliers of E, the 8192
-largest with 1008 (pycolmap: 1300).
+largest with 1008 (pycolmap: 1300). Where the octaves at and above the image's resolution hold
+``max_num_features`` keypoints, none of the doubled first octave's (the smallest scales) is
+kept: those octaves are detected on the image halved, a quarter of the pixels.
 
 An image of weak texture (a dark, smooth object) yields few keypoints at the peak threshold:
 as OpenSfM does (``feature_min_frames``), an image with fewer than ``min_num_features`` is
