@@ -168,9 +168,9 @@ def _coarse_keypoints(detector: Any, gray: np.ndarray, n_max: int) -> list | Non
     kps = []
     for i in _largest_scales(coarse, n_max):
         k = coarse[i]
-        octave = (k.octave & 255) - 256 if k.octave & 128 else k.octave & 255
-        # OpenCV packs octave (signed byte), layer and sub-layer offset into one int
-        packed = (k.octave & ~255) | ((octave + 1) & 255)
+        # OpenCV packs the octave (a signed byte), layer and sub-layer offset into one int and
+        # shifts the octave the same way for its doubled image
+        packed = (k.octave & ~255) | ((k.octave + 1) & 255)
         kps.append(cv2.KeyPoint((k.pt[0] + 0.5) * sx - 0.5, (k.pt[1] + 0.5) * sy - 0.5,
                                 k.size * (sx + sy) / 2, k.angle, k.response, packed))
     return kps
