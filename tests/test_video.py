@@ -17,7 +17,7 @@ from sfm_cli.commands import doctor
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.metrics import trajectory_error
 from sfm_cli.features.frames import blur_scores, frame_indices
-from sfm_cli.features.klt import KltTracker
+from sfm_cli.features.klt import KltTracker, cell_medians
 from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import read_features
@@ -149,6 +149,23 @@ def test_tracks_under_zoom_stay_on_their_corner_through_the_affine_alignment():
         truth = first.xy[i0] @ warp(11)[:, :2].T + warp(11)[:, 2]
         errors[shift] = np.median(np.linalg.norm(last.xy[i1] - truth, axis=1))
     assert errors[3.0] < 0.05 and errors[0.0] > 0.5
+
+
+def test_cell_medians_are_numpys_medians_per_cell():
+    """The median motion of each grid cell (a new track's first guess) as np.median of the
+    cell's values, odd and even counts, float32 kept, NaN for an empty cell."""
+    rng = np.random.default_rng(3)
+    cells = rng.integers(0, 6, 41)
+    cells[cells == 4] = 5  # cell 4 empty
+    values = rng.normal(0, 5, (41, 2)).astype(np.float32)
+    medians = cell_medians(cells, values, 7)
+    assert medians.dtype == np.float32 and medians.shape == (7, 2)
+    for c in range(7):
+        if (cells == c).any():
+            assert np.array_equal(medians[c], np.median(values[cells == c], axis=0))
+        else:
+            assert np.isnan(medians[c]).all()
+    assert {int((cells == c).sum()) % 2 for c in range(7) if (cells == c).any()} == {0, 1}
 
 
 def test_forward_backward_check_ends_tracks_on_an_unrelated_frame(sequence):

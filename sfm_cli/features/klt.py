@@ -157,10 +157,8 @@ class KltTracker:
         if new.any() and (~new).any() and self.previous is not None:
             h, w = self.previous.shape[:2]
             cell = self._cells(self.xy, w, h)
-            for c in np.unique(cell[new]):
-                known = ~new & (cell == c)
-                if known.any():
-                    motion[new & (cell == c)] = np.median(motion[known], axis=0)
+            medians = cell_medians(cell[~new], motion[~new], self.opts.grid_cells ** 2)
+            motion[new] = medians[cell[new]]  # NaN (no guess) where the cell has none
         return np.nan_to_num(motion).astype(np.float32)
 
     def _keep(self, keep: np.ndarray, xy: np.ndarray) -> None:
@@ -296,6 +294,21 @@ class KltTracker:
         cx = np.clip((xy[:, 0] * cells / w).astype(np.int64), 0, cells - 1)
         cy = np.clip((xy[:, 1] * cells / h).astype(np.int64), 0, cells - 1)
         return cy * cells + cx
+
+
+def cell_medians(cells: np.ndarray, values: np.ndarray, num_cells: int) -> np.ndarray:
+    """Per cell, the median of the ``values`` (N, D) in it (as np.median: the mean of the two
+    middle ones for an even count), NaN for a cell without any; ``cells`` (N,) in
+    [0, num_cells)."""
+    counts = np.bincount(cells, minlength=num_cells)
+    start = np.cumsum(counts) - counts
+    has = counts > 0
+    lower, upper = (start + (counts - 1) // 2)[has], (start + counts // 2)[has]
+    out = np.full((num_cells, values.shape[1]), np.nan, values.dtype)
+    for d in range(values.shape[1]):
+        ordered = values[np.lexsort((values[:, d], cells)), d]  # by cell, then value
+        out[has, d] = (ordered[lower] + ordered[upper]) / 2
+    return out
 
 
 # --- affine alignment to the anchor keyframe (Shi and Tomasi's monitoring step) ---------------
