@@ -62,6 +62,8 @@ datasets:
   - name: kitti-vo-seq2
     images: ../shared/datasets/kitti-vo-seq2/images
     gt: ../shared/datasets/kitti-vo-seq2/poses.txt
+    # the datasets README's K: the frames and poses fit it, not the 718.856 of this
+    # sequence's calib.txt (docs/DECISIONS.md, "kitti-vo: the K of seq2")
     camera_params: "707.0912,707.0912,601.8873,183.1104"
     centre_unit: [m, 1.0]
     settings: [known_K]
