@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -568,35 +565,3 @@ def test_adjustment_does_not_depend_on_the_number_of_threads() -> None:
     assert results[0][0] == results[1][0]
     np.testing.assert_array_equal(results[0][1], results[1][1])
     np.testing.assert_array_equal(results[0][2], results[1][2])
-
-
-# Run in a fresh process: a pytest process has compiled the kernels for the other tests already.
-_LOAD_THEN_ADJUST = """
-import sys
-sys.path.insert(0, sys.argv[1])
-from sfm_cli.geometry import ba_kernels
-from sfm_cli.geometry.bundle_adjustment import bundle_adjust, load_kernels
-from test_bundle_adjustment import make_scene, perturbed_problem, small_mixed_problem
-
-def signatures():
-    return {name: list(getattr(ba_kernels, name).signatures) for name in dir(ba_kernels)
-            if hasattr(getattr(ba_kernels, name), "signatures")}
-
-load_kernels()
-loaded = signatures()
-bundle_adjust(perturbed_problem(make_scene(n_images=4, n_points=60)))
-bundle_adjust(small_mixed_problem())
-print(len(loaded), min(map(len, loaded.values())), signatures() == loaded)
-"""
-
-
-def test_load_kernels_loads_what_real_adjustments_run() -> None:
-    """`sfm run` loads the compiled kernels ahead (load_kernels) so that the first real
-    adjustment finds them ready: that holds only if the tiny problem's array types are the
-    real ones, i.e. a real adjustment afterwards compiles no further signature."""
-    tests = Path(__file__).resolve().parent
-    out = subprocess.run([sys.executable, "-c", _LOAD_THEN_ADJUST, str(tests)],
-                         capture_output=True, text=True, cwd=tests.parent, check=True).stdout
-    kernels, fewest_signatures, unchanged = out.split()
-    assert int(kernels) == 6 and int(fewest_signatures) >= 1
-    assert unchanged == "True"

@@ -849,22 +849,3 @@ def reprojection_errors(problem: BAProblem) -> np.ndarray:
     errors = np.linalg.norm(xy.T - np.asarray(problem.obs_xy, dtype=np.float64), axis=1)
     errors[behind] = np.inf
     return errors
-
-
-def load_kernels() -> None:
-    """Run one tiny adjustment, so that the compiled kernels are loaded: the first adjustment
-    of a process pays ~0.5 s for it (numba's machine code read from its cache, once per
-    kernel), which `sfm run` spends in a thread while the features are found."""
-    n_images, n_points = 3, 8
-    obs_image = np.repeat(np.arange(n_images), n_points)
-    obs_point = np.tile(np.arange(n_points), n_images)
-    grid = np.arange(n_points, dtype=np.float64)
-    points = np.column_stack([grid % 4 - 1.5, grid // 4 - 0.5, 5.0 + grid % 3])
-    t = -np.column_stack([0.2 * np.arange(n_images), np.zeros(n_images), np.zeros(n_images)])
-    x_cam = points[obs_point] + t[obs_image]
-    xy = 500.0 * x_cam[:, :2] / x_cam[:, 2:] + 320.0
-    fixed = np.arange(n_images) == 0
-    bundle_adjust(BAProblem(["SIMPLE_RADIAL"], [np.array([500.0, 320.0, 320.0, 0.0])],
-                            np.zeros(n_images, np.int64), np.tile(np.eye(3), (n_images, 1, 1)),
-                            t + 0.01, points + 0.01, obs_image, obs_point, xy, fixed, None,
-                            [np.array([0, 3])], fixed_scale_image=1))

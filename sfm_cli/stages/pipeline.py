@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import os
 import resource
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -119,25 +118,6 @@ def profile(parts: dict[str, dict[str, float]], ran: list[str], run_seconds: flo
     }
 
 
-def _load_kernels_in_background() -> threading.Thread:
-    """Bundle adjustment's compiled kernels loaded in a thread (see
-    ``bundle_adjustment.load_kernels``): the first stages find features in OpenCV and in
-    worker processes, so the half second of loading overlaps them instead of delaying the
-    first adjustment."""
-
-    def load() -> None:
-        try:
-            from ..geometry.bundle_adjustment import load_kernels  # numba's import, too
-
-            load_kernels()
-        except Exception:  # noqa: BLE001 - the first real adjustment raises it again
-            log.debug("loading the bundle adjustment kernels failed", exc_info=True)
-
-    thread = threading.Thread(target=load, name="load-ba-kernels", daemon=True)
-    thread.start()
-    return thread
-
-
 def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
         ) -> dict[str, Any]:
     """Every stage of the table in order on the images of ``ctx.images`` (a folder, or a video
@@ -150,30 +130,23 @@ def run(ws: Workspace, opts: Options, ctx: StageContext, force: bool = False
     # The mapper stages load one correspondence graph: it is read once for all of them.
     graphs = GraphCache()
     ran, skipped = [], []
-    kernels: threading.Thread | None = None
     cpu: dict[str, float] = {}  # CPU seconds of each stage that ran (its reports time wall only)
     reports: dict[str, dict[str, Any]] = {}  # each stage's report, read once
-    try:
-        for stage in stages:
-            inputs = stage_inputs(ws, stage, images, image_files, opts)
-            if not force and is_up_to_date(ws, stage, inputs, opts):
-                log.info("%s is up to date: skipped", stage.name)
-                skipped.append(stage.report)
-            else:
-                log.info("running %s", stage.name)
-                if kernels is None:
-                    kernels = _load_kernels_in_background()
-                progress = ctx.progress if stage.shows_progress else None
-                cpu_start = cpu_seconds()
-                stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
-                                                 graphs=graphs, executor=ctx.executor))
-                cpu[stage.report] = cpu_seconds() - cpu_start
-                ran.append(stage.report)
-                release_heap()
-            reports[stage.report] = ws.read_report(stage.report) or {}
-    finally:
-        if kernels is not None:  # not left running into the interpreter's exit
-            kernels.join()
+    for stage in stages:
+        inputs = stage_inputs(ws, stage, images, image_files, opts)
+        if not force and is_up_to_date(ws, stage, inputs, opts):
+            log.info("%s is up to date: skipped", stage.name)
+            skipped.append(stage.report)
+        else:
+            log.info("running %s", stage.name)
+            progress = ctx.progress if stage.shows_progress else None
+            cpu_start = cpu_seconds()
+            stage.run(ws, opts, StageContext(images=images, text=ctx.text, progress=progress,
+                                             graphs=graphs, executor=ctx.executor))
+            cpu[stage.report] = cpu_seconds() - cpu_start
+            ran.append(stage.report)
+            release_heap()
+        reports[stage.report] = ws.read_report(stage.report) or {}
     timings = {name: sum(r.get("timings", {}).values()) for name, r in reports.items()}
     parts = {name: r.get("timings", {}) if name in ran else {} for name, r in reports.items()}
     final, registered = reports["bundle_adjust"], reports["register"]
