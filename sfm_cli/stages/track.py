@@ -126,18 +126,12 @@ def frame_features(tracked: TrackedFrame, img: np.ndarray, size: float
     return kp, root_sift(desc), np.ascontiguousarray(colors, np.uint8)
 
 
-def keyframe_pairs(keyframes: list[TrackedFrame], window: int, min_shared: int
-                   ) -> list[tuple[int, int, np.ndarray]]:
-    """(a, b, putative (L, 2) keypoint indices) of the keyframes at most ``window`` apart
-    that share at least ``min_shared`` tracks."""
-    pairs = []
-    for a in range(len(keyframes)):
-        for b in range(a + 1, min(len(keyframes), a + window + 1)):
-            _, ia, ib = np.intersect1d(keyframes[a].track_ids, keyframes[b].track_ids,
-                                       assume_unique=True, return_indices=True)
-            if len(ia) >= min_shared:
-                pairs.append((a, b, np.column_stack([ia, ib]).astype(np.int32)))
-    return pairs
+def shared_tracks(a: TrackedFrame, b: TrackedFrame) -> np.ndarray:
+    """The putative matches (L, 2) of two keyframes: the keypoint indices of the tracks both
+    see."""
+    _, ia, ib = np.intersect1d(a.track_ids, b.track_ids, assume_unique=True,
+                               return_indices=True)
+    return np.column_stack([ia, ib]).astype(np.int32)
 
 
 def _pair_key(features_hash: str, name0: str, name1: str) -> str:
@@ -162,16 +156,31 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     with timer("decode"):
         first = read_image(images_dir / names[0])
     h, w = first.shape[:2]
-    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names[:1]], opts.camera)
+    # every frame has the first one's size (checked below as they are decoded)
+    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names], opts.camera)
     tracker = KltTracker(opts.track, cameras[camera_of[names[0]]])
+    verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
     keyframes: list[TrackedFrame] = []
     tracked_frames: list[TrackedFrame] = []
     pending: list[Future] = []  # the descriptors of each frame, computed in the background
+    key_names: list[str] = []
+    key_pending: list[Future] = []  # the descriptors of the keyframes
+    verifying: list[tuple[int, int, Future]] = []  # (keyframe a, keyframe b, its PairMatches)
+
+    def verified(a: int, b: int, putative: np.ndarray) -> PairMatches:
+        n0, n1 = key_names[a], key_names[b]
+        return verify_pair(key_pending[a].result()[0], key_pending[b].result()[0], putative,
+                           cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
+                           pair_seed(n0, n1, PAIR_SEED), n0, n1)
+
     bar = progress_task(ctx.progress, "track", len(names))
     # One thread computes the descriptors of a frame while the tracker goes on to the next
     # (OpenCV releases the GIL); at most two frames wait, so the frames are not all held.
+    # Each new keyframe's pairs with the keyframe_window keyframes before it are verified in
+    # threads meanwhile too, each seeded by its names (the result does not depend on when).
     with ThreadPoolExecutor(max_workers=1) as background, \
-            ThreadPoolExecutor(max_workers=1) as reader:
+            ThreadPoolExecutor(max_workers=1) as reader, \
+            ThreadPoolExecutor(resolve_jobs(opts.match.jobs, len(names))) as verifier:
         # the next frame is decoded while this one is tracked
         upcoming = reader.submit(read_image, images_dir / names[1])
         for k, name in enumerate(names):
@@ -185,42 +194,36 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             with timer("track"):
                 tracked = tracker.add(_gray(img))
             tracked_frames.append(tracked)
-            if tracked.keyframe:
-                keyframes.append(tracked)
             if len(pending) >= 2:
                 with timer("descriptors"):  # the wait for the background thread only
                     pending[-2].result()
             pending.append(background.submit(frame_features, tracked, img,
                                               opts.track.descriptor_size))
+            if tracked.keyframe:
+                keyframes.append(tracked)
+                key_names.append(name)
+                key_pending.append(pending[-1])
+                b = len(keyframes) - 1
+                for a in range(max(0, b - opts.track.keyframe_window), b):
+                    putative = shared_tracks(keyframes[a], tracked)
+                    if len(putative) >= verify.min_inliers:
+                        verifying.append((a, b, verifier.submit(verified, a, b, putative)))
             bar.advance()
         with timer("descriptors"):
             computed = [f.result() for f in pending]
+        with timer("verification"):  # the wait for the verifying threads only
+            verifying.sort(key=lambda job: job[:2])  # the pairs in (a, b) order
+            pairs = [job.result() for _, _, job in verifying]
+    if len(keyframes) < 2:
+        raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
+                       f"frames (the camera hardly moves?): lower --keyframe-parallax")
     features = [ImageFeatures(name, w, h, hashes[name], 0, float("nan"), kp, desc, colors,
                               track_ids=t.track_ids, keyframe=t.keyframe)
                 for name, t, (kp, desc, colors) in zip(names, tracked_frames, computed)]
     key_features = [f for f in features if f.keyframe]
-    if len(keyframes) < 2:
-        raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
-                       f"frames (the camera hardly moves?): lower --keyframe-parallax")
-    key_names = [f.name for f in key_features]
-    camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names], opts.camera)
     features_hash = _features_hash(features, params)
-    verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
-
-    def verified(a: int, b: int, putative: np.ndarray) -> PairMatches:
-        n0, n1 = key_names[a], key_names[b]
-        pm = verify_pair(key_features[a].keypoints, key_features[b].keypoints, putative,
-                         cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
-                         pair_seed(n0, n1, PAIR_SEED), n0, n1)
-        pm.key = _pair_key(features_hash, n0, n1)
-        return pm
-
-    with timer("verification"):
-        todo = keyframe_pairs(keyframes, opts.track.keyframe_window, verify.min_inliers)
-        # in threads, as `sfm match` verifies (OpenCV's RANSAC releases the GIL); each pair
-        # seeded by its names, so the result does not depend on the threads
-        with ThreadPoolExecutor(resolve_jobs(opts.match.jobs, len(todo))) as pool:
-            pairs = list(pool.map(lambda job: verified(*job), todo))
+    for pm in pairs:
+        pm.key = _pair_key(features_hash, pm.name0, pm.name1)
     with timer("write"):
         # Both files renamed into place one right after the other: a kill leaves either the
         # old pair of files or the new one, save for the instant between the two renames.
