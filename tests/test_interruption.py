@@ -34,6 +34,12 @@ from sfm_cli.workspace import Workspace
 RUN = ["run", SAMPLE / "images", "--intrinsics", SAMPLE / "K.txt", "-q"]
 MODEL_FILES = ["cameras.bin", "images.bin", "points3D.bin"]
 NUM_IMAGES = len(list((SAMPLE / "images").glob("*.jpg")))
+# The exit codes of an interrupted command. SIGINT: 130, or death by SIGINT, which a shell
+# reports as 130 too: under `python -m`, CPython ends the process by SIGINT after a handled
+# KeyboardInterrupt if the interrupt came while code compiled from a string ran (numba's
+# generated code, as its cached kernels load): `run_eval_code_obj` sets a flag that
+# `Py_RunMain` checks at exit.
+EXIT_CODES = {signal.SIGINT: (130, -signal.SIGINT), signal.SIGKILL: (-signal.SIGKILL,)}
 
 
 def model_bytes(ws: Path) -> dict[str, bytes]:
@@ -98,7 +104,7 @@ def test_interrupted_register_then_run_redoes_only_register_on(tmp_path, referen
     saved = config.stat().st_mtime_ns
     code = interrupt(["register", "-q"], ws, sig,
                      lambda: config.stat().st_mtime_ns != saved)
-    assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL)
+    assert code in EXIT_CODES[sig]
     assert not (ws / "stages" / "registered" / "0" / "images.bin").exists()
     if sig == signal.SIGINT:
         assert not list(ws.rglob(".tmp-*")), "SIGINT must clean up its temporary files"
@@ -124,7 +130,7 @@ def test_interrupted_detect_resumes_from_its_checkpoint(tmp_path, reference, sig
     # Two workers whatever the machine, so that the ten images take a few seconds and the
     # signal lands while detection is under way; the checkpoint does not depend on jobs.
     code = interrupt([*RUN, "--jobs", "2"], ws, sig, lambda: len(checkpoint_files(ws)) >= 2)
-    assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL)
+    assert code in EXIT_CODES[sig]
     assert not (ws / "features.h5").exists(), "detect finished before it was interrupted"
     done = len(checkpoint_files(ws))
     assert 2 <= done < NUM_IMAGES
