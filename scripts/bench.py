@@ -216,6 +216,8 @@ def main() -> int:
                                      ours.get(system))
                     if "error" not in run:
                         run["accuracy"] = accuracy(Path(run["model"]), entry)
+                        # under --work, so that the results name no folder of this machine
+                        run["model"] = str(Path(run["model"]).relative_to(args.work))
                     runs[system].append(run)
             row: dict[str, Any] = {"dataset": entry["name"], "setting": setting,
                                    **{system: summarise(runs[system]) for system in systems},
