@@ -25,7 +25,7 @@ match:
   pairs: auto  # auto (exhaustive up to exhaustive_max_images, retrieval above), exhaustive, sequential, retrieval, spatial (nearest by EXIF GPS), or a file of 'name0 name1' lines
   overlap: 10  # sequential pairs: match each image with the next N
   quadratic_overlap: false  # sequential pairs: also match each image with the images 2^k after it (k < overlap), as COLMAP's sequential matcher
-  loop_closure: false  # sequential pairs: also match every loop_closure_period-th image with its num_neighbors most similar images more than overlap frames away (retrieval)
+  loop_closure: false  # sequential pairs: also match every loop_closure_period-th image with its num_neighbors most similar images more than overlap frames away (retrieval); --tracker klt: the same over the keyframes (see track.loop_closure)
   loop_closure_period: 10  # sequential pairs with loop_closure: query every N-th image
   num_neighbors: 10  # retrieval pairs: match each image with its N most similar images; spatial pairs: with its N nearest by GPS
   transitive_rounds: 2  # retrieval pairs: then this many rounds of transitive pairs (images that share a verified partner), each matched before the next is chosen
@@ -60,6 +60,9 @@ track:
   keyframe_tracked: 0.7  # klt: or once fewer than this fraction of the last keyframe's tracks survive
   keyframe_window: 5  # klt: verify each keyframe with the next N keyframes
   descriptor_size: 12.0  # klt: keypoint size of the RootSIFT descriptors (px)
+  loop_closure: false  # klt: also match every loop_closure_period-th keyframe with its num_neighbors most similar keyframes (retrieval on the RootSIFT descriptors) that no track links to it, where the camera comes back
+  loop_closure_period: 10  # klt with loop_closure: query every N-th keyframe
+  num_neighbors: 10  # klt with loop_closure: the keyframes matched per query
 
 mapper:
   seed: 0  # random seed of every RANSAC, so that a run is reproducible

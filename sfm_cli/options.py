@@ -113,7 +113,8 @@ class MatchOptions:
         "(k < overlap), as COLMAP's sequential matcher")
     loop_closure: bool = opt(
         False, "sequential pairs: also match every loop_closure_period-th image with its "
-        "num_neighbors most similar images more than overlap frames away (retrieval)")
+        "num_neighbors most similar images more than overlap frames away (retrieval); "
+        "--tracker klt: the same over the keyframes (see track.loop_closure)")
     loop_closure_period: int = opt(10, "sequential pairs with loop_closure: query every N-th image")
     num_neighbors: int = opt(
         10, "retrieval pairs: match each image with its N most similar images; spatial "
@@ -212,6 +213,13 @@ class TrackOptions:
         0.7, "klt: or once fewer than this fraction of the last keyframe's tracks survive")
     keyframe_window: int = opt(5, "klt: verify each keyframe with the next N keyframes")
     descriptor_size: float = opt(12.0, "klt: keypoint size of the RootSIFT descriptors (px)")
+    # The names of match's retrieval options: one flag sets both (sfm run --loop-closure).
+    loop_closure: bool = opt(
+        False, "klt: also match every loop_closure_period-th keyframe with its num_neighbors "
+        "most similar keyframes (retrieval on the RootSIFT descriptors) that no track links "
+        "to it, where the camera comes back")
+    loop_closure_period: int = opt(10, "klt with loop_closure: query every N-th keyframe")
+    num_neighbors: int = opt(10, "klt with loop_closure: the keyframes matched per query")
 
     def check(self) -> None:
         if self.max_corners < 8 or self.grid_cells < 1 or self.flow_window < 5 \
@@ -228,6 +236,8 @@ class TrackOptions:
             raise SfmError("max_fb_error, max_track_error, descriptor_size > 0, "
                            "keyframe_parallax >= 0, keyframe_tracked in [0, 1] and "
                            "keyframe_window >= 1 are required")
+        if self.loop_closure_period < 1 or self.num_neighbors < 1:
+            raise SfmError("loop_closure_period >= 1 and num_neighbors >= 1 are required")
 
 
 @dataclass

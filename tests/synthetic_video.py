@@ -3,6 +3,7 @@ textured ground plane, rendered at 320x240 with a known K and known poses (world
 ``x = R X + t``, COLMAP pixel convention), small motion between frames.
 
     frames, poses = render_sequence(20)       # BGR uint8 frames, [(R, t)]
+    frames, poses = render_loop(90)           # a camera going round a room, back to its start
     write_frames(folder, frames)              # 000000.png, ...
     write_video(path, frames)                 # mp4v through cv2.VideoWriter (or codec="FFV1")
 """
@@ -97,6 +98,36 @@ def render_sequence(n: int = 20, seed: int = 7, step: float = 0.08
                     ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
     faces = scene(np.random.default_rng(seed))
     cams = poses(n, step)
+    return [render(faces, R, t) for R, t in cams], cams
+
+
+def room(rng: np.random.Generator, half_side: float = 6.0, height: float = 3.0
+         ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """The faces of a square room: four textured walls and the floor."""
+    corners = [np.array([x, y, 0.0]) * half_side for x, y in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    faces = [(a, b - a, np.array([0, 0, height]), texture(1024, 256, rng))
+             for a, b in zip(corners, corners[1:] + corners[:1])]
+    faces.append((corners[0], corners[1] - corners[0], corners[3] - corners[0],
+                  texture(768, 768, rng)))
+    return faces
+
+
+def circle_poses(n: int, radius: float = 1.5, height: float = 1.5
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A camera going once round a circle, looking outwards (slightly down): its last frames
+    see what its first ones saw, and nothing in between does."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        centre = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        out.append(look_at(centre, centre + np.array([np.cos(a), np.sin(a), -0.15])))
+    return out
+
+
+def render_loop(n: int = 90, seed: int = 3
+                ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    faces = room(np.random.default_rng(seed))
+    cams = circle_poses(n)
     return [render(faces, R, t) for R, t in cams], cams
 
 

@@ -8,7 +8,13 @@ import pytest
 from conftest import load_script, sfm
 
 from sfm_cli.errors import SfmError
-from sfm_cli.features.pairs import pair_mode, select_pairs, sequential_pairs, transitive_pairs
+from sfm_cli.features.pairs import (
+    loop_closure_pairs,
+    pair_mode,
+    select_pairs,
+    sequential_pairs,
+    transitive_pairs,
+)
 from sfm_cli.features.retrieval import GlobalIndex, build_index
 from sfm_cli.io.features import FeatureFile
 from sfm_cli.io.matches import read_matches
@@ -178,6 +184,22 @@ def test_loop_closure_proposes_the_pairs_that_close_the_loop(ring):
     # the query at the seam (frame 0) finds every frame at the loop's end it overlaps
     seam = {(a, b) for a, b in true if a == first and index[b] > VIEWS // 2}
     assert len(seam) >= 2 and seam <= added
+
+
+def test_loop_closure_leaves_out_the_rows_each_query_is_linked_to():
+    rng = np.random.default_rng(1)
+    vectors = rng.normal(size=(30, 128)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    index = GlobalIndex([f"{i}.jpg" for i in range(30)], np.zeros((1, 128), np.float32), vectors)
+    near = loop_closure_pairs(index, 29, 10, overlap=2)
+    # every row but the query's own two on either side, for the queries 0, 10 and 20
+    assert {(0, 3), (0, 29), (7, 10), (10, 13)} <= set(near) and (8, 10) not in near
+    linked = [(max(0, q - 6), q + 7) for q in range(30)]
+    far = set(loop_closure_pairs(index, 29, 10, overlap=2, linked=linked))
+    assert far < set(near) and (0, 7) in far and (0, 6) not in far and (0, 3) not in far
+    # each pair has a query at one end and a row outside the query's linked ones at the other
+    assert all(any(q in pair and not q - 6 <= sum(pair) - q < q + 7 for q in (0, 10, 20))
+               for pair in far)
 
 
 def test_quadratic_overlap_and_auto():

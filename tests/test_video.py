@@ -11,13 +11,21 @@ import cv2
 import numpy as np
 import pytest
 from conftest import detect_images, sfm
-from synthetic_video import poses, render_sequence, write_frames, write_k, write_video
+from synthetic_video import (
+    circle_poses,
+    poses,
+    render_loop,
+    render_sequence,
+    write_frames,
+    write_k,
+    write_video,
+)
 
 from sfm_cli.commands import doctor
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.metrics import trajectory_error
 from sfm_cli.features.frames import blur_scores, frame_indices
-from sfm_cli.features.klt import KltTracker, cell_medians
+from sfm_cli.features.klt import KltTracker, TrackedFrame, cell_medians
 from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import read_features
@@ -40,13 +48,13 @@ def klt_options(k_file: Path, **track) -> Options:
     opts = Options()
     opts.pipeline.tracker = "klt"
     opts.camera.intrinsics = str(k_file)
-    opts.track = dataclasses.replace(opts.track, keyframe_parallax=8.0, **track)
+    opts.track = dataclasses.replace(opts.track, **{"keyframe_parallax": 8.0, **track})
     return opts
 
 
-def relative_rotation_errors(model: Path, n: int) -> list[float]:
+def relative_rotation_errors(model: Path, n: int, truth=poses) -> list[float]:
     """Rotation error (deg) of each image relative to the first one of the model."""
-    gt = {f"{k:06d}.png": p for k, p in enumerate(poses(n))}
+    gt = {f"{k:06d}.png": p for k, p in enumerate(truth(n))}
     images = sorted(read_model(model).images.values(), key=lambda im: im.name)
     first = images[0]
     return [rotation_angle_deg(im.R @ first.R.T, gt[im.name][0] @ gt[first.name][0].T)
@@ -224,6 +232,39 @@ def test_run_with_the_klt_tracker_reconstructs_the_keyframes(tmp_path, sequence)
     assert pipeline.is_up_to_date(ws, BY_NAME["detect"], inputs, opts)
     track.run(ws, opts, StageContext(images=tmp_path / "frames"))
     assert not pipeline.is_up_to_date(ws, BY_NAME["detect"], inputs, opts)
+
+
+def test_linked_keyframes_are_the_range_of_the_tracks_they_share():
+    frames = [TrackedFrame(k, np.array(ids, np.int64), np.zeros((len(ids), 2)))
+              for k, ids in enumerate([[0, 1], [1, 2], [2, 3], [], [4], [3, 5]])]
+    assert track.linked_keyframes(frames) == [(0, 2), (0, 3), (1, 6), (3, 4), (4, 5), (2, 6)]
+
+
+def test_loop_closure_joins_the_end_of_a_circle_to_its_start(tmp_path):
+    # 90 frames round a room: no track lives from the first frames to the last ones, which
+    # see the same wall. Retrieval over the keyframes' RootSIFT must find those pairs, and
+    # only those (the others share no view), and the closed loop must be more accurate.
+    n = 90
+    write_frames(tmp_path / "frames", render_loop(n)[0])
+    k_file = write_k(tmp_path / "K.txt")
+    errors, spans = {}, {}
+    for closed in (False, True):
+        opts = klt_options(k_file, keyframe_parallax=20.0, loop_closure=closed)
+        ws = Workspace(tmp_path / f"ws-{closed}")
+        report = pipeline.run(ws, opts, StageContext(images=tmp_path / "frames"))
+        assert report["counts"]["registered"] == n
+        counts = ws.read_report("track")["counts"]
+        verified = [pm for pm in read_matches(ws.matches_path).values() if pm.verified]
+        # the frames that no track links (more than 45 deg apart round the circle)
+        spans[closed] = [(int(pm.name0[:6]), int(pm.name1[:6])) for pm in verified
+                         if abs(int(pm.name1[:6]) - int(pm.name0[:6])) > n // 8]
+        errors[closed] = max(relative_rotation_errors(ws.sparse_dir(0), n, circle_poses))
+    assert counts["loop_closure_pairs"] > counts["loop_closure_verified"] == len(spans[True])
+    assert not spans[False] and len(spans[True]) >= 3
+    # each across the closure (frames 0 and 89 are 4 deg apart), none between unrelated walls
+    assert all(a + n - b <= n // 8 for a, b in spans[True])
+    # the largest rotation error relative to the first frame: 0.22 deg open, 0.13 closed
+    assert errors[True] < 0.7 * errors[False]
 
 
 def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):

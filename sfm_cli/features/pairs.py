@@ -20,7 +20,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -58,13 +58,17 @@ def retrieval_pairs(index: GlobalIndex, num_neighbors: int, expand: bool = True
     return _merged(index.neighbors(num_neighbors, expand=expand))
 
 
-def loop_closure_pairs(index: GlobalIndex, num_neighbors: int, period: int, overlap: int
-                       ) -> list[IndexPair]:
+def loop_closure_pairs(index: GlobalIndex, num_neighbors: int, period: int, overlap: int,
+                       linked: Sequence[tuple[int, int]] | None = None) -> list[IndexPair]:
     """Every ``period``-th image (0, period, ...) with its ``num_neighbors`` most similar
     images more than ``overlap`` frames away, before or after it: a loop that returns to
-    frames matched long ago is found whichever of its ends the query falls on."""
+    frames matched long ago is found whichever of its ends the query falls on. With
+    ``linked`` (per image, the rows ``[start, stop)`` it is linked to already, by tracks say),
+    outside those rows too."""
     queries = list(range(0, len(index.names), period))
     near = [(max(0, q - overlap), q + overlap + 1) for q in queries]
+    if linked is not None:
+        near = [(min(a, linked[q][0]), max(b, linked[q][1])) for q, (a, b) in zip(queries, near)]
     return _merged(index.neighbors(num_neighbors, queries=queries, exclude=near), queries)
 
 

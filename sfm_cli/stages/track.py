@@ -19,7 +19,14 @@ The phases (each a part of the report's ``timings``):
   shared tracks number at least the match stage's ``min_inliers`` is verified as `sfm match`
   verifies a pair (:func:`sfm_cli.features.verification.verify_pair`, the match stage's
   default thresholds): its putative matches are the shared tracks, its inliers those E/F/H
-  keeps, with the relative pose and triangulation angle bootstrap reads.
+  keeps, with the relative pose and triangulation angle bootstrap reads. Each new
+  keyframe's pairs are verified in threads while the tracker goes on.
+- loop_closure (with ``loop_closure``): where the camera comes back to a place, no track
+  links the keyframes there to those of its first visit. Every ``loop_closure_period``-th
+  keyframe is queried for its ``num_neighbors`` most similar keyframes (VLAD of the RootSIFT
+  descriptors, :mod:`sfm_cli.features.retrieval`) among those it shares no track with; each
+  such pair is matched by its descriptors as `sfm match` matches and verified as above, so
+  the tracks of both visits join in the mapper.
 - write: features.h5 (every frame; keypoints in track order, with their ``track_ids`` and
   whether the frame is a keyframe) and matches.h5 (keyframe pairs only), in the layouts of
   detect and match, renamed into place together, so bootstrap, triangulate and register read
@@ -47,6 +54,9 @@ import numpy as np
 
 from ..errors import SfmError
 from ..features.klt import RANSAC_CONFIDENCE, RANSAC_ITERATIONS, KltTracker, TrackedFrame
+from ..features.matching import match_descriptors, normalized_descriptors
+from ..features.pairs import loop_closure_pairs
+from ..features.retrieval import build_index
 from ..features.sift import root_sift
 from ..features.verification import VerifyOptions, verify_pair
 from ..io.features import (
@@ -68,7 +78,8 @@ from .match import PAIR_SEED, pair_seed
 log = logging.getLogger("sfm_cli")
 
 STAGE = "track"
-TIMINGS = ("frames", "list", "hash", "decode", "track", "descriptors", "verification", "write")
+TIMINGS = ("frames", "list", "hash", "decode", "track", "descriptors", "loop_closure",
+           "verification", "write")
 TRACKER = f"klt opencv {cv2.__version__}"
 DESCRIPTOR_SCALE = 0.5  # descriptors are computed on the frame resized by this
 
@@ -134,6 +145,35 @@ def shared_tracks(a: TrackedFrame, b: TrackedFrame) -> np.ndarray:
     return np.column_stack([ia, ib]).astype(np.int32)
 
 
+def linked_keyframes(keyframes: list[TrackedFrame]) -> list[tuple[int, int]]:
+    """Per keyframe k, the keyframes ``[start, stop)`` that share a track with it: a track
+    spans consecutive keyframes, so these are a range around k."""
+    counts = [len(k.track_ids) for k in keyframes]
+    if not sum(counts):
+        return [(k, k + 1) for k in range(len(keyframes))]
+    ids = np.concatenate([k.track_ids for k in keyframes])
+    owner = np.repeat(np.arange(len(keyframes)), counts)
+    _, track = np.unique(ids, return_inverse=True)
+    first = np.full(track.max() + 1, len(keyframes))
+    last = np.zeros(track.max() + 1, np.int64)
+    np.minimum.at(first, track, owner)
+    np.maximum.at(last, track, owner)
+    start = np.r_[0, np.cumsum(counts)[:-1]]
+    return [(int(first[track[s:s + c]].min()), int(last[track[s:s + c]].max()) + 1) if c
+            else (k, k + 1) for k, (s, c) in enumerate(zip(start, counts))]
+
+
+def loop_closure_candidates(keyframes: list[TrackedFrame], names: list[str],
+                            descriptors: list[np.ndarray], opts: TrackOptions
+                            ) -> list[tuple[int, int]]:
+    """Pairs (a, b) of keyframes that no track links, where one is among the
+    ``num_neighbors`` most similar keyframes (VLAD of their RootSIFT) of the other, a
+    query every ``loop_closure_period`` keyframes: where the camera comes back to a place."""
+    index = build_index(names, dict(zip(names, descriptors)).__getitem__)
+    return loop_closure_pairs(index, opts.num_neighbors, opts.loop_closure_period,
+                              opts.keyframe_window, linked_keyframes(keyframes))
+
+
 def _pair_key(features_hash: str, name0: str, name1: str) -> str:
     return hashlib.sha256(json.dumps([features_hash, name0, name1, STAGE]).encode()).hexdigest()
 
@@ -159,7 +199,8 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     # every frame has the first one's size (checked below as they are decoded)
     camera_of, cameras = assign_cameras([ImageSize(n, w, h) for n in names], opts.camera)
     tracker = KltTracker(opts.track, cameras[camera_of[names[0]]])
-    verify = VerifyOptions(min_inliers=MatchOptions().min_inliers)
+    match = MatchOptions()  # the match stage's default thresholds
+    verify = VerifyOptions(min_inliers=match.min_inliers)
     keyframes: list[TrackedFrame] = []
     tracked_frames: list[TrackedFrame] = []
     pending: list[Future] = []  # the descriptors of each frame, computed in the background
@@ -167,11 +208,16 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     key_pending: list[Future] = []  # the descriptors of the keyframes
     verifying: list[tuple[int, int, Future]] = []  # (keyframe a, keyframe b, its PairMatches)
 
-    def verified(a: int, b: int, putative: np.ndarray) -> PairMatches:
+    def verified(a: int, b: int, putative: np.ndarray | None = None) -> PairMatches:
+        """The pair's matches verified; without ``putative``, its descriptors matched."""
         n0, n1 = key_names[a], key_names[b]
-        return verify_pair(key_pending[a].result()[0], key_pending[b].result()[0], putative,
-                           cameras[camera_of[n0]], cameras[camera_of[n1]], verify,
-                           pair_seed(n0, n1, PAIR_SEED), n0, n1)
+        (kp0, desc0, _), (kp1, desc1, _) = key_pending[a].result(), key_pending[b].result()
+        if putative is None:
+            putative = match_descriptors(normalized_descriptors(desc0),
+                                         normalized_descriptors(desc1), match.ratio,
+                                         match.mutual)
+        return verify_pair(kp0, kp1, putative, cameras[camera_of[n0]], cameras[camera_of[n1]],
+                           verify, pair_seed(n0, n1, PAIR_SEED), n0, n1)
 
     bar = progress_task(ctx.progress, "track", len(names))
     # One thread computes the descriptors of a frame while the tracker goes on to the next
@@ -211,6 +257,12 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             bar.advance()
         with timer("descriptors"):
             computed = [f.result() for f in pending]
+        loop_pairs: list[tuple[int, int]] = []
+        if opts.track.loop_closure and len(keyframes) > 1:
+            with timer("loop_closure"):
+                loop_pairs = loop_closure_candidates(
+                    keyframes, key_names, [f.result()[1] for f in key_pending], opts.track)
+            verifying += [(a, b, verifier.submit(verified, a, b)) for a, b in loop_pairs]
         with timer("verification"):  # the wait for the verifying threads only
             verifying.sort(key=lambda job: job[:2])  # the pairs in (a, b) order
             pairs = [job.result() for _, _, job in verifying]
@@ -235,6 +287,10 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             write_matches(m_tmp, pairs, params, written_hash, attrs={"pairs_mode": "klt"})
     report = _report(ws, opts, images_dir, names, keyframes, features, key_features, pairs,
                      tracker, written_hash, cameras)
+    loop_names = {(key_names[a], key_names[b]) for a, b in loop_pairs}
+    report["counts"]["loop_closure_pairs"] = len(loop_pairs)
+    report["counts"]["loop_closure_verified"] = sum(
+        p.verified for p in pairs if (p.name0, p.name1) in loop_names)
     report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
     report["seconds_total"] = time.perf_counter() - t_start
     ws.write_report(STAGE, report)
