@@ -8,7 +8,8 @@ DEMO_WS := work/demo
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml scripts/setup.sh
+# ba_loops.py: its ahead-of-time build is named after its content (sfm_cli/geometry/ba_kernels.py)
+$(VENV)/.installed: pyproject.toml scripts/setup.sh sfm_cli/geometry/ba_loops.py
 	scripts/setup.sh
 	touch $@
 

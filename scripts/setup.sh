@@ -21,6 +21,11 @@ fi
 # An editable install leaves our own modules uncompiled, and where PYTHONDONTWRITEBYTECODE is
 # set every `sfm` command would compile them again (~0.1 s of each start-up).
 .venv/bin/python -m compileall -q sfm_cli
-# Bundle adjustment's compiled loops (numba), cached beside their module: compiled here once,
-# not by the first reconstruction.
+# Bundle adjustment's compiled loops: numba's (cached beside their module), compiled here once
+# rather than by the first reconstruction, and their ahead-of-time build, which small problems
+# run without importing numba (sfm_cli/geometry/ba_kernels.py). Without a C compiler only the
+# first is made, and every problem takes numba's.
 .venv/bin/python -c "from sfm_cli.geometry import ba_kernels; ba_kernels.compile_all()"
+.venv/bin/python -m sfm_cli.geometry.ba_loops \
+    || echo "setup: no ahead-of-time build of the adjustment's loops (a C compiler?);" \
+        "every adjustment imports numba" >&2

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from sfm_cli.geometry import bundle_adjustment as ba
 from sfm_cli.geometry import camera_models as cm
@@ -534,34 +537,95 @@ def test_a_sparsely_coupled_reduced_system_goes_to_superlu_with_the_dense_step(m
 # --- the compiled kernels ----------------------------------------------------------------------
 
 def test_kernels_compile_once_for_every_kind_of_problem(monkeypatch) -> None:
-    """compile_all (what setup runs) gives each kernel the argument types of every
+    """compile_all (what setup runs) gives each loop the argument types of every
     adjustment: dense and sparse, held points and intrinsics add no compilation."""
-    from sfm_cli.geometry import ba_kernels
+    from sfm_cli.geometry import ba_kernels, ba_loops
 
     ba_kernels.compile_all()
-    kernels = [getattr(ba_kernels, name) for name in dir(ba_kernels)
-               if name.startswith("_") and hasattr(getattr(ba_kernels, name), "signatures")]
-    assert len(kernels) == 6
-    before = {k.py_func.__name__: list(k.signatures) for k in kernels}
+    loops = [getattr(ba_loops, name) for name in ba_kernels.LOOPS]
+    before = {k.py_func.__name__: list(k.signatures) for k in loops}
     assert all(len(s) == 1 for s in before.values())
+    monkeypatch.setattr(ba_kernels, "_just_in_time", True)  # numba's loops, whatever the size
     bundle_adjust(small_mixed_problem(), BAOptions(max_iterations=3))
     monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
     bundle_adjust(small_mixed_problem(seed=1), BAOptions(max_iterations=3))
-    assert {k.py_func.__name__: list(k.signatures) for k in kernels} == before
+    assert {k.py_func.__name__: list(k.signatures) for k in loops} == before
 
 
-def test_adjustment_does_not_depend_on_the_number_of_threads() -> None:
+def _adjusted(seed: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
+    problem = small_mixed_problem(seed=seed)
+    summary = bundle_adjust(problem, BAOptions(max_iterations=10))
+    return summary.final_cost, problem.R.copy(), problem.points.copy()
+
+
+def _assert_same(results: list[tuple[float, np.ndarray, np.ndarray]]) -> None:
+    assert results[0][0] == results[1][0]
+    np.testing.assert_array_equal(results[0][1], results[1][1])
+    np.testing.assert_array_equal(results[0][2], results[1][2])
+
+
+def test_adjustment_does_not_depend_on_the_number_of_threads(monkeypatch) -> None:
     import numba
 
+    from sfm_cli.geometry import ba_kernels
+
+    monkeypatch.setattr(ba_kernels, "_just_in_time", True)  # numba's threads
     results = []
     for threads in (1, numba.config.NUMBA_NUM_THREADS):
         numba.set_num_threads(threads)
         try:
-            problem = small_mixed_problem(seed=2)
-            summary = bundle_adjust(problem, BAOptions(max_iterations=10))
+            results.append(_adjusted())
         finally:
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-        results.append((summary.final_cost, problem.R.copy(), problem.points.copy()))
-    assert results[0][0] == results[1][0]
-    np.testing.assert_array_equal(results[0][1], results[1][1])
-    np.testing.assert_array_equal(results[0][2], results[1][2])
+    _assert_same(results)
+
+
+def _needs_ahead_of_time_build() -> None:
+    from sfm_cli.geometry import ba_kernels
+
+    if ba_kernels._AHEAD_OF_TIME is None:
+        pytest.skip("no ahead-of-time build of ba_loops.py (scripts/setup.sh makes it)")
+
+
+def test_the_ahead_of_time_loops_give_the_numbers_of_numbas(monkeypatch) -> None:
+    from sfm_cli.geometry import ba_kernels
+
+    _needs_ahead_of_time_build()
+    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", 10**12)
+    results = []
+    for just_in_time in (False, True):
+        monkeypatch.setattr(ba_kernels, "_just_in_time", just_in_time)
+        results.append(_adjusted())
+    _assert_same(results)
+
+
+def test_the_ahead_of_time_loops_hand_over_to_numba_after_their_budget(monkeypatch) -> None:
+    from sfm_cli.geometry import ba_kernels
+
+    _needs_ahead_of_time_build()
+    monkeypatch.setattr(ba_kernels, "_just_in_time", False)
+    monkeypatch.setattr(ba_kernels, "_ahead_of_time_work", 0)
+    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", 10**12)
+    _adjusted()
+    work = ba_kernels._ahead_of_time_work
+    assert work > 0 and not ba_kernels._just_in_time
+    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", work + work // 2)
+    _adjusted()  # exhausts the budget half way: numba's from then on
+    assert ba_kernels._just_in_time and ba_kernels._ahead_of_time_work <= work + work // 2
+    # a small adjustment in a fresh process never imports numba
+    code = ("import sys; sys.path.insert(0, 'tests'); "
+            "from test_bundle_adjustment import _adjusted; _adjusted(); "
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_a_changed_loop_source_has_no_ahead_of_time_build(tmp_path, monkeypatch) -> None:
+    from sfm_cli.geometry import ba_kernels
+
+    name = ba_kernels.ahead_of_time_name()
+    changed = tmp_path / "ba_loops.py"
+    changed.write_bytes(ba_kernels.LOOPS_SOURCE.read_bytes() + b"# edited\n")
+    monkeypatch.setattr(ba_kernels, "LOOPS_SOURCE", changed)
+    assert ba_kernels.ahead_of_time_name() != name and ba_kernels._ahead_of_time() is None

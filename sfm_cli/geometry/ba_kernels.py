@@ -1,5 +1,5 @@
-"""Compiled loops of bundle adjustment's reduced camera system (numba), for the passes over
-the observations that numpy would make a dozen times each: here once, on every core.
+"""Compiled loops of bundle adjustment's reduced camera system, for the passes over the
+observations that numpy would make a dozen times each: here once.
 
     RX, x_cam = camera_points(R, t, X, obs_point, image_start, RX, x_cam)
     U_blocks, g_blocks, V, g_points = normal_blocks(J_cams, r, RX, R, image_start,
@@ -13,155 +13,72 @@ the observations that numpy would make a dozen times each: here once, on every c
 The arrays are those of :mod:`sfm_cli.geometry.bundle_adjustment` (its docstring has the
 algebra), observations sorted by image (``image_start``): J_cams (2, W, M) and J_points
 (2, 3, M) the weighted Jacobians per pixel coordinate, E (M, 3, W) per observation its block
-of B^T, ``blocks`` the blocks of B B^T in the order of its layout's ``block_index``. Every
-output element is written by one thread, each sum in a fixed order: the result does not
-depend on the number of threads.
+of B^T, ``blocks`` the blocks of B B^T in the order of its layout's ``block_index``.
 
-Compiled on first use and cached beside this file (numba's ``cache=True``): the first run
-after an install pays a few seconds, the others load the machine code in a fraction of one.
+The loops themselves are :mod:`sfm_cli.geometry.ba_loops`, compiled two ways: a process
+runs them from their ahead-of-time build (one thread, no numba to import) until they have
+passed over ``AHEAD_OF_TIME_MAX_WORK`` observations, then just in time by numba on every
+core, which costs the process about 0.7 s once (numba's import and the load of its cached
+machine code) that a scene of a dozen images would not earn back. Without the ahead-of-time
+build (no C compiler at set-up, or a changed ba_loops.py) every call takes numba's. The
+choice depends on the calls' sizes only, and both give the same numbers.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib
 import threading
+from pathlib import Path
+from types import ModuleType
 
-import numba
 import numpy as np
+
+LOOPS = ("camera_points", "normal_blocks", "coupling", "coupling_times_points",
+         "coupling_times_cameras", "model_decrease")
+# The observations (summed over the calls) that the ahead-of-time loops pass over before
+# numba's are loaded: about the work at which one thread has lost what the load costs (0.7 s
+# at some 45 ns per observation and call, 2 cores; docs/DECISIONS.md). A process that does
+# less never imports numba; one that does more pays at most twice the load (the ski-rental
+# bound), and then runs on every core.
+AHEAD_OF_TIME_MAX_WORK = 16_000_000
 
 # numba's default thread pool takes one caller at a time; callers in several threads of one
 # process wait for each other instead of aborting.
 _LOCK = threading.Lock()
 
 
-@numba.njit(cache=True, parallel=True)
-def _camera_points(R, t, X, obs_point, image_start, RX, x_cam):  # pragma: no cover - compiled
-    for i in numba.prange(len(image_start) - 1):
-        for o in range(image_start[i], image_start[i + 1]):
-            p = obs_point[o]
-            for a in range(3):
-                v = R[i, a, 0] * X[p, 0] + R[i, a, 1] * X[p, 1] + R[i, a, 2] * X[p, 2]
-                RX[a, o] = v
-                x_cam[a, o] = v + t[i, a]
+LOOPS_SOURCE = Path(__file__).with_name("ba_loops.py")
 
 
-@numba.njit(cache=True, parallel=True)
-def _normal_blocks(J_cams, r, RX, R, image_start, obs_free_point, U_blocks, g_blocks,
-                   J_points, V, g_points):  # pragma: no cover - compiled
-    width, dummy = J_cams.shape[1], V.shape[1] - 1  # the dummy point: the fixed points' index
-    for i in numba.prange(len(image_start) - 1):
-        U_blocks[i] = 0.0
-        g_blocks[i] = 0.0
-        for o in range(image_start[i], image_start[i + 1]):
-            for k in range(2):
-                j0, j1, j2 = J_cams[k, 3, o], J_cams[k, 4, o], J_cams[k, 5, o]
-                # x_cam = exp([dw]x) R X + t: d x_cam / d dw = -[R X]x, a row j -> (R X) x j
-                J_cams[k, 0, o] = RX[1, o] * j2 - RX[2, o] * j1
-                J_cams[k, 1, o] = RX[2, o] * j0 - RX[0, o] * j2
-                J_cams[k, 2, o] = RX[0, o] * j1 - RX[1, o] * j0
-                for a in range(3):  # d x_cam / d X = R: rows R^T j
-                    J_points[k, a, o] = 0.0 if obs_free_point[o] == dummy else \
-                        R[i, 0, a] * j0 + R[i, 1, a] * j1 + R[i, 2, a] * j2
-                rk = r[k, o]
-                for u in range(width):
-                    ju = J_cams[k, u, o]
-                    g_blocks[i, u] += ju * rk
-                    for v in range(width):
-                        U_blocks[i, u, v] += ju * J_cams[k, v, o]
-    V[:] = 0.0
-    g_points[:] = 0.0
-    for o in range(J_cams.shape[2]):  # into the points: in observation order, one thread
-        p = obs_free_point[o]
-        for k in range(2):
-            a0, a1, a2 = J_points[k, 0, o], J_points[k, 1, o], J_points[k, 2, o]
-            V[0, p] += a0 * a0
-            V[1, p] += a0 * a1
-            V[2, p] += a0 * a2
-            V[3, p] += a1 * a1
-            V[4, p] += a1 * a2
-            V[5, p] += a2 * a2
-            rk = r[k, o]
-            g_points[0, p] += a0 * rk
-            g_points[1, p] += a1 * rk
-            g_points[2, p] += a2 * rk
+def ahead_of_time_name() -> str:
+    """The module name of ba_loops.py's ahead-of-time build: a changed source has none."""
+    return "_ba_loops_" + hashlib.sha256(LOOPS_SOURCE.read_bytes()).hexdigest()[:16]
 
 
-@numba.njit(cache=True)
-def _coupling_times_points(E, h, obs_free_point, obs_cols, rhs):  # pragma: no cover
-    for o in range(E.shape[0]):
-        p = obs_free_point[o]
-        for w in range(E.shape[2]):
-            rhs[obs_cols[o, w]] += E[o, 0, w] * h[0, p] + E[o, 1, w] * h[1, p] \
-                + E[o, 2, w] * h[2, p]
+def _ahead_of_time() -> ModuleType | None:
+    try:
+        return importlib.import_module(f".{ahead_of_time_name()}", __package__)
+    except ImportError:
+        return None
 
 
-@numba.njit(cache=True, parallel=True)
-def _coupling_times_cameras(E, dc, obs_cols, out):  # pragma: no cover - compiled
-    for o in numba.prange(E.shape[0]):
-        for b in range(3):
-            acc = 0.0
-            for w in range(E.shape[2]):
-                acc += E[o, b, w] * dc[obs_cols[o, w]]
-            out[b, o] = acc
+_AHEAD_OF_TIME = _ahead_of_time()
+_ahead_of_time_work = 0  # the observations passed over ahead of time so far
+_just_in_time = False  # numba's loops from now on (loaded, or compile_all's)
 
 
-@numba.njit(cache=True, parallel=True)
-def _model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out):  # pragma: no cover
-    for o in numba.prange(J_cams.shape[2]):
-        p = obs_free_point[o]
-        acc = 0.0
-        for k in range(2):
-            jd = J_points[k, 0, o] * dp[0, p] + J_points[k, 1, o] * dp[1, p] \
-                + J_points[k, 2, o] * dp[2, p]
-            for w in range(J_cams.shape[1]):
-                jd += J_cams[k, w, o] * dc[obs_cols[o, w]]
-            acc -= r[k, o] * jd + 0.5 * jd * jd
-        out[o] = acc
+def _loops(num_observations: int) -> ModuleType:
+    """The compiled loops for a call over this many observations (under ``_LOCK``)."""
+    global _ahead_of_time_work, _just_in_time
+    if _AHEAD_OF_TIME is not None and not _just_in_time \
+            and _ahead_of_time_work + num_observations <= AHEAD_OF_TIME_MAX_WORK:
+        _ahead_of_time_work += num_observations
+        return _AHEAD_OF_TIME
+    _just_in_time = True
+    from . import ba_loops  # numba's import and its cached code: about 0.7 s, once
 
-
-@numba.njit(cache=True, parallel=True)
-def _coupling(J_cams, J_points, L, obs_free_point, block_images, image_start, pair_first,
-              pair_second, group_start, E, blocks):  # pragma: no cover - compiled
-    width, m = J_cams.shape[1], J_cams.shape[2]
-    # E_o = sum over the pixel's two rows k of (L_p^T J_p[k]^T) J_c[k]: (3, W).
-    for o in numba.prange(m):
-        p = obs_free_point[o]
-        l00, l01, l02, l11, l12, l22 = L[0, p], L[1, p], L[2, p], L[3, p], L[4, p], L[5, p]
-        E[o] = 0.0
-        for k in range(2):
-            a0, a1, a2 = J_points[k, 0, o], J_points[k, 1, o], J_points[k, 2, o]
-            q0 = l00 * a0
-            q1 = l01 * a0 + l11 * a1
-            q2 = l02 * a0 + l12 * a1 + l22 * a2
-            for w in range(width):
-                c = J_cams[k, w, o]
-                E[o, 0, w] += q0 * c
-                E[o, 1, w] += q1 * c
-                E[o, 2, w] += q2 * c
-    n_own, n_groups = len(block_images), len(group_start) - 1
-    # Each image of ``block_images``: its own block, the sum of E_o^T E_o over its observations.
-    for k in numba.prange(n_own):
-        i = block_images[k]
-        blocks[k] = 0.0
-        for o in range(image_start[i], image_start[i + 1]):
-            for b in range(3):
-                for u in range(width):
-                    e = E[o, b, u]
-                    for v in range(width):
-                        blocks[k, u, v] += e * E[o, b, v]
-    # Each group of co-visible pairs: the sum of E_first^T E_second, and its transpose.
-    for g in numba.prange(n_groups):
-        out = n_own + g
-        blocks[out] = 0.0
-        for q in range(group_start[g], group_start[g + 1]):
-            f, s = pair_first[q], pair_second[q]
-            for b in range(3):
-                for u in range(width):
-                    e = E[f, b, u]
-                    for v in range(width):
-                        blocks[out, u, v] += e * E[s, b, v]
-        for u in range(width):
-            for v in range(width):
-                blocks[out + n_groups, v, u] = blocks[out, u, v]
+    return ba_loops
 
 
 def coupling(J_cams: np.ndarray, J_points: np.ndarray, L: np.ndarray,
@@ -174,8 +91,9 @@ def coupling(J_cams: np.ndarray, J_points: np.ndarray, L: np.ndarray,
     group_start[g + 1]) the sum of E_first^T E_second, then those transposed. L (6, P + 1):
     the points' factors."""
     with _LOCK:
-        _coupling(J_cams, J_points, L, obs_free_point, block_images, image_start, pair_first,
-                  pair_second, group_start, E, blocks)
+        _loops(J_cams.shape[2]).coupling(J_cams, J_points, L, obs_free_point, block_images,
+                                         image_start, pair_first, pair_second, group_start,
+                                         E, blocks)
     return E, blocks
 
 
@@ -184,7 +102,7 @@ def camera_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, obs_point: np.nda
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Per observation R X (3, M) and R X + t (3, M), into ``RX`` and ``x_cam``."""
     with _LOCK:
-        _camera_points(R, t, X, obs_point, image_start, RX, x_cam)
+        _loops(len(obs_point)).camera_points(R, t, X, obs_point, image_start, RX, x_cam)
     return RX, x_cam
 
 
@@ -200,8 +118,8 @@ def normal_blocks(J_cams: np.ndarray, r: np.ndarray, RX: np.ndarray, R: np.ndarr
     U_blocks, g_blocks = np.empty((n_images, width, width)), np.empty((n_images, width))
     V, g_points = np.empty((6, num_free_points + 1)), np.empty((3, num_free_points + 1))
     with _LOCK:
-        _normal_blocks(J_cams, r, RX, R, image_start, obs_free_point, U_blocks, g_blocks,
-                       J_points, V, g_points)
+        _loops(J_cams.shape[2]).normal_blocks(J_cams, r, RX, R, image_start, obs_free_point,
+                                              U_blocks, g_blocks, J_points, V, g_points)
     return U_blocks, g_blocks, V, g_points
 
 
@@ -210,7 +128,7 @@ def coupling_times_points(E: np.ndarray, h: np.ndarray, obs_free_point: np.ndarr
     """B h: per observation E_o^T h_p summed into its image's columns, (num_cols,)."""
     rhs = np.zeros(num_cols + 1)  # the last: the dummy column of held unknowns
     with _LOCK:
-        _coupling_times_points(E, h, obs_free_point, obs_cols, rhs)
+        _loops(len(E)).coupling_times_points(E, h, obs_free_point, obs_cols, rhs)
     return rhs[:-1]
 
 
@@ -219,7 +137,7 @@ def coupling_times_cameras(E: np.ndarray, dc: np.ndarray, obs_cols: np.ndarray,
     """Per observation E_o dc_(its image's columns), (3, M) into ``out``; ``dc`` with the
     dummy column's 0 appended."""
     with _LOCK:
-        _coupling_times_cameras(E, dc, obs_cols, out)
+        _loops(len(E)).coupling_times_cameras(E, dc, obs_cols, out)
     return out
 
 
@@ -229,13 +147,17 @@ def model_decrease(J_cams: np.ndarray, J_points: np.ndarray, r: np.ndarray, dc: 
     """0.5 |r|^2 - 0.5 |r + J d|^2 for the step d = (dc with the dummy column's 0 appended,
     dp (3, P + 1)): per observation into ``out`` (M,), then summed in a fixed order."""
     with _LOCK:
-        _model_decrease(J_cams, J_points, r, dc, dp, obs_cols, obs_free_point, out)
+        _loops(J_cams.shape[2]).model_decrease(J_cams, J_points, r, dc, dp, obs_cols,
+                                               obs_free_point, out)
     return float(np.sum(out))
 
 
 def compile_all() -> None:
-    """Compile (or load from the cache) every kernel, with the argument types bundle
-    adjustment passes: `scripts/setup.sh` runs it so that no command pays the compilation."""
+    """Compile (or load from numba's cache) every loop just in time, with the argument types
+    bundle adjustment passes: `scripts/setup.sh` runs it (through
+    ``ba_loops.build_ahead_of_time``) so that no command pays the compilation."""
+    global _just_in_time
+    _just_in_time = True
     m, n_images, width = 4, 2, 6
     index = np.array([0, 1, 0, 1], np.int64)
     image_start = np.array([0, 2, 4], np.int64)
