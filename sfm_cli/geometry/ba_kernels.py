@@ -36,6 +36,7 @@ import numpy as np
 
 LOOPS = ("camera_points", "normal_blocks", "coupling", "coupling_times_points",
          "coupling_times_cameras", "model_decrease")
+LOOPS_SOURCE = Path(__file__).with_name("ba_loops.py")
 # The observations (summed over the calls) that the ahead-of-time loops pass over before
 # numba's are loaded: about the work at which one thread has lost what the load costs (0.7 s
 # at some 45 ns per observation and call, 2 cores; docs/DECISIONS.md). A process that does
@@ -46,9 +47,6 @@ AHEAD_OF_TIME_MAX_WORK = 16_000_000
 # numba's default thread pool takes one caller at a time; callers in several threads of one
 # process wait for each other instead of aborting.
 _LOCK = threading.Lock()
-
-
-LOOPS_SOURCE = Path(__file__).with_name("ba_loops.py")
 
 
 def ahead_of_time_name() -> str:

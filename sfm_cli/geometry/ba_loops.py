@@ -163,7 +163,9 @@ def build_ahead_of_time(output_dir: Path = Path(__file__).parent) -> Path:
 
         cc = CC(ahead_of_time_name())
         cc.output_dir = str(output_dir)
-        cc.target_cpu = "host"  # the machine code numba's JIT would make here
+        # pycc's default target, a generic CPU of the architecture: the build still runs
+        # if the environment moves to an older CPU. Without fast-math neither build fuses
+        # or reorders floating-point operations, so both give the same numbers.
         for name in LOOPS:
             loop = getattr(ba_loops, name)
             (signature,) = loop.signatures
