@@ -591,7 +591,7 @@ def test_the_ahead_of_time_loops_give_the_numbers_of_numbas(monkeypatch) -> None
     from sfm_cli.geometry import ba_kernels
 
     _needs_ahead_of_time_build()
-    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", 10**12)
+    monkeypatch.setattr(ba_kernels, "NUMBA_LOAD_SECONDS", float("inf"))
     results = []
     for just_in_time in (False, True):
         monkeypatch.setattr(ba_kernels, "_just_in_time", just_in_time)
@@ -603,15 +603,17 @@ def test_the_ahead_of_time_loops_hand_over_to_numba_after_their_budget(monkeypat
     from sfm_cli.geometry import ba_kernels
 
     _needs_ahead_of_time_build()
+    assert ba_kernels.extra_seconds(200_000) == 2 * ba_kernels.extra_seconds(100_000)
+    assert ba_kernels.extra_seconds(50_000) == ba_kernels.extra_seconds(100_000) / 4
     monkeypatch.setattr(ba_kernels, "_just_in_time", False)
-    monkeypatch.setattr(ba_kernels, "_ahead_of_time_work", 0)
-    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", 10**12)
+    monkeypatch.setattr(ba_kernels, "_ahead_of_time_extra", 0.0)
+    monkeypatch.setattr(ba_kernels, "NUMBA_LOAD_SECONDS", float("inf"))
     _adjusted()
-    work = ba_kernels._ahead_of_time_work
-    assert work > 0 and not ba_kernels._just_in_time
-    monkeypatch.setattr(ba_kernels, "AHEAD_OF_TIME_MAX_WORK", work + work // 2)
+    spent = ba_kernels._ahead_of_time_extra
+    assert spent > 0 and not ba_kernels._just_in_time
+    monkeypatch.setattr(ba_kernels, "NUMBA_LOAD_SECONDS", 1.5 * spent)
     _adjusted()  # exhausts the budget half way: numba's from then on
-    assert ba_kernels._just_in_time and ba_kernels._ahead_of_time_work <= work + work // 2
+    assert ba_kernels._just_in_time and ba_kernels._ahead_of_time_extra <= 1.5 * spent
     # a small adjustment in a fresh process never imports numba
     code = ("import sys; sys.path.insert(0, 'tests'); "
             "from test_bundle_adjustment import _adjusted; _adjusted(); "

@@ -16,12 +16,12 @@ algebra), observations sorted by image (``image_start``): J_cams (2, W, M) and J
 of B^T, ``blocks`` the blocks of B B^T in the order of its layout's ``block_index``.
 
 The loops themselves are :mod:`sfm_cli.geometry.ba_loops`, compiled two ways: a process
-runs them from their ahead-of-time build (one thread, no numba to import) until they have
-passed over ``AHEAD_OF_TIME_MAX_WORK`` observations, then just in time by numba on every
-core, which costs the process about 0.7 s once (numba's import and the load of its cached
-machine code) that a scene of a dozen images would not earn back. Without the ahead-of-time
-build (no C compiler at set-up, or a changed ba_loops.py) every call takes numba's. The
-choice depends on the calls' sizes only, and both give the same numbers.
+runs them from their ahead-of-time build (one thread, no numba to import) until the time
+this has cost over numba's threads (modelled, ``extra_seconds``) reaches what loading numba
+costs, then just in time by numba on every core. The load, about 0.7 s once (numba's import
+and its cached machine code), is what a scene of a dozen images would not earn back. Without
+the ahead-of-time build (no C compiler at set-up, or a changed ba_loops.py) every call takes
+numba's. The choice depends on the calls' sizes only, and both give the same numbers.
 """
 
 from __future__ import annotations
@@ -37,12 +37,17 @@ import numpy as np
 LOOPS = ("camera_points", "normal_blocks", "coupling", "coupling_times_points",
          "coupling_times_cameras", "model_decrease")
 LOOPS_SOURCE = Path(__file__).with_name("ba_loops.py")
-# The observations (summed over the calls) that the ahead-of-time loops pass over before
-# numba's are loaded: about the work at which one thread has lost what the load costs (0.7 s
-# at some 45 ns per observation and call, 2 cores; docs/DECISIONS.md). A process that does
-# less never imports numba; one that does more pays at most twice the load (the ski-rental
-# bound), and then runs on every core.
-AHEAD_OF_TIME_MAX_WORK = 16_000_000
+# Ski rental: the ahead-of-time loops run on one thread until what that has cost over
+# numba's threads would pay numba's load (its import and cached machine code, about 0.7 s);
+# then numba's, for good. A process that does little never imports numba, one that does much
+# pays at most about twice the load. The extra cost of one thread grows with a call's size
+# (parallel loops pay their start-up on each call): modelled as 56 ns per observation at
+# 100,000 observations a call and more, in proportion below (docs/DECISIONS.md: 56 ns at
+# 100,000 and 37 ns at 20,000 in whole adjustments on 2 cores; whole runs of up to 73 million
+# observation passes, their calls under 41,000, were no slower on one thread).
+NUMBA_LOAD_SECONDS = 0.7
+EXTRA_SECONDS_PER_OBSERVATION = 56e-9
+FULLY_PARALLEL_OBSERVATIONS = 100_000
 
 # numba's default thread pool takes one caller at a time; callers in several threads of one
 # process wait for each other instead of aborting.
@@ -62,16 +67,23 @@ def _ahead_of_time() -> ModuleType | None:
 
 
 _AHEAD_OF_TIME = _ahead_of_time()
-_ahead_of_time_work = 0  # the observations passed over ahead of time so far
+_ahead_of_time_extra = 0.0  # the seconds one thread has cost so far over numba's, modelled
 _just_in_time = False  # numba's loops from now on (loaded, or compile_all's)
+
+
+def extra_seconds(num_observations: int) -> float:
+    """What a call over this many observations costs on one thread over numba's threads."""
+    share = min(1.0, num_observations / FULLY_PARALLEL_OBSERVATIONS)
+    return num_observations * EXTRA_SECONDS_PER_OBSERVATION * share
 
 
 def _loops(num_observations: int) -> ModuleType:
     """The compiled loops for a call over this many observations (under ``_LOCK``)."""
-    global _ahead_of_time_work, _just_in_time
+    global _ahead_of_time_extra, _just_in_time
+    extra = extra_seconds(num_observations)
     if _AHEAD_OF_TIME is not None and not _just_in_time \
-            and _ahead_of_time_work + num_observations <= AHEAD_OF_TIME_MAX_WORK:
-        _ahead_of_time_work += num_observations
+            and _ahead_of_time_extra + extra <= NUMBA_LOAD_SECONDS:
+        _ahead_of_time_extra += extra
         return _AHEAD_OF_TIME
     _just_in_time = True
     from . import ba_loops  # numba's import and its cached code: about 0.7 s, once
