@@ -25,7 +25,4 @@ fi
 # rather than by the first reconstruction, and their ahead-of-time build, which small problems
 # run without importing numba (sfm_cli/geometry/ba_kernels.py). Without a C compiler only the
 # first is made, and every problem takes numba's.
-.venv/bin/python -c "from sfm_cli.geometry import ba_kernels; ba_kernels.compile_all()"
-.venv/bin/python -m sfm_cli.geometry.ba_loops \
-    || echo "setup: no ahead-of-time build of the adjustment's loops (a C compiler?);" \
-        "every adjustment imports numba" >&2
+.venv/bin/python -m sfm_cli.geometry.ba_loops

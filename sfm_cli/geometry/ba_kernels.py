@@ -164,8 +164,8 @@ def model_decrease(J_cams: np.ndarray, J_points: np.ndarray, r: np.ndarray, dc: 
 
 def compile_all() -> None:
     """Compile (or load from numba's cache) every loop just in time, with the argument types
-    bundle adjustment passes: `scripts/setup.sh` runs it (through
-    ``ba_loops.build_ahead_of_time``) so that no command pays the compilation."""
+    bundle adjustment passes: `scripts/setup.sh` runs it (``python -m
+    sfm_cli.geometry.ba_loops``) so that no command pays the compilation."""
     global _just_in_time
     _just_in_time = True
     m, n_images, width = 4, 2, 6

@@ -12,6 +12,7 @@ fixed order, so both give the same numbers, whatever the number of threads.
 
 from __future__ import annotations
 
+import sys
 import warnings
 from pathlib import Path
 
@@ -153,29 +154,44 @@ def coupling(J_cams, J_points, L, obs_free_point, block_images, image_start, pai
 
 def build_ahead_of_time(output_dir: Path = Path(__file__).parent) -> Path:
     """Compile every loop ahead of time, with the argument types that the just-in-time
-    loops get from ``ba_kernels.compile_all`` (C-contiguous arrays, one signature each)."""
-    from . import ba_kernels, ba_loops  # this module, also when it runs as __main__
+    loops got from ``ba_kernels.compile_all``, run before (C-contiguous arrays, one
+    signature each)."""
+    from . import ba_loops  # this module, also when it runs as __main__
 
-    ba_kernels.compile_all()
+    name = ahead_of_time_name()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # pycc's pending deprecation
         from numba.pycc import CC
 
-        cc = CC(ahead_of_time_name())
+        cc = CC(name)
         cc.output_dir = str(output_dir)
         # pycc's default target, a generic CPU of the architecture: the build still runs
         # if the environment moves to an older CPU. Without fast-math neither build fuses
         # or reorders floating-point operations, so both give the same numbers.
-        for name in LOOPS:
-            loop = getattr(ba_loops, name)
+        for loop_name in LOOPS:
+            loop = getattr(ba_loops, loop_name)
             (signature,) = loop.signatures
-            cc.export(name, numba.types.void(*signature))(loop.py_func)
+            cc.export(loop_name, numba.types.void(*signature))(loop.py_func)
         cc.compile()
     for old in output_dir.glob("_ba_loops_*"):  # the builds of earlier sources
-        if not old.name.startswith(ahead_of_time_name() + "."):
+        if not old.name.startswith(name + "."):
             old.unlink()
     return output_dir
 
 
+def main() -> int:
+    """Set-up's step: numba's loops compiled into its cache (a failure is fatal), then the
+    ahead-of-time build, without which every call takes numba's (said, not fatal)."""
+    from . import ba_kernels
+
+    ba_kernels.compile_all()
+    try:
+        build_ahead_of_time()
+    except Exception as err:  # no C compiler, or a numba without pycc
+        print(f"setup: no ahead-of-time build of the adjustment's loops ({err}); every "
+              "adjustment imports numba", file=sys.stderr)
+    return 0
+
+
 if __name__ == "__main__":
-    build_ahead_of_time()
+    sys.exit(main())
