@@ -260,7 +260,8 @@ class MapperOptions:
     global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
     global_ba_function_tolerance: float = opt(
         1e-5, "global bundle adjustments while registering stop when an iteration lowers the "
-        "cost by less than this fraction (the final adjustment keeps 1e-6)")
+        "cost by less than this fraction, those refining a prior's intrinsics once these "
+        "move no projection by 1e-4 px (else at 1e-6, as the final adjustment)")
     registration_principal_points: bool = opt(
         True, "choose the prior cameras whose principal point is refined at each global "
         "adjustment while registering, by the final adjustment's test "

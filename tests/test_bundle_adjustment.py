@@ -198,6 +198,36 @@ def test_fixed_intrinsics_stay_unchanged(scene: Scene) -> None:
     assert summary.num_parameters == 7 * 6 - 1 + 3 * len(scene.points)
 
 
+def test_the_loose_tolerance_waits_for_the_intrinsics_to_settle(scene: Scene) -> None:
+    def adjusted_focal(**tolerances) -> tuple[float, ba.BASummary]:
+        problem = perturbed_problem(scene)
+        summary = bundle_adjust(problem, BAOptions(**tolerances))
+        return problem.camera_params[0][0], summary
+
+    strict_focal, strict = adjusted_focal(function_tolerance=1e-10)
+    loose_focal, _ = adjusted_focal(function_tolerance=1e-5)
+    settled_focal, settled = adjusted_focal(function_tolerance=1e-10,
+                                            settled_function_tolerance=1e-5)
+    # The loose tolerance alone stops while the focal length still creeps; waiting until
+    # no projection moves by 1e-4 px through it ends next to the strict minimum, sooner.
+    assert abs(loose_focal - strict_focal) > 1e-3
+    assert abs(settled_focal - strict_focal) < 1e-3
+    assert settled.termination == "function tolerance, intrinsics settled"
+    assert settled.iterations < strict.iterations
+
+
+def test_without_refined_intrinsics_the_settled_tolerance_is_the_function_tolerance(
+        scene: Scene) -> None:
+    results = []
+    for tolerances in ({"function_tolerance": 1e-5},
+                       {"function_tolerance": 1e-10, "settled_function_tolerance": 1e-5}):
+        problem = perturbed_problem(scene, seed=2, refine=())
+        summary = bundle_adjust(problem, BAOptions(**tolerances))
+        results.append((summary.iterations, summary.final_cost, problem.points))
+    assert results[0][:2] == results[1][:2]
+    np.testing.assert_array_equal(results[0][2], results[1][2])
+
+
 def test_noise_free_least_squares_converges_exactly() -> None:
     scene = make_scene(n_images=6, n_points=200, outlier_ratio=0.0, noise=0.0, seed=3)
     problem = perturbed_problem(scene, seed=4)

@@ -130,6 +130,12 @@ class BAOptions:
     loss_scale: float = 1.0  # pixels
     max_iterations: int = 100
     function_tolerance: float = 1e-6  # relative cost decrease to stop
+    # ... or this larger one (0: none), once the step moves no projection by more than
+    # settled_intrinsics_px through the refined intrinsics: a focal length creeps along its
+    # ill-conditioned direction, so a loose tolerance alone stops it short, but once it
+    # has settled the last iterations only crawl outlying points along the robust loss.
+    settled_function_tolerance: float = 0.0
+    settled_intrinsics_px: float = 1e-4
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
 
@@ -735,7 +741,7 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
     for iteration in range(1, options.max_iterations + 1):
         trial = _trial_step(state, lin, lay, radius, options)
         if trial is not None:
-            candidate, candidate_cost, model_change, step_norm = trial
+            candidate, candidate_cost, model_change, step_norm, intrinsics_shift = trial
             cost_change = lin.cost - candidate_cost
             converged = None
             if step_norm <= options.parameter_tolerance * (state.norm(lay)
@@ -743,6 +749,9 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
                 converged = "parameter tolerance"
             elif abs(cost_change) <= options.function_tolerance * lin.cost:
                 converged = "function tolerance"
+            elif abs(cost_change) <= options.settled_function_tolerance * lin.cost \
+                    and intrinsics_shift <= options.settled_intrinsics_px:
+                converged = "function tolerance, intrinsics settled"
             if converged:
                 # Ceres stops at the current point; a step that lowers the cost is kept.
                 if cost_change > 0.0:
@@ -766,9 +775,10 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
 
 
 def _trial_step(state: _State, lin: _Linearization, lay: _Layout, radius: float,
-                options: BAOptions) -> tuple[_State, float, float, float] | None:
+                options: BAOptions) -> tuple[_State, float, float, float, float] | None:
     """The damped step at this trust radius: the state it leads to, that state's cost, the
-    decrease the linear model predicts and the step's norm; None for an unusable step."""
+    decrease the linear model predicts, the step's norm and the largest shift (px, to first
+    order) its intrinsics make to a projection; None for an unusable step."""
     try:
         delta_cams, delta_points = _solve(lin, lay, 1.0 / radius)
         model_change = _model_cost_change(lin, lay, delta_cams, delta_points)
@@ -779,7 +789,19 @@ def _trial_step(state: _State, lin: _Linearization, lay: _Layout, radius: float,
     if not (np.isfinite(candidate_cost) and model_change > 0.0):
         return None
     step_norm = np.sqrt(np.sum(delta_cams**2) + np.sum(delta_points[:, :-1] ** 2))
-    return candidate, candidate_cost, model_change, step_norm
+    return (candidate, candidate_cost, model_change, step_norm,
+            _intrinsics_shift(lin, lay, delta_cams) if options.settled_function_tolerance
+            else np.inf)
+
+
+def _intrinsics_shift(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray) -> float:
+    """The largest shift (px) of a projection that the intrinsics' part of the step makes,
+    to first order (the loss's weights, at most 1, included); 0 when none is refined."""
+    if lay.width == 6:
+        return 0.0
+    delta = np.append(delta_cams, 0.0)[lay.obs_cols[:, 6:]]  # (M, Kr); held: the dummy, 0
+    shift = np.einsum("kwm,mw->km", lin.J_cams[:, 6:], delta)
+    return float(np.sqrt(np.max(np.sum(shift**2, axis=0), initial=0.0)))
 
 
 def intrinsics_std(problem: BAProblem, options: BAOptions | None = None) -> list[np.ndarray]:

@@ -585,10 +585,13 @@ class IncrementalMapper:
         cameras = np.unique(self.graph.image_camera[self.registered])
         refines = config.refine_intrinsics and any(
             len(self._refined_params(int(c), config)) for c in cameras)
-        tolerance = GLOBAL_BA_FUNCTION_TOLERANCE if strict or refines else \
-            self.options.global_ba_function_tolerance
+        # One that refines a prior's intrinsics stops at the loose tolerance only once they
+        # have settled (BAOptions.settled_function_tolerance).
+        loose = self.options.global_ba_function_tolerance
+        tolerance = GLOBAL_BA_FUNCTION_TOLERANCE if strict or refines else loose
         summary = self._bundle_adjust(self.observations(), config,
-                                      function_tolerance=tolerance)
+                                      function_tolerance=tolerance,
+                                      settled_function_tolerance=0.0 if strict else loose)
         self.num_reg_at_last_global_ba = self.num_registered
         if summary is not None:
             self.stats.global_ba.append(summary)
@@ -643,8 +646,8 @@ class IncrementalMapper:
 
     def _bundle_adjust(self, obs: np.ndarray, config: AdjustmentConfig,
                        max_iterations: int | None = None,
-                       function_tolerance: float = GLOBAL_BA_FUNCTION_TOLERANCE
-                       ) -> dict[str, Any] | None:
+                       function_tolerance: float = GLOBAL_BA_FUNCTION_TOLERANCE,
+                       settled_function_tolerance: float = 0.0) -> dict[str, Any] | None:
         """Adjust the observations ``obs`` as ``config`` says and take the result back."""
         if len(obs) == 0:
             return None
@@ -653,7 +656,8 @@ class IncrementalMapper:
         summary = bundle_adjust(problem, BAOptions(
             loss=ba.loss, loss_scale=ba.loss_scale,
             max_iterations=min(max_iterations or ba.max_iterations, ba.max_iterations),
-            function_tolerance=function_tolerance))
+            function_tolerance=function_tolerance,
+            settled_function_tolerance=settled_function_tolerance))
         self.R[img_ids], self.t[img_ids] = problem.R, problem.t
         self.xyz[trk_ids] = problem.points
         refined = [c for c, r in zip(cam_ids, problem.refine_params) if len(r)]
