@@ -341,11 +341,13 @@ def numeric_normal_equations(problem: BAProblem, options: BAOptions):
     return J.T @ J, J.T @ (r * weight).T.ravel(), lay, state
 
 
-@pytest.mark.parametrize("path", ["dense", "sparse"])
+@pytest.mark.parametrize("path", ["numpy", "cholesky", "sparse"])
 @pytest.mark.parametrize("loss", ["trivial", "cauchy", "soft_l1"])
 def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
                                                       loss: str) -> None:
     dense = path != "sparse"
+    if path == "cholesky":  # a dense system of more unknowns: scipy's Cholesky
+        monkeypatch.setattr(ba, "_NUMPY_SOLVE_MAX_UNKNOWNS", 0)
     if not dense:  # the path of many unknowns: sparse S and SuperLU
         monkeypatch.setattr(ba, "_DENSE_SOLVE_MAX_UNKNOWNS", 0)
     problem = small_mixed_problem()
@@ -362,6 +364,16 @@ def test_schur_step_solves_the_damped_normal_equations(monkeypatch, path: str,
     delta_cams, delta_points = ba._solve(lin, lay, lam)
     step = np.concatenate([delta_cams, delta_points[:, :-1].T.ravel()])
     np.testing.assert_allclose(step, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("numpy_max_unknowns", [150, 0])
+def test_an_indefinite_reduced_system_is_refused(monkeypatch, numpy_max_unknowns: int) -> None:
+    monkeypatch.setattr(ba, "_NUMPY_SOLVE_MAX_UNKNOWNS", numpy_max_unknowns)
+    spd = np.array([[4.0, 1.0], [1.0, 3.0]])
+    np.testing.assert_allclose(ba._spd_solver(spd)(np.array([1.0, 2.0])),
+                               np.linalg.solve(spd, [1.0, 2.0]))
+    with pytest.raises(np.linalg.LinAlgError):
+        ba._spd_solver(np.array([[1.0, 2.0], [2.0, 1.0]]))
 
 
 @pytest.mark.parametrize("loss", ba.LOSSES)

@@ -91,6 +91,10 @@ _MIN_RELATIVE_DECREASE = 1e-3
 _DENSE_SOLVE_MAX_UNKNOWNS = 2000
 _SPARSE_SOLVE_MIN_UNKNOWNS = 600
 _SPARSE_SOLVE_MAX_FILL = 0.15
+# Up to this many unknowns numpy's LU solves the dense system (its Cholesky only tests it):
+# slower than LAPACK's Cholesky solve above 100 unknowns, but scipy.linalg's import (0.12-0.2
+# s) costs more than all the small systems of a run of a dozen images.
+_NUMPY_SOLVE_MAX_UNKNOWNS = 150
 
 
 def _sparse():
@@ -658,15 +662,21 @@ def _spd_solver(S: np.ndarray | scipy.sparse.csc_matrix) -> Callable[[np.ndarray
             raise np.linalg.LinAlgError(str(err)) from err
         solve = lu.solve
     else:
-        import scipy.linalg  # here, not at the top: most commands never adjust a bundle
-
         S_scaled = S * scale[:, None] * scale[None, :]
         # Entries this small only seed denormal fill-in, which slows LAPACK a hundredfold.
         S_scaled[np.abs(S_scaled) < 1e-100] = 0.0
-        factor = scipy.linalg.cho_factor(S_scaled, overwrite_a=True, check_finite=False)
+        if len(S_scaled) <= _NUMPY_SOLVE_MAX_UNKNOWNS:
+            np.linalg.cholesky(S_scaled)  # LinAlgError unless SPD
 
-        def solve(rhs: np.ndarray) -> np.ndarray:
-            return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+            def solve(rhs: np.ndarray) -> np.ndarray:
+                return np.linalg.solve(S_scaled, rhs)
+        else:
+            import scipy.linalg  # here, not at the top: most commands never adjust a bundle
+
+            factor = scipy.linalg.cho_factor(S_scaled, overwrite_a=True, check_finite=False)
+
+            def solve(rhs: np.ndarray) -> np.ndarray:
+                return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
 
     def scaled_solve(rhs: np.ndarray) -> np.ndarray:
         column = scale.reshape(-1, *([1] * (np.ndim(rhs) - 1)))  # rhs's rows
