@@ -78,7 +78,7 @@ mapper:
   abs_pose_min_inliers_confirmed: 12  # or this many, when the pose agrees with a verified two-view pose to a registered image (rotation within 2 deg, baseline direction within 10 deg)
   local_ba_images: 6  # local bundle adjustment: the new image and N-1 neighbours
   global_ba_growth: 0.1  # global bundle adjustment when the model grew by this
-  global_ba_function_tolerance: 1.0e-05  # global bundle adjustments while registering stop when an iteration lowers the cost by less than this fraction (the final adjustment keeps 1e-6)
+  global_ba_function_tolerance: 1.0e-05  # global bundle adjustments while registering stop when an iteration lowers the cost by less than this fraction, those refining a prior's intrinsics once these move no projection by 1e-4 px (else at 1e-6, as the final adjustment)
   registration_principal_points: true  # choose the prior cameras whose principal point is refined at each global adjustment while registering, by the final adjustment's test (bundle_adjust.principal_point_max_std), not only at the end
   min_model_size: 3  # keep further models with at least this many images
   max_models: 10  # stop seeding new models after this many
