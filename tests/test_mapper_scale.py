@@ -84,3 +84,35 @@ def test_global_adjustments_while_registering_stop_at_the_looser_tolerance(stree
     loose, strict = copy.deepcopy(mapper), copy.deepcopy(mapper)
     assert loose.adjust_global_bundle()["iterations"] < \
         strict.adjust_global_bundle(strict=True)["iterations"]
+
+
+def test_a_weak_pnp_pose_is_confirmed_by_the_matches_of_its_pairs(street):
+    """A weak PnP is trusted when a verified pair with a registered image agrees with it: by
+    the pair's own relative pose, or, where that pose is poor (a narrow field of view fixes
+    a pair's rotation badly), by the pair's matches fitting the epipolar geometry."""
+    import copy
+    from dataclasses import replace
+
+    from sfm_cli.geometry.rotation import angle_axis_to_rotmat
+
+    graph, R_true, centers_true = street
+    t_true = -(R_true @ centers_true[:, :, None])[:, :, 0]
+    image = 5
+    mapper = IncrementalMapper(graph, Options().mapper, Options().bundle_adjust)
+    mapper.R[:], mapper.t[:] = R_true, t_true
+    mapper.registered[:] = True
+    mapper.registered[image] = False
+    assert mapper.confirmed_by_two_view(image, R_true[image], t_true[image])
+    pitched = angle_axis_to_rotmat(np.radians([3.0, 0.0, 0.0]))
+    assert not mapper.confirmed_by_two_view(image, pitched @ R_true[image], t_true[image])
+
+    # The pairs' own rotations 10 deg off: the true pose still explains their matches.
+    off = angle_axis_to_rotmat(np.radians([0.0, 10.0, 0.0]))
+    poor = copy.copy(graph)
+    poor.pairs = [replace(p, R=off @ p.R) if image in p.images else p for p in graph.pairs]
+    mapper = IncrementalMapper(poor, Options().mapper, Options().bundle_adjust)
+    mapper.R[:], mapper.t[:] = R_true, t_true
+    mapper.registered[:] = True
+    mapper.registered[image] = False
+    assert mapper.confirmed_by_two_view(image, R_true[image], t_true[image])
+    assert not mapper.confirmed_by_two_view(image, pitched @ R_true[image], t_true[image])

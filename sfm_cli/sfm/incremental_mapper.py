@@ -44,10 +44,17 @@ from ..geometry.triangulation import (
     refine_points,
     triangulate_dlt,
 )
-from ..geometry.two_view import estimate_essential, pose_from_essential, prefer_homography_pose
+from ..geometry.two_view import (
+    essential_from_pose,
+    estimate_essential,
+    pose_from_essential,
+    prefer_homography_pose,
+    sampson_error,
+)
 from ..options import BundleAdjustOptions, MapperOptions
 from ..scene.correspondence_graph import CorrespondenceGraph
 from ..scene.reconstruction import Camera, Image, Reconstruction, index_groups
+from ..scene.view_graph import RECHECK_MAX_ERROR_PX, RECHECK_MIN_FRACTION
 
 # A local adjustment only polishes a neighbourhood that the next global one revisits; as in
 # COLMAP, a few iterations give most of its benefit (measured in docs/DECISIONS.md).
@@ -463,7 +470,10 @@ class IncrementalMapper:
             occupied = np.unique(img * cells * cells + cy * cells + cx)
             score += np.bincount(occupied // (cells * cells),
                                  minlength=self.graph.num_images) * cells
-        ok = counts >= self.options.abs_pose_min_inliers
+        # As few as a confirmed PnP needs (abs_pose_min_inliers_confirmed): across a weak
+        # link of the view graph an image may see fewer points than a PnP alone needs.
+        ok = counts >= min(self.options.abs_pose_min_inliers,
+                           self.options.abs_pose_min_inliers_confirmed)
         order = np.lexsort((np.arange(len(score)), -score))
         return [int(i) for i in order if ok[i]]
 
@@ -542,7 +552,24 @@ class IncrementalMapper:
             dir_deg = np.degrees(np.arccos(np.clip(cos_d, -1, 1)))
             if rot_deg < TWO_VIEW_MAX_ROTATION_DEG and dir_deg < TWO_VIEW_MAX_DIRECTION_DEG:
                 return True
+            if self._pose_fits_pair(p, image, R, t):
+                return True
         return False
+
+    def _pose_fits_pair(self, pair, image: int, R: np.ndarray, t: np.ndarray) -> bool:
+        """Whether the epipolar geometry of ``image`` at (R, t) and the pair's other,
+        registered image explains most of the pair's inliers. A narrow field of view fixes
+        a pair's own rotation poorly (middlebury's dino, 11 deg: 13-23 deg off on pairs of 40
+        inliers) while its matches still fit the true geometry."""
+        i, j = pair.images
+        R_i, t_i = (R, t) if i == image else (self.R[i], self.t[i])
+        R_j, t_j = (R, t) if j == image else (self.R[j], self.t[j])
+        R_rel = R_j @ R_i.T
+        E = essential_from_pose(R_rel, t_j - R_rel @ t_i)
+        y0 = self._normalized_keypoints(i, pair.inliers[:, 0])
+        y1 = self._normalized_keypoints(j, pair.inliers[:, 1])
+        threshold = RECHECK_MAX_ERROR_PX / np.sqrt(self.focal(i) * self.focal(j))
+        return np.mean(sampson_error(E, y0, y1) <= threshold) >= RECHECK_MIN_FRACTION
 
     # --- bundle adjustment ----------------------------------------------------------------
     def adjust_local_bundle(self, image: int) -> dict[str, Any] | None:
