@@ -75,7 +75,7 @@ mapper:
   abs_pose_max_error: 8.0  # PnP RANSAC inlier threshold (px)
   abs_pose_min_inliers: 30  # an image needs this many PnP inliers to register
   abs_pose_min_inlier_ratio: 0.25  # and this fraction of its 2D-3D matches
-  abs_pose_min_inliers_confirmed: 12  # or this many, when the pose agrees with a verified two-view pose to a registered image (rotation within 2 deg, baseline direction within 10 deg)
+  abs_pose_min_inliers_confirmed: 12  # or this many, when the pose agrees with a verified pair with a registered image: its two-view pose (rotation within 2 deg, baseline direction within 10 deg) or 80 % of its inliers within 4 px of the epipolar geometry of the two poses
   local_ba_images: 6  # local bundle adjustment: the new image and N-1 neighbours
   global_ba_growth: 0.1  # global bundle adjustment when the model grew by this
   global_ba_function_tolerance: 1.0e-05  # global bundle adjustments while registering stop when an iteration lowers the cost by less than this fraction, those refining a prior's intrinsics once these move no projection by 1e-4 px (else at 1e-6, as the final adjustment)

@@ -254,8 +254,9 @@ class MapperOptions:
     abs_pose_min_inliers: int = opt(30, "an image needs this many PnP inliers to register")
     abs_pose_min_inlier_ratio: float = opt(0.25, "and this fraction of its 2D-3D matches")
     abs_pose_min_inliers_confirmed: int = opt(
-        12, "or this many, when the pose agrees with a verified two-view pose to a "
-        "registered image (rotation within 2 deg, baseline direction within 10 deg)")
+        12, "or this many, when the pose agrees with a verified pair with a registered "
+        "image: its two-view pose (rotation within 2 deg, baseline direction within 10 deg) "
+        "or 80 % of its inliers within 4 px of the epipolar geometry of the two poses")
     local_ba_images: int = opt(6, "local bundle adjustment: the new image and N-1 neighbours")
     global_ba_growth: float = opt(0.1, "global bundle adjustment when the model grew by this")
     global_ba_function_tolerance: float = opt(

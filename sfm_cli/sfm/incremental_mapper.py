@@ -52,7 +52,7 @@ from ..geometry.two_view import (
     sampson_error,
 )
 from ..options import BundleAdjustOptions, MapperOptions
-from ..scene.correspondence_graph import CorrespondenceGraph
+from ..scene.correspondence_graph import CorrespondenceGraph, VerifiedPair
 from ..scene.reconstruction import Camera, Image, Reconstruction, index_groups
 from ..scene.view_graph import RECHECK_MAX_ERROR_PX, RECHECK_MIN_FRACTION
 
@@ -528,9 +528,10 @@ class IncrementalMapper:
         return True
 
     def confirmed_by_two_view(self, image: int, R: np.ndarray, t: np.ndarray) -> bool:
-        """Whether a pose agrees with the verified relative pose of a pair with a registered
-        image: a weak PnP (few 2D-3D inliers across a weak link of the view graph) is trusted
-        when two independent estimates agree."""
+        """Whether a pose agrees with a verified pair with a registered image, by the pair's
+        relative pose or by its matches (:meth:`_pose_fits_pair`): a weak PnP (few 2D-3D
+        inliers across a weak link of the view graph) is trusted when two independent
+        estimates agree."""
         C = -R.T @ t
         for p in self.graph.pairs:
             if image not in p.images or not np.isfinite(p.R).all():
@@ -556,7 +557,8 @@ class IncrementalMapper:
                 return True
         return False
 
-    def _pose_fits_pair(self, pair, image: int, R: np.ndarray, t: np.ndarray) -> bool:
+    def _pose_fits_pair(self, pair: VerifiedPair, image: int, R: np.ndarray,
+                        t: np.ndarray) -> bool:
         """Whether the epipolar geometry of ``image`` at (R, t) and the pair's other,
         registered image explains most of the pair's inliers. A narrow field of view fixes
         a pair's own rotation poorly (middlebury's dino, 11 deg: 13-23 deg off on pairs of 40
