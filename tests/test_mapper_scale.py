@@ -98,21 +98,21 @@ def test_a_weak_pnp_pose_is_confirmed_by_the_matches_of_its_pairs(street):
     graph, R_true, centers_true = street
     t_true = -(R_true @ centers_true[:, :, None])[:, :, 0]
     image = 5
-    mapper = IncrementalMapper(graph, Options().mapper, Options().bundle_adjust)
-    mapper.R[:], mapper.t[:] = R_true, t_true
-    mapper.registered[:] = True
-    mapper.registered[image] = False
-    assert mapper.confirmed_by_two_view(image, R_true[image], t_true[image])
-    pitched = angle_axis_to_rotmat(np.radians([3.0, 0.0, 0.0]))
-    assert not mapper.confirmed_by_two_view(image, pitched @ R_true[image], t_true[image])
+    pitched = angle_axis_to_rotmat(np.radians([3.0, 0.0, 0.0])) @ R_true[image]
 
+    def confirmed(graph, R: np.ndarray) -> bool:
+        """With every other image registered at its true pose."""
+        mapper = IncrementalMapper(graph, Options().mapper, Options().bundle_adjust)
+        mapper.R[:], mapper.t[:] = R_true, t_true
+        mapper.registered[:] = True
+        mapper.registered[image] = False
+        return mapper.confirmed_by_two_view(image, R, t_true[image])
+
+    assert confirmed(graph, R_true[image])
+    assert not confirmed(graph, pitched)
     # The pairs' own rotations 10 deg off: the true pose still explains their matches.
     off = angle_axis_to_rotmat(np.radians([0.0, 10.0, 0.0]))
     poor = copy.copy(graph)
     poor.pairs = [replace(p, R=off @ p.R) if image in p.images else p for p in graph.pairs]
-    mapper = IncrementalMapper(poor, Options().mapper, Options().bundle_adjust)
-    mapper.R[:], mapper.t[:] = R_true, t_true
-    mapper.registered[:] = True
-    mapper.registered[image] = False
-    assert mapper.confirmed_by_two_view(image, R_true[image], t_true[image])
-    assert not mapper.confirmed_by_two_view(image, pitched @ R_true[image], t_true[image])
+    assert confirmed(poor, R_true[image])
+    assert not confirmed(poor, pitched)

@@ -751,7 +751,7 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
     for iteration in range(1, options.max_iterations + 1):
         trial = _trial_step(state, lin, lay, radius, options)
         if trial is not None:
-            candidate, candidate_cost, model_change, step_norm, intrinsics_shift = trial
+            candidate, candidate_cost, model_change, step_norm, delta_cams = trial
             cost_change = lin.cost - candidate_cost
             converged = None
             if step_norm <= options.parameter_tolerance * (state.norm(lay)
@@ -760,7 +760,7 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
             elif abs(cost_change) <= options.function_tolerance * lin.cost:
                 converged = "function tolerance"
             elif abs(cost_change) <= options.settled_function_tolerance * lin.cost \
-                    and intrinsics_shift <= options.settled_intrinsics_px:
+                    and _intrinsics_shift(lin, lay, delta_cams) <= options.settled_intrinsics_px:
                 converged = "function tolerance, intrinsics settled"
             if converged:
                 # Ceres stops at the current point; a step that lowers the cost is kept.
@@ -785,10 +785,10 @@ def _levenberg_marquardt(state: _State, lay: _Layout, options: BAOptions
 
 
 def _trial_step(state: _State, lin: _Linearization, lay: _Layout, radius: float,
-                options: BAOptions) -> tuple[_State, float, float, float, float] | None:
+                options: BAOptions) -> tuple[_State, float, float, float, np.ndarray] | None:
     """The damped step at this trust radius: the state it leads to, that state's cost, the
-    decrease the linear model predicts, the step's norm and the largest shift (px, to first
-    order) its intrinsics make to a projection; None for an unusable step."""
+    decrease the linear model predicts, the step's norm and its camera part; None for an
+    unusable step."""
     try:
         delta_cams, delta_points = _solve(lin, lay, 1.0 / radius)
         model_change = _model_cost_change(lin, lay, delta_cams, delta_points)
@@ -799,9 +799,7 @@ def _trial_step(state: _State, lin: _Linearization, lay: _Layout, radius: float,
     if not (np.isfinite(candidate_cost) and model_change > 0.0):
         return None
     step_norm = np.sqrt(np.sum(delta_cams**2) + np.sum(delta_points[:, :-1] ** 2))
-    return (candidate, candidate_cost, model_change, step_norm,
-            _intrinsics_shift(lin, lay, delta_cams) if options.settled_function_tolerance
-            else np.inf)
+    return candidate, candidate_cost, model_change, step_norm, delta_cams
 
 
 def _intrinsics_shift(lin: _Linearization, lay: _Layout, delta_cams: np.ndarray) -> float:
