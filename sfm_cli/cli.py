@@ -380,10 +380,10 @@ def _info(ws: Workspace, model: Path | None, **_: Any) -> None:
 
 
 def _export(ws: Workspace, model: Path | None, format: str, output: Path,
-            images: Path | None, **_: Any) -> None:
+            images: Path | None, fps: float | None, **_: Any) -> None:
     from .commands import export
 
-    export.run(ws, model, format, output, images)
+    export.run(ws, model, format, output, images, fps)
     console.print(f"wrote {output}")
 
 
@@ -443,9 +443,14 @@ _command("export", _export,
          [_MODEL, _option("format", str, ..., "--format", help=", ".join(EXPORT_FORMATS)),
           _option("output", Path, ..., "-o", "--output", help="path to write"),
           _path_param("images", "nerfstudio: the image folder to copy from (default: the one "
-                                "`sfm detect` recorded)")],
+                                "`sfm detect` recorded)"),
+          _option("fps", float | None, None, "--fps",
+                  help="tum: the times are the frame numbers of the names over this rate "
+                       "(default: the video's for `sfm run VIDEO`, else numeric names, else "
+                       "the rank)")],
          "Convert the final model: COLMAP text or binary, PLY points, nerfstudio's "
-         "transforms.json, Bundler, NVM, or a COLMAP database.db of the features and matches.")
+         "transforms.json, Bundler, NVM, a COLMAP database.db of the features and matches, "
+         "or the camera trajectory (TUM or KITTI poses, for evo).")
 
 
 # --- into the tools people use next -----------------------------------------------------------
@@ -567,7 +572,7 @@ _command("compare", _compare,
 _command("evaluate", _evaluate,
          [_path_param("gt", "ground truth: a file or folder", required=True),
           _option("gt_format", str, "auto", "--gt-format",
-                  help="auto, colmap, strecha, middlebury, bundler or kitti"),
+                  help="auto, colmap, strecha, middlebury, bundler, kitti or tum"),
           _path_param("model", "model folder to evaluate (default WS/sparse/0), e.g. "
                                "WS/reference/sparse/0"),
           _path_param("output", "JSON file to write (default WS/evaluation.json)"), _JSON],

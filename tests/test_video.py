@@ -21,7 +21,7 @@ from synthetic_video import (
     write_video,
 )
 
-from sfm_cli.commands import doctor
+from sfm_cli.commands import doctor, export
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.metrics import trajectory_error
 from sfm_cli.features.frames import blur_scores, frame_indices
@@ -30,6 +30,7 @@ from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import read_features
 from sfm_cli.io.matches import read_matches
+from sfm_cli.io.trajectory import read_tum
 from sfm_cli.options import Options, TrackOptions
 from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.stages import frames, pipeline, track
@@ -277,6 +278,9 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     assert len(ws.read_report("track")["keyframes"]) >= 2
     assert report["counts"]["registered"] == 12
     assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
+    # the trajectory's times are the frames' times in the video (10 frames a second)
+    export.run(ws, None, "tum", tmp_path / "traj.txt")
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 10.0)
 
 
 def test_a_lossless_video_gives_the_model_of_its_frames(tmp_path, sequence):

@@ -2,4 +2,5 @@
 
 # `sfm export --format`: the formats, named here so that the CLI lists them without loading
 # the writers.
-EXPORT_FORMATS = ("colmap-text", "colmap-bin", "ply", "nerfstudio", "bundler", "nvm", "colmap-db")
+EXPORT_FORMATS = ("colmap-text", "colmap-bin", "ply", "nerfstudio", "bundler", "nvm", "colmap-db",
+                  "tum", "kitti")

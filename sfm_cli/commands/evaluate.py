@@ -1,6 +1,6 @@
 """Accuracy of a model against ground truth: ``sfm evaluate``.
 
-    sfm evaluate -w WS --gt PATH [--gt-format auto|colmap|strecha|middlebury|bundler]
+    sfm evaluate -w WS --gt PATH [--gt-format auto|colmap|strecha|middlebury|bundler|kitti|tum]
                  [--model PATH] [--output FILE] [--json]
 
     result = run(ws, Path("data/gt"), "auto")          # WS/sparse/0 by default
@@ -15,11 +15,14 @@ relative-pose AUC at 1, 3, 5 and 10 degrees (unregistered images count as failur
 code. Writes ``WS/evaluation.json``
 (or ``--output``; non-finite numbers as null). A ground truth that names images the workspace
 does not have (not in ``features.h5``, or not in the model when there is none) is an error.
+A TUM trajectory names no image: each image of the workspace takes the pose nearest its time
+(``image_times``) within 0.02 s, as TUM's associate.py pairs them.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +34,7 @@ from ..evaluation.metrics import AUC_THRESHOLDS, evaluate_poses
 from ..evaluation.readers import GT_FORMATS, detect_gt_format, read_gt
 from ..io.colmap_model import read_model
 from ..io.files import write_json
+from ..io.trajectory import frame_times
 from ..workspace import Workspace
 
 FORMATS = ("auto", *GT_FORMATS)
@@ -50,16 +54,12 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     if not model_path.is_dir():
         hint = "" if model is not None else f": run `sfm run IMAGES -w {ws.root}` first"
         raise SfmError(f"{model_path} does not exist{hint}")
-    truth = read_gt(gt, fmt)
     rec = read_model(model_path)
     est = {im.name: (im.R, im.t) for im in rec.images.values()}
-    if ws.features_path.exists():
-        from ..io.features import read_image_names
-
-        known, where = set(read_image_names(ws.features_path)), ws.features_path
-        known |= _tracked_frames(ws)
-    else:
-        known, where = set(est), model_path
+    times = image_times(ws, model_names=est)[0] if fmt == "tum" else None
+    truth = read_gt(gt, fmt, times)
+    known = set(workspace_images(ws, est))
+    where = ws.features_path if ws.features_path.exists() else model_path
     missing = sorted(set(truth) - known)
     if missing:
         raise SfmError(f"the ground truth {gt} names {len(missing)} image(s) that are not in "
@@ -72,6 +72,44 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     result["output"] = str(Path(output) if output is not None else ws.evaluation_path)
     write_json(Path(result["output"]), result)
     return result
+
+
+def workspace_images(ws: Workspace, model_names: Iterable[str] = ()) -> list[str]:
+    """The images of the workspace, sorted: those of features.h5 and the frames `sfm track`
+    read (keyframes or not); where there is no features.h5, ``model_names``."""
+    if not ws.features_path.exists():
+        return sorted(model_names)
+    from ..io.features import read_image_names
+
+    return sorted(set(read_image_names(ws.features_path)) | _tracked_frames(ws))
+
+
+def image_times(ws: Workspace, fps: float | None = None, model_names: Iterable[str] = ()
+                ) -> tuple[dict[str, float], str]:
+    """Per image of the workspace (``workspace_images``), its time in seconds, and the rule
+    (``io.trajectory.frame_times``): the frame number over ``fps``, by default the video's
+    frame rate when the workspace's images are the frames `sfm run VIDEO` wrote."""
+    names = workspace_images(ws, model_names)
+    if fps is None:
+        fps = _video_fps(ws)
+    times, rule = frame_times(names, fps)
+    return dict(zip(names, times.tolist())), rule if fps is None else f"{rule} ({fps:g})"
+
+
+def _video_fps(ws: Workspace) -> float | None:
+    """The frame rate of the video whose frames `sfm detect` or `sfm track` read (those
+    `sfm run VIDEO` wrote into ``ws.frames_dir``), else None."""
+    if not ws.frames_dir.is_dir():
+        return None
+    try:
+        folders = [(ws.read_report(s) or {}).get("images_dir") for s in ("track", "detect")]
+        video = (ws.read_report("frames") or {}).get("video_info", {})
+    except SfmError:
+        return None
+    frames_dir = ws.frames_dir.resolve()
+    if not any(f and Path(f).resolve() == frames_dir for f in folders):
+        return None
+    return video.get("fps") or None
 
 
 def _tracked_frames(ws: Workspace) -> set[str]:

@@ -6,10 +6,17 @@
     run(ws, None, "bundler", Path("bundle"))         # bundle/bundle.out, bundle/list.txt
     run(ws, None, "nvm", Path("model.nvm"))
     run(ws, None, "colmap-db", Path("database.db"))  # features.h5 + matches.h5 for COLMAP
+    run(ws, None, "tum", Path("traj.txt"), fps=10)  # camera poses, for evo and the TUM tools
+    run(ws, None, "kitti", Path("poses.txt"))        # KITTI odometry poses
+
+The trajectories (``tum``, ``kitti``, :mod:`sfm_cli.io.trajectory`) hold the registered images
+in name order, which for frames is time order; KITTI's lines have no time, so a frame that is
+not in the model is left out with a warning.
 """
 
 from __future__ import annotations
 
+import logging
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,13 +34,19 @@ from ..io.files import atomic_path, write_json
 from ..io.matches import MatchFile
 from ..io.nerfstudio import IMAGES_FOLDER, PLY_NAME, points_in_nerfstudio_world, transforms
 from ..io.ply import write_ply
+from ..io.trajectory import write_kitti, write_tum
+from ..scene.reconstruction import Reconstruction
 from ..workspace import Workspace
 from . import EXPORT_FORMATS
+from .evaluate import image_times, workspace_images
+
+log = logging.getLogger(__name__)
 
 
 def run(ws: Workspace, model: Path | None, format: str, output: Path,
-        images: Path | None = None) -> None:
-    """Write the model (the final one unless ``model``) at ``output`` in ``format``."""
+        images: Path | None = None, fps: float | None = None) -> None:
+    """Write the model (the final one unless ``model``) at ``output`` in ``format``; ``fps``:
+    the frame rate that the ``tum`` times are computed with (see ``image_times``)."""
     output = Path(output)
     if format not in EXPORT_FORMATS:
         raise SfmError(f"unknown format {format!r}: {', '.join(EXPORT_FORMATS)}")
@@ -59,8 +72,31 @@ def run(ws: Workspace, model: Path | None, format: str, output: Path,
         write_json(output / "transforms.json", data)
     elif format == "bundler":
         write_bundler(rec, output / "bundle.out", output / "list.txt")
-    else:
+    elif format == "nvm":
         write_nvm(rec, output)
+    else:
+        export_trajectory(ws, rec, format, output, fps)
+
+
+def export_trajectory(ws: Workspace, rec: Reconstruction, format: str, output: Path,
+                      fps: float | None = None) -> None:
+    """The registered images' poses as a ``tum`` or ``kitti`` trajectory, in name order."""
+    posed = sorted(rec.images.values(), key=lambda im: im.name)
+    if not posed:
+        raise SfmError(f"{output}: the model has no registered image to write")
+    names = [im.name for im in posed]
+    R, t = np.array([im.R for im in posed]), np.array([im.t for im in posed])
+    if format == "tum":
+        times, rule = image_times(ws, fps, names)
+        write_tum(output, np.array([times[n] for n in names]), R, t)
+        log.info("%s: times from %s", output, rule)
+        return
+    missing = sorted(set(workspace_images(ws, names)) - set(names))
+    if missing:
+        log.warning("%s: %d image(s) are not in the model and have no line (KITTI's lines "
+                    "have no name): %s%s", output, len(missing), ", ".join(missing[:5]),
+                    " ..." if len(missing) > 5 else "")
+    write_kitti(output, R, t)
 
 
 # --- colmap-db ---------------------------------------------------------------------------------

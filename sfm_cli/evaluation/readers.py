@@ -6,7 +6,8 @@ detection.
 
 Poses are world-to-camera (``x_cam = R @ X + t``), as everywhere in the package. Formats:
 ``colmap`` (model folder), ``strecha`` (``gt/*.camera``), ``middlebury`` (``*_par.txt``),
-``bundler`` (``bundle.out``), ``kitti`` (odometry ``poses.txt`` with ``calib.txt``). Pure
+``bundler`` (``bundle.out``), ``kitti`` (odometry ``poses.txt`` with ``calib.txt``), ``tum``
+(``timestamp tx ty tz qx qy qz qw`` lines, associated with the images by their times). Pure
 numpy (pillow only to read the image sizes a Bundler file does not hold).
 """
 
@@ -22,22 +23,29 @@ from ..io.colmap_model import read_model
 
 GtPose = tuple[np.ndarray, np.ndarray, np.ndarray]  # (K 3x3, R, t)
 
-GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler", "kitti")
+GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler", "kitti", "tum")
+TUM_MAX_TIME_DIFFERENCE = 0.02  # s: TUM's associate.py default
 
 
-def read_gt(path: Path | str, fmt: str = "auto") -> dict[str, GtPose]:
-    """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses)."""
+def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] | None = None
+            ) -> dict[str, GtPose]:
+    """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses);
+    ``image_times`` (seconds per image name) is what a ``tum`` file is associated with."""
     path = Path(path)
     if fmt == "auto":
         fmt = detect_gt_format(path)
     readers = {"colmap": read_colmap_gt, "strecha": read_strecha_gt,
                "middlebury": read_middlebury_gt, "bundler": read_bundler_gt,
                "kitti": read_kitti_gt}
-    if fmt not in readers:
+    if fmt not in (*readers, "tum"):
         raise SfmError(f"unknown ground-truth format {fmt!r}: use one of {', '.join(GT_FORMATS)}"
                        " or auto")
     if not path.exists():
         raise SfmError(f"ground truth {path} does not exist")
+    if fmt == "tum":
+        if image_times is None:
+            raise SfmError(f"ground truth {path}: a TUM trajectory needs the images' times")
+        return read_tum_gt(path, image_times)
     return readers[fmt](path)
 
 
@@ -51,6 +59,8 @@ def detect_gt_format(path: Path) -> str:
             return "bundler"
         if path.name == "poses.txt" and (path.parent / "calib.txt").is_file():
             return "kitti"
+        if path.name == "groundtruth.txt" or path.suffix == ".tum":  # TUM RGB-D's name
+            return "tum"
     elif path.is_dir():
         names = {p.name for p in path.iterdir()}
         if {"images.txt", "cameras.txt"} <= names or {"images.bin", "cameras.bin"} <= names:
@@ -179,6 +189,27 @@ def read_kitti_gt(path: Path) -> dict[str, GtPose]:
         R = pose[:, :3].T
         out[f.name] = (K.copy(), R, -R @ pose[:, 3])
     return out
+
+
+def read_tum_gt(path: Path, image_times: dict[str, float],
+                max_difference: float = TUM_MAX_TIME_DIFFERENCE) -> dict[str, GtPose]:
+    """A TUM trajectory: each image takes the pose nearest its time within
+    ``max_difference`` s (one pose per image); images without one are not in the ground
+    truth. K is unknown (NaN). An error when no image finds a pose."""
+    from ..io.trajectory import associate, read_tum
+
+    times, R, t = read_tum(path)
+    names = list(image_times)
+    image_t = np.array([image_times[n] for n in names], np.float64)
+    match = associate(image_t, times, max_difference)
+    if not (match >= 0).any():
+        span = (f"{image_t.min():.3f}-{image_t.max():.3f} s" if len(image_t)
+                else "no images")
+        raise SfmError(f"{path}: no pose within {max_difference} s of an image's time (the "
+                       f"poses' {times.min():.3f}-{times.max():.3f} s, the images' {span}): "
+                       "the images' times come from their names or `--fps`")
+    K = np.full((3, 3), np.nan)
+    return {n: (K, R[m], t[m]) for n, m in zip(names, match) if m >= 0}
 
 
 def read_colmap_gt(path: Path) -> dict[str, GtPose]:
