@@ -3,6 +3,8 @@ and `sfm evaluate --gt-format tum` with its association of images and poses by t
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from conftest import SAMPLE, sfm
@@ -74,6 +76,26 @@ def test_kitti_poses_read_back_by_the_kitti_reader(tmp_path):
         np.testing.assert_allclose(gt[name][2], t[k], atol=1e-6)
 
 
+def test_kitti_poses_alone_are_named_by_the_workspaces_frames(tmp_path):
+    """KITTI's own layout (poses/00.txt, the images elsewhere): line k is frame k where the
+    names are frame numbers, else the k-th name when the counts agree."""
+    R, t = random_poses(50, seed=3)
+    (tmp_path / "poses").mkdir()
+    write_kitti(tmp_path / "poses" / "00.txt", R, t)
+    subset = [f"{k:06d}.png" for k in range(10, 20)]
+    gt = read_kitti_gt(tmp_path / "poses" / "00.txt", subset)
+    assert sorted(gt) == subset and np.isnan(gt[subset[0]][0]).all()  # no calib.txt: no K
+    for k, name in zip(range(10, 20), subset):
+        np.testing.assert_allclose(gt[name][1], R[k], atol=1e-8)
+    named = [f"frame_{k:02d}.jpg" for k in range(50)]
+    gt = read_kitti_gt(tmp_path / "poses" / "00.txt", named)
+    np.testing.assert_allclose(gt["frame_07.jpg"][2], t[7], atol=1e-6)
+    with pytest.raises(SfmError, match="50 poses for the 49 images"):
+        read_kitti_gt(tmp_path / "poses" / "00.txt", named[:49])
+    with pytest.raises(SfmError, match="frames cannot be named"):
+        read_kitti_gt(tmp_path / "poses" / "00.txt")
+
+
 def test_a_bad_tum_line_names_the_file_and_the_line(tmp_path):
     path = tmp_path / "groundtruth.txt"
     path.write_text("# timestamp tx ty tz qx qy qz qw\n1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n")
@@ -106,6 +128,12 @@ def test_export_tum_and_kitti_hold_the_models_poses(sample_ws, tmp_path):
     for row, im in zip(rows, posed):
         np.testing.assert_allclose(row[:, :3], im.R.T, atol=1e-8)
         np.testing.assert_allclose(row[:, 3], -im.R.T @ im.t, atol=1e-6)
+    # the KITTI file as the ground truth again: its lines named by the workspace's images
+    sfm("evaluate", "-w", sample_ws, "--gt", tmp_path / "poses.txt", "--gt-format", "kitti",
+        "--output", tmp_path / "self.json", "-q", code=0)
+    self_eval = json.loads((tmp_path / "self.json").read_text())
+    assert self_eval["num_registered"] == len(posed)
+    assert self_eval["rotation_error_deg"]["max"] < 1e-5 and self_eval["auc"]["1"] > 99.9
     proc = sfm("export", "-w", sample_ws, "--format", "tum", "--fps", "10",
                "-o", tmp_path / "bad.txt", code=1)
     assert "frame numbers" in proc.stderr and not (tmp_path / "bad.txt").exists()
@@ -123,8 +151,6 @@ def test_evaluate_against_a_tum_trajectory_as_against_the_same_poses_named(sampl
         "--output", tmp_path / "tum.json", "-q", code=0)
     sfm("evaluate", "-w", sample_ws, "--gt", SAMPLE / "gt", "--output", tmp_path / "named.json",
         "-q", code=0)
-    import json
-
     tum, named = (json.loads((tmp_path / f).read_text()) for f in ("tum.json", "named.json"))
     assert tum["gt_format"] == "tum" and tum["num_gt"] == named["num_gt"] == len(names)
     assert tum["auc"] == pytest.approx(named["auc"])

@@ -16,7 +16,9 @@ code. Writes ``WS/evaluation.json``
 (or ``--output``; non-finite numbers as null). A ground truth that names images the workspace
 does not have (not in ``features.h5``, or not in the model when there is none) is an error.
 A TUM trajectory names no image: each image of the workspace takes the pose nearest its time
-(``image_times``) within 0.02 s, as TUM's associate.py pairs them.
+(``image_times``) within 0.02 s, as TUM's associate.py pairs them. A KITTI poses file with no
+images beside it (KITTI's own ``poses/00.txt``) is named by the workspace's images: line k is
+frame k where the names are frame numbers (``readers.kitti_lines``).
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
         raise SfmError(f"{model_path} does not exist{hint}")
     rec = read_model(model_path)
     est = {im.name: (im.R, im.t) for im in rec.images.values()}
+    names = workspace_images(ws, est)
     times = image_times(ws, model_names=est)[0] if fmt == "tum" else None
-    truth = read_gt(gt, fmt, times)
-    known = set(workspace_images(ws, est))
+    truth = read_gt(gt, fmt, times, names)
+    known = set(names)
     where = ws.features_path if ws.features_path.exists() else model_path
     missing = sorted(set(truth) - known)
     if missing:

@@ -27,10 +27,12 @@ GT_FORMATS = ("colmap", "strecha", "middlebury", "bundler", "kitti", "tum")
 TUM_MAX_TIME_DIFFERENCE = 0.02  # s: TUM's associate.py default
 
 
-def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] | None = None
-            ) -> dict[str, GtPose]:
-    """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses);
-    ``image_times`` (seconds per image name) is what a ``tum`` file is associated with."""
+def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] | None = None,
+            frame_names: list[str] | None = None) -> dict[str, GtPose]:
+    """Read ground-truth cameras as ``{image name: (K, R, t)}`` (world-to-camera poses).
+    The workspace's images: ``image_times`` (seconds per name) are what a ``tum`` file is
+    associated with; ``frame_names`` name the lines of a ``kitti`` file with no images
+    beside it."""
     path = Path(path)
     if fmt == "auto":
         fmt = detect_gt_format(path)
@@ -46,6 +48,8 @@ def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] |
         if image_times is None:
             raise SfmError(f"ground truth {path}: a TUM trajectory needs the images' times")
         return read_tum_gt(path, image_times)
+    if fmt == "kitti":
+        return read_kitti_gt(path, frame_names)
     return readers[fmt](path)
 
 
@@ -163,32 +167,57 @@ def read_bundler_gt(path: Path) -> dict[str, GtPose]:
     return out
 
 
-def read_kitti_gt(path: Path) -> dict[str, GtPose]:
-    """KITTI odometry: ``poses.txt`` (per frame the row-major 3x4 camera-to-world ``[R_wc | C]``)
-    in the order of the sorted images of ``images/`` beside it (or ``image_0/``), K from the
-    first (``P0``) line of ``calib.txt``, with or without its ``P0:`` label."""
+def read_kitti_gt(path: Path, frame_names: list[str] | None = None) -> dict[str, GtPose]:
+    """KITTI odometry poses (per frame the row-major 3x4 camera-to-world ``[R_wc | C]``): the
+    ``poses.txt`` of a folder with ``images/`` (or ``image_0/``) and ``calib.txt``, the frames
+    named by its sorted images and K from ``calib.txt``'s first (``P0``) line, with or without
+    its ``P0:`` label; or, with no images beside it, any such file (KITTI's own
+    ``poses/00.txt``) with the names of ``frame_names`` (the workspace's images, see
+    ``kitti_lines``), K from a ``calib.txt`` beside it or else NaN."""
     poses = path / "poses.txt" if path.is_dir() else path
     folder = poses.parent
-    calib = folder / "calib.txt"
-    lines = [ln.split(":")[-1].split() for ln in calib.read_text().splitlines()
-             if ln.strip()] if calib.is_file() else []
-    if not lines or len(lines[0]) != 12:
-        raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
-    K = np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
-    img_dir = next((folder / d for d in ("images", "image_0") if (folder / d).is_dir()), None)
-    if img_dir is None:
-        raise SfmError(f"no images/ or image_0/ beside {poses}: frames cannot be named")
-    files = _sorted_images(img_dir)
     rows = _rows(poses.read_text())
-    if len(rows) != len(files) or any(len(r) != 12 for r in rows):
-        raise SfmError(f"{poses} has {len(rows)} lines of 12 numbers expected for the "
-                       f"{len(files)} images of {img_dir}")
+    bad = next((k for k, r in enumerate(rows) if len(r) != 12), None)
+    if bad is not None:
+        raise SfmError(f"{poses}: pose {bad + 1} has {len(rows[bad])} numbers, not 12")
+    img_dir = next((folder / d for d in ("images", "image_0") if (folder / d).is_dir()), None)
+    calib = folder / "calib.txt"
+    if img_dir is not None:
+        names = [f.name for f in _sorted_images(img_dir)]
+        if len(rows) != len(names):
+            raise SfmError(f"{poses} has {len(rows)} poses for the {len(names)} images of "
+                           f"{img_dir}")
+        line_of = {name: k for k, name in enumerate(names)}
+    elif frame_names is not None:
+        line_of = kitti_lines(frame_names, len(rows), poses)
+    else:
+        raise SfmError(f"no images/ or image_0/ beside {poses}: frames cannot be named")
+    K = np.full((3, 3), np.nan)
+    if calib.is_file() or img_dir is not None:
+        lines = [ln.split(":")[-1].split() for ln in calib.read_text().splitlines()
+                 if ln.strip()] if calib.is_file() else []
+        if not lines or len(lines[0]) != 12:
+            raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
+        K = np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
     out = {}
-    for f, row in zip(files, rows):
-        pose = np.array(row).reshape(3, 4)
+    for name, line in line_of.items():
+        pose = np.array(rows[line]).reshape(3, 4)
         R = pose[:, :3].T
-        out[f.name] = (K.copy(), R, -R @ pose[:, 3])
+        out[name] = (K.copy(), R, -R @ pose[:, 3])
     return out
+
+
+def kitti_lines(names: list[str], num_lines: int, poses: Path) -> dict[str, int]:
+    """The line of a KITTI poses file that each image name takes: the frame number it holds
+    (KITTI's ``000042.png`` is line 42) where every name is one within the file, else its
+    rank in name order when there are as many names as lines."""
+    stems = [Path(n).stem for n in names]
+    if names and all(s.isdigit() and int(s) < num_lines for s in stems):
+        return {n: int(s) for n, s in zip(names, stems)}
+    if len(names) != num_lines:
+        raise SfmError(f"{poses} has {num_lines} poses for the {len(names)} images of "
+                       "the workspace, whose names are not its frame numbers")
+    return {n: k for k, n in enumerate(sorted(names))}
 
 
 def read_tum_gt(path: Path, image_times: dict[str, float],
