@@ -36,10 +36,7 @@ def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] |
     path = Path(path)
     if fmt == "auto":
         fmt = detect_gt_format(path)
-    readers = {"colmap": read_colmap_gt, "strecha": read_strecha_gt,
-               "middlebury": read_middlebury_gt, "bundler": read_bundler_gt,
-               "kitti": read_kitti_gt}
-    if fmt not in (*readers, "tum"):
+    if fmt not in GT_FORMATS:
         raise SfmError(f"unknown ground-truth format {fmt!r}: use one of {', '.join(GT_FORMATS)}"
                        " or auto")
     if not path.exists():
@@ -50,6 +47,8 @@ def read_gt(path: Path | str, fmt: str = "auto", image_times: dict[str, float] |
         return read_tum_gt(path, image_times)
     if fmt == "kitti":
         return read_kitti_gt(path, frame_names)
+    readers = {"colmap": read_colmap_gt, "strecha": read_strecha_gt,
+               "middlebury": read_middlebury_gt, "bundler": read_bundler_gt}
     return readers[fmt](path)
 
 
@@ -192,19 +191,23 @@ def read_kitti_gt(path: Path, frame_names: list[str] | None = None) -> dict[str,
         line_of = kitti_lines(frame_names, len(rows), poses)
     else:
         raise SfmError(f"no images/ or image_0/ beside {poses}: frames cannot be named")
-    K = np.full((3, 3), np.nan)
-    if calib.is_file() or img_dir is not None:
-        lines = [ln.split(":")[-1].split() for ln in calib.read_text().splitlines()
-                 if ln.strip()] if calib.is_file() else []
-        if not lines or len(lines[0]) != 12:
-            raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
-        K = np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
+    # the dataset's layout holds its calibration; a poses file alone may have none
+    K = _kitti_K(calib) if calib.is_file() or img_dir is not None else np.full((3, 3), np.nan)
     out = {}
     for name, line in line_of.items():
         pose = np.array(rows[line]).reshape(3, 4)
         R = pose[:, :3].T
         out[name] = (K.copy(), R, -R @ pose[:, 3])
     return out
+
+
+def _kitti_K(calib: Path) -> np.ndarray:
+    """K of the first (``P0``) line of a KITTI ``calib.txt``, with or without its label."""
+    lines = [ln.split(":")[-1].split() for ln in calib.read_text().splitlines()
+             if ln.strip()] if calib.is_file() else []
+    if not lines or len(lines[0]) != 12:
+        raise SfmError(f"{calib} has no P0 line of 12 numbers: the camera's K is unknown")
+    return np.array(lines[0], dtype=np.float64).reshape(3, 4)[:, :3]
 
 
 def kitti_lines(names: list[str], num_lines: int, poses: Path) -> dict[str, int]:

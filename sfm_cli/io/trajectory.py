@@ -27,14 +27,15 @@ from ..errors import SfmError
 from ..geometry.rotation import quaternion_to_rotmat, rotmat_to_quaternion
 from .files import atomic_path
 
-TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
+TUM_HEADER = "timestamp tx ty tz qx qy qz qw"
 
 
 def _number(name: str) -> float | None:
     try:
-        return float(PurePath(name).stem)
+        value = float(PurePath(name).stem)
     except ValueError:
         return None
+    return value if np.isfinite(value) else None  # "nan.png" names no time
 
 
 def frame_times(names: list[str], fps: float | None = None) -> tuple[np.ndarray, str]:
@@ -66,7 +67,7 @@ def write_tum(path: Path, times: np.ndarray, R: np.ndarray, t: np.ndarray) -> No
     q = rotmat_to_quaternion(R_wc)  # w x y z
     rows = np.column_stack([times, C, q[:, 1:], q[:, :1]])
     with atomic_path(Path(path)) as tmp:
-        np.savetxt(tmp, rows, fmt="%.9f", header=TUM_HEADER[2:], comments="# ")
+        np.savetxt(tmp, rows, fmt="%.9f", header=TUM_HEADER, comments="# ")
 
 
 def write_kitti(path: Path, R: np.ndarray, t: np.ndarray) -> None:
@@ -95,11 +96,11 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         except ValueError:
             values = []
         if len(values) != 8 or not np.all(np.isfinite(values)):
-            raise SfmError(f"{path}, line {number}: expected 8 numbers (timestamp tx ty tz "
-                           f"qx qy qz qw), got {line.strip()!r}")
+            raise SfmError(f"{path}, line {number}: expected 8 numbers ({TUM_HEADER}), "
+                           f"got {line.strip()!r}")
         rows.append(values)
     if not rows:
-        raise SfmError(f"{path}: no poses (lines of timestamp tx ty tz qx qy qz qw)")
+        raise SfmError(f"{path}: no poses (lines of {TUM_HEADER})")
     v = np.array(rows)
     R_wc = quaternion_to_rotmat(np.column_stack([v[:, 7], v[:, 4:7]]))
     R = np.swapaxes(R_wc, 1, 2)
