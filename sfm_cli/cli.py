@@ -446,8 +446,8 @@ _command("export", _export,
                                 "`sfm detect` recorded)"),
           _option("fps", float | None, None, "--fps",
                   help="tum: the times are the frame numbers of the names over this rate "
-                       "(default: the video's for `sfm run VIDEO`, else numeric names, else "
-                       "the rank)")],
+                       "(default: the video's presentation times for `sfm run VIDEO`, else "
+                       "numeric names, else the rank)")],
          "Convert the final model: COLMAP text or binary, PLY points, nerfstudio's "
          "transforms.json, Bundler, NVM, a COLMAP database.db of the features and matches, "
          "or the camera trajectory (TUM or KITTI poses, for evo).")

@@ -278,9 +278,21 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     assert len(ws.read_report("track")["keyframes"]) >= 2
     assert report["counts"]["registered"] == 12
     assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
-    # the trajectory's times are the frames' times in the video (10 frames a second)
+    # the trajectory's times are the frames' presentation times in the video (10 a second),
+    # or their numbers over a rate given
+    times = ws.read_report("frames")["times"]
+    np.testing.assert_allclose([times[f"{k:06d}.png"] for k in range(12)], np.arange(12) / 10)
     export.run(ws, None, "tum", tmp_path / "traj.txt")
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 10.0)
+    export.run(ws, None, "tum", tmp_path / "traj.txt", fps=4.0)
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 4.0)
+    # a variable frame rate: the recorded times, not the index over the nominal rate
+    report = ws.read_report("frames")
+    irregular = np.cumsum(np.r_[0.0, np.tile([0.05, 0.15], 6)[:11]])
+    report["times"] = {f"{k:06d}.png": float(v) for k, v in enumerate(irregular)}
+    ws.write_report("frames", report)
+    export.run(ws, None, "tum", tmp_path / "traj.txt")
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], irregular)
 
 
 def test_a_lossless_video_gives_the_model_of_its_frames(tmp_path, sequence):

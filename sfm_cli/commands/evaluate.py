@@ -89,30 +89,32 @@ def workspace_images(ws: Workspace, model_names: Iterable[str] = ()) -> list[str
 
 def image_times(ws: Workspace, fps: float | None = None, model_names: Iterable[str] = ()
                 ) -> tuple[dict[str, float], str]:
-    """Per image of the workspace (``workspace_images``), its time in seconds, and the rule
-    (``io.trajectory.frame_times``): the frame number over ``fps``, by default the video's
-    frame rate when the workspace's images are the frames `sfm run VIDEO` wrote."""
+    """Per image of the workspace (``workspace_images``), its time in seconds, and the rule:
+    when the images are the frames `sfm run VIDEO` wrote, the video's presentation times
+    (``reports/frames.json``); else, or with ``fps``, ``io.trajectory.frame_times``."""
     names = workspace_images(ws, model_names)
+    video = _video_frames(ws)
+    recorded = video.get("times") or {}
+    if fps is None and names and all(n in recorded for n in names):
+        return {n: float(recorded[n]) for n in names}, "the video's presentation times"
     if fps is None:
-        fps = _video_fps(ws)
+        fps = video.get("video_info", {}).get("fps") or None
     times, rule = frame_times(names, fps)
     return dict(zip(names, times.tolist())), rule if fps is None else f"{rule} ({fps:g})"
 
 
-def _video_fps(ws: Workspace) -> float | None:
-    """The frame rate of the video whose frames `sfm detect` or `sfm track` read (those
-    `sfm run VIDEO` wrote into ``ws.frames_dir``), else None."""
+def _video_frames(ws: Workspace) -> dict[str, Any]:
+    """The frames report of the video whose frames `sfm detect` or `sfm track` read (those
+    `sfm run VIDEO` wrote into ``ws.frames_dir``), else {}."""
     if not ws.frames_dir.is_dir():
-        return None
+        return {}
     try:
         folders = [(ws.read_report(s) or {}).get("images_dir") for s in ("track", "detect")]
-        video = (ws.read_report("frames") or {}).get("video_info", {})
+        report = ws.read_report("frames") or {}
     except SfmError:
-        return None
+        return {}
     frames_dir = ws.frames_dir.resolve()
-    if not any(f and Path(f).resolve() == frames_dir for f in folders):
-        return None
-    return video.get("fps") or None
+    return report if any(f and Path(f).resolve() == frames_dir for f in folders) else {}
 
 
 def _tracked_frames(ws: Workspace) -> set[str]:

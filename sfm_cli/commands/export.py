@@ -6,7 +6,7 @@
     run(ws, None, "bundler", Path("bundle"))         # bundle/bundle.out, bundle/list.txt
     run(ws, None, "nvm", Path("model.nvm"))
     run(ws, None, "colmap-db", Path("database.db"))  # features.h5 + matches.h5 for COLMAP
-    run(ws, None, "tum", Path("traj.txt"), fps=10)  # camera poses, for evo and the TUM tools
+    run(ws, None, "tum", Path("traj.txt"))          # camera poses, for evo and the TUM tools
     run(ws, None, "kitti", Path("poses.txt"))        # KITTI odometry poses
 
 The trajectories (``tum``, ``kitti``, :mod:`sfm_cli.io.trajectory`) hold the registered images

@@ -1,14 +1,16 @@
 """Video files: what a container says of itself, and its frames decoded in order.
 
     info = video_info(Path("walk.mp4"))          # VideoInfo(frames=300, fps=30.0, 1920, 1080)
-    for index, bgr in decode_frames(path, {0, 15, 30}):
+    for index, seconds, bgr in decode_frames(path, {0, 15, 30}):
         ...
 
 Decoding is OpenCV's FFmpeg backend (``cv2.VideoCapture(path, cv2.CAP_FFMPEG)``, part of the
 opencv-python wheels), so no further dependency is needed. Frames are read one after the other
 from the start (``grab`` skips a frame without converting it): a seek would land on the
 keyframe before the asked frame in some containers, so frame ``i`` is always the ``i``-th frame
-the decoder delivers, the same on every run.
+the decoder delivers, the same on every run. Its time is the decoder's presentation time
+(``CAP_PROP_POS_MSEC``), which a variable frame rate (phones record so) keeps where the
+index over the nominal rate would not.
 """
 
 from __future__ import annotations
@@ -70,9 +72,10 @@ def video_info(path: Path) -> VideoInfo:
 
 
 def decode_frames(path: Path, wanted: set[int] | None = None
-                  ) -> Iterator[tuple[int, np.ndarray]]:
-    """(index, BGR uint8 frame) of the frames whose index is in ``wanted`` (all if None), in
-    order; stops at the end of the stream (which may come before the container's count)."""
+                  ) -> Iterator[tuple[int, float, np.ndarray]]:
+    """(index, presentation time in seconds, BGR uint8 frame) of the frames whose index is in
+    ``wanted`` (all if None), in order; stops at the end of the stream (which may come
+    before the container's count)."""
     cap = _open(path)
     try:
         last = max(wanted) if wanted else None
@@ -82,7 +85,7 @@ def decode_frames(path: Path, wanted: set[int] | None = None
                 ok, frame = cap.read()
                 if not ok or frame is None:
                     return
-                yield index, frame
+                yield index, cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, frame
             elif not cap.grab():
                 return
             index += 1

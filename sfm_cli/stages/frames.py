@@ -66,10 +66,12 @@ def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
         indices = []
     written: list[int] = []
     values: list[float] = []
+    times: dict[int, float] = {}
     with atomic_path(output) as tmp:
         tmp.mkdir()
         with timer("decode"):
-            for index, bgr in decode_frames(video, set(indices) if indices else None):
+            for index, seconds, bgr in decode_frames(video, set(indices) if indices else None):
+                times[index] = seconds
                 with timer("sharpness"):
                     values.append(sharpness(bgr))
                 with timer("write"):
@@ -95,6 +97,7 @@ def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
         "counts": {"frames_in_video": info.frames, "decoded": len(written),
                    "written": len(kept), "blurred_dropped": len(dropped)},
         "frames": [frame_name(i) for i in kept],
+        "times": {frame_name(i): round(times[i], 6) for i in kept},  # s, the decoder's
         "dropped": {frame_name(i): round(float(b), 4) for i, b in zip(written, blur)
                     if i in set(dropped)},
         "blur_neighbours": BLUR_NEIGHBOURS,
