@@ -55,7 +55,7 @@ def _check_output(output: Path) -> None:
 
 def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
     """Write the chosen, sharp frames of ``video`` to ``output``; the report (counts, the
-    frames kept and dropped with their blur, timings)."""
+    frames kept with their presentation times and those dropped with their blur, timings)."""
     timer, video, output = Timer(), Path(video), Path(output)
     opts.check()
     _check_output(output)
