@@ -5,6 +5,7 @@ and the trajectory error of `sfm evaluate`, on small synthetic sequences rendere
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import cv2
@@ -30,7 +31,7 @@ from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import read_features
 from sfm_cli.io.matches import read_matches
-from sfm_cli.io.trajectory import read_tum
+from sfm_cli.io.trajectory import TIMES_FILE, read_tum
 from sfm_cli.options import Options, TrackOptions
 from sfm_cli.scene.camera_prior import CameraPrior
 from sfm_cli.stages import frames, pipeline, track
@@ -81,9 +82,13 @@ def test_frames_of_an_mp4_are_reproducible_and_blurred_ones_dropped(tmp_path, se
     video = write_video(tmp_path / "clip.mp4", images)
     opts = Options().frames
     report = frames.run(video, tmp_path / "a", opts)
-    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    names = sorted(p.name for p in (tmp_path / "a").glob("*.png"))
     assert names == report["frames"] and "000004.png" not in names and len(names) == 9
     assert report["counts"]["blurred_dropped"] == 1
+    # beside them, the presentation time of each (10 frames a second)
+    times = json.loads((tmp_path / "a" / TIMES_FILE).read_text())["times"]
+    assert sorted(times) == names
+    np.testing.assert_allclose([times[n] for n in names], [int(n[:6]) / 10 for n in names])
     frames.run(video, tmp_path / "b", opts)
     for name in names:  # the same frames, pixel for pixel, on a second run
         assert np.array_equal(cv2.imread(str(tmp_path / "a" / name)),
@@ -273,24 +278,22 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     opts = klt_options(write_k(tmp_path / "K.txt"))
     ws = Workspace(tmp_path / "ws")
     report = pipeline.run(ws, opts, StageContext(images=video))
-    assert sorted(p.name for p in ws.frames_dir.iterdir()) == [f"{k:06d}.png"
-                                                               for k in range(12)]
+    assert sorted(p.name for p in ws.frames_dir.glob("*.png")) == [f"{k:06d}.png"
+                                                                   for k in range(12)]
     assert len(ws.read_report("track")["keyframes"]) >= 2
     assert report["counts"]["registered"] == 12
     assert pipeline.run(ws, opts, StageContext(images=video))["ran"] == []
     # the trajectory's times are the frames' presentation times in the video (10 a second),
     # or their numbers over a rate given
-    times = ws.read_report("frames")["times"]
-    np.testing.assert_allclose([times[f"{k:06d}.png"] for k in range(12)], np.arange(12) / 10)
     export.run(ws, None, "tum", tmp_path / "traj.txt")
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 10.0)
     export.run(ws, None, "tum", tmp_path / "traj.txt", fps=4.0)
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 4.0)
     # a variable frame rate: the recorded times, not the index over the nominal rate
-    report = ws.read_report("frames")
+    recorded = json.loads((ws.frames_dir / TIMES_FILE).read_text())
     irregular = np.cumsum(np.r_[0.0, np.tile([0.05, 0.15], 6)[:11]])
-    report["times"] = {f"{k:06d}.png": float(v) for k, v in enumerate(irregular)}
-    ws.write_report("frames", report)
+    recorded["times"] = {f"{k:06d}.png": float(v) for k, v in enumerate(irregular)}
+    (ws.frames_dir / TIMES_FILE).write_text(json.dumps(recorded))
     export.run(ws, None, "tum", tmp_path / "traj.txt")
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], irregular)
 

@@ -23,6 +23,7 @@ frame k where the names are frame numbers (``readers.kitti_lines``).
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -36,7 +37,7 @@ from ..evaluation.metrics import AUC_THRESHOLDS, evaluate_poses
 from ..evaluation.readers import GT_FORMATS, detect_gt_format, read_gt
 from ..io.colmap_model import read_model
 from ..io.files import write_json
-from ..io.trajectory import frame_times
+from ..io.trajectory import TIMES_FILE, frame_times
 from ..workspace import Workspace
 
 FORMATS = ("auto", *GT_FORMATS)
@@ -90,31 +91,36 @@ def workspace_images(ws: Workspace, model_names: Iterable[str] = ()) -> list[str
 def image_times(ws: Workspace, fps: float | None = None, model_names: Iterable[str] = ()
                 ) -> tuple[dict[str, float], str]:
     """Per image of the workspace (``workspace_images``), its time in seconds, and the rule:
-    when the images are the frames `sfm run VIDEO` wrote, the video's presentation times
-    (``reports/frames.json``); else, or with ``fps``, ``io.trajectory.frame_times``."""
+    the presentation times that `sfm frames` (or `sfm run VIDEO`) recorded beside the
+    frames (``TIMES_FILE``); else, or with ``fps``, ``io.trajectory.frame_times`` (the
+    recorded frame rate by default)."""
     names = workspace_images(ws, model_names)
-    video = _video_frames(ws)
-    recorded = video.get("times") or {}
-    if fps is None and names and all(n in recorded for n in names):
-        return {n: float(recorded[n]) for n in names}, "the video's presentation times"
+    recorded, path = _recorded_times(ws)
+    times = recorded.get("times") or {}
+    if fps is None and names and all(n in times for n in names):
+        return {n: float(times[n]) for n in names}, f"the video's times ({path})"
     if fps is None:
-        fps = video.get("video_info", {}).get("fps") or None
-    times, rule = frame_times(names, fps)
-    return dict(zip(names, times.tolist())), rule if fps is None else f"{rule} ({fps:g})"
+        fps = recorded.get("fps") or None
+    values, rule = frame_times(names, fps)
+    return dict(zip(names, values.tolist())), rule if fps is None else f"{rule} ({fps:g})"
 
 
-def _video_frames(ws: Workspace) -> dict[str, Any]:
-    """The frames report of the video whose frames `sfm detect` or `sfm track` read (those
-    `sfm run VIDEO` wrote into ``ws.frames_dir``), else {}."""
-    if not ws.frames_dir.is_dir():
-        return {}
+def _recorded_times(ws: Workspace) -> tuple[dict[str, Any], Path | None]:
+    """The ``TIMES_FILE`` beside the images `sfm track` or `sfm detect` read, and its path;
+    ({}, None) where there is none (or it does not parse)."""
     try:
         folders = [(ws.read_report(s) or {}).get("images_dir") for s in ("track", "detect")]
-        report = ws.read_report("frames") or {}
     except SfmError:
-        return {}
-    frames_dir = ws.frames_dir.resolve()
-    return report if any(f and Path(f).resolve() == frames_dir for f in folders) else {}
+        return {}, None
+    for folder in folders:
+        path = Path(folder) / TIMES_FILE if folder else None
+        if path is not None and path.is_file():
+            try:
+                data = json.loads(path.read_text())
+            except (OSError, ValueError):
+                return {}, None
+            return (data if isinstance(data, dict) else {}), path
+    return {}, None
 
 
 def _tracked_frames(ws: Workspace) -> set[str]:

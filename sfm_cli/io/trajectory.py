@@ -14,7 +14,9 @@ frame in time order.
 The time of a frame (:func:`frame_times`): with a frame rate, the number its name holds (the
 frames of a video are named by their index in the stream, ``000042.png``) over the rate;
 without one, the number of a name that is one (a TUM RGB-D frame is named by its time,
-``1305031102.175304.png``); otherwise the image's rank in name order.
+``1305031102.175304.png``); otherwise the image's rank in name order. The frames of a video
+carry their presentation times in ``TIMES_FILE`` beside them, which come first (see
+``commands.evaluate.image_times``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from ..geometry.rotation import quaternion_to_rotmat, rotmat_to_quaternion
 from .files import atomic_path
 
 TUM_HEADER = "timestamp tx ty tz qx qy qz qw"
+# Beside the frames `sfm frames` writes: {"video", "fps", "times": {frame name: seconds}}.
+TIMES_FILE = "frames.json"
 
 
 def _number(name: str) -> float | None:

@@ -5,7 +5,9 @@ and the same into ``WS/frames/`` for `sfm run VIDEO` and `sfm track VIDEO`.
     images = images_folder(ws, Path("walk.mp4"), opts)   # ws.frames_dir, made when needed
 
 A frame is written as ``<index>.png`` (its index in the stream, six digits: ``000042.png``),
-losslessly, so names sort in time order and say which frame each is. Which frames: see
+losslessly, so names sort in time order and say which frame each is; ``frames.json`` beside
+them holds each one's presentation time in the video (``TIMES_FILE``: what `sfm export
+--format tum` writes as its time). Which frames: see
 :mod:`sfm_cli.features.frames` (by index, every frame, ``--num-frames`` or ``--fps``; the
 blurred ones dropped by ``--max-blur``). The folder is written under a temporary name and
 renamed when complete. In a workspace the frames are made again only when the video (its
@@ -25,7 +27,8 @@ import numpy as np
 
 from ..errors import SfmError
 from ..features.frames import BLUR_NEIGHBOURS, blur_scores, frame_indices, sharpness
-from ..io.files import atomic_path
+from ..io.files import atomic_path, write_json
+from ..io.trajectory import TIMES_FILE
 from ..io.video import decode_frames, video_info
 from ..options import FramesOptions, Options
 from ..workspace import Workspace
@@ -47,15 +50,17 @@ def _check_output(output: Path) -> None:
     if output.exists() and not output.is_dir():
         raise SfmError(f"{output} exists and is not a folder")
     if output.is_dir():
-        other = [p.name for p in output.iterdir() if not FRAME_NAME.match(p.name)]
+        other = [p.name for p in output.iterdir()
+                 if not FRAME_NAME.match(p.name) and p.name != TIMES_FILE]
         if other:
             raise SfmError(f"{output} holds other files than frames ({', '.join(other[:3])}): "
                            f"give an empty or new folder")
 
 
 def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
-    """Write the chosen, sharp frames of ``video`` to ``output``; the report (counts, the
-    frames kept with their presentation times and those dropped with their blur, timings)."""
+    """Write the chosen, sharp frames of ``video`` to ``output`` (and their times,
+    ``TIMES_FILE``); the report (counts, the frames kept and those dropped with their blur,
+    timings)."""
     timer, video, output = Timer(), Path(video), Path(output)
     opts.check()
     _check_output(output)
@@ -86,7 +91,10 @@ def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
         dropped = [i for i, b in zip(written, blur) if b > opts.max_blur]
         for index in dropped:
             (tmp / frame_name(index)).unlink()
-    kept = [i for i in written if i not in set(dropped)]
+        kept = [i for i in written if i not in set(dropped)]
+        write_json(tmp / TIMES_FILE, {"video": str(video.resolve()), "fps": info.fps,
+                                      "times": {frame_name(i): round(times[i], 6)
+                                                for i in kept}})
     if dropped:
         log.info("dropped %d blurred frame(s) of %d (max_blur %.2f)", len(dropped),
                  len(written), opts.max_blur)
@@ -97,7 +105,6 @@ def run(video: Path, output: Path, opts: FramesOptions) -> dict[str, Any]:
         "counts": {"frames_in_video": info.frames, "decoded": len(written),
                    "written": len(kept), "blurred_dropped": len(dropped)},
         "frames": [frame_name(i) for i in kept],
-        "times": {frame_name(i): round(times[i], 6) for i in kept},  # s, the decoder's
         "dropped": {frame_name(i): round(float(b), 4) for i, b in zip(written, blur)
                     if i in set(dropped)},
         "blur_neighbours": BLUR_NEIGHBOURS,
