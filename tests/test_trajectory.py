@@ -9,11 +9,14 @@ import numpy as np
 import pytest
 from conftest import SAMPLE, sfm
 
+from sfm_cli.commands.export import export_trajectory
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.readers import read_gt, read_kitti_gt
 from sfm_cli.geometry.rotation import angle_axis_to_rotmat
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.trajectory import associate, frame_times, read_tum, write_kitti, write_tum
+from sfm_cli.scene.reconstruction import Camera, Image, Reconstruction
+from sfm_cli.workspace import Workspace
 
 
 def random_poses(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -160,3 +163,22 @@ def test_evaluate_against_a_tum_trajectory_as_against_the_same_poses_named(sampl
     write_tum(tmp_path / "late.tum", np.arange(len(names)) + 0.5, R, t)
     proc = sfm("evaluate", "-w", sample_ws, "--gt", tmp_path / "late.tum", "-q", code=1)
     assert "no pose within 0.02 s" in proc.stderr
+
+
+def test_frame_numbers_without_a_rate_are_written_as_seconds_with_a_warning(tmp_path, caplog):
+    """A model whose images are named by frame number, in a workspace that knows no rate:
+    the numbers are the times, and the export says to pass --fps."""
+    R, t = random_poses(3, seed=4)
+    rec = Reconstruction()
+    rec.cameras[1] = Camera(1, "PINHOLE", 64, 48, np.array([50.0, 50, 32, 24]))
+    for k, (Rk, tk) in enumerate(zip(R, t), start=1):
+        rec.images[k] = Image(k, f"{10 * k:06d}.png", 1, Rk, tk, np.zeros((0, 2)))
+    ws = Workspace(tmp_path / "ws")
+    with caplog.at_level("WARNING"):
+        export_trajectory(ws, rec, "tum", tmp_path / "traj.txt")
+    np.testing.assert_array_equal(read_tum(tmp_path / "traj.txt")[0], [10, 20, 30])
+    assert "pass --fps" in caplog.text
+    caplog.clear()
+    export_trajectory(ws, rec, "tum", tmp_path / "traj.txt", fps=10.0)
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], [1, 2, 3])
+    assert "pass --fps" not in caplog.text

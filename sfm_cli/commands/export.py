@@ -88,8 +88,13 @@ def export_trajectory(ws: Workspace, rec: Reconstruction, format: str, output: P
     R, t = np.array([im.R for im in posed]), np.array([im.t for im in posed])
     if format == "tum":
         times, rule = image_times(ws, fps, names)
-        write_tum(output, np.array([times[n] for n in names]), R, t)
-        log.info("%s: times from %s", output, rule)
+        stamps = np.array([times[n] for n in names])
+        write_tum(output, stamps, R, t)
+        if rule == "name" and np.all(stamps == np.round(stamps)):
+            log.warning("%s: the times are the numbers of the names (%s, ...), as seconds: "
+                        "if they are frame numbers, pass --fps", output, names[0])
+        else:
+            log.info("%s: times from %s", output, rule)
         return
     missing = sorted(set(workspace_images(ws, names)) - set(names))
     if missing:
