@@ -380,11 +380,12 @@ def _info(ws: Workspace, model: Path | None, **_: Any) -> None:
 
 
 def _export(ws: Workspace, model: Path | None, format: str, output: Path,
-            images: Path | None, fps: float | None, **_: Any) -> None:
+            images: Path | None, fps: float | None, quiet: bool, **_: Any) -> None:
     from .commands import export
 
     export.run(ws, model, format, output, images, fps)
-    console.print(f"wrote {output}")
+    if not quiet:
+        console.print(f"wrote {output}")
 
 
 def _doctor(ws: Workspace, as_json: bool, quiet: bool, clean: bool, wait: bool, **_: Any
@@ -455,13 +456,15 @@ _command("export", _export,
 
 # --- into the tools people use next -----------------------------------------------------------
 def _undistort(ws: Workspace, model: Path | None, output: Path, images: Path | None,
-               max_image_size: int, blank_pixels: float, **_: Any) -> dict[str, Any]:
+               max_image_size: int, blank_pixels: float, quiet: bool, **_: Any
+               ) -> dict[str, Any]:
     from .commands import undistort
     from .geometry.undistortion import UndistortOptions
 
     report = undistort.run(ws, output, model, UndistortOptions(
         blank_pixels=blank_pixels, max_image_size=max_image_size), images)
-    console.print(f"wrote {output}/images, {output}/sparse (and sparse/0), {output}/stereo")
+    if not quiet:
+        console.print(f"wrote {output}/images, {output}/sparse (and sparse/0), {output}/stereo")
     return report
 
 
@@ -472,14 +475,16 @@ def _import(ws: Workspace, colmap_db: Path, images: Path | None, **_: Any) -> di
 
 
 def _align(ws: Workspace, gps: bool, ref: Path | None, model: Path | None,
-           output: Path | None, max_error: float, text: bool, **_: Any) -> dict[str, Any]:
+           output: Path | None, max_error: float, text: bool, quiet: bool, **_: Any
+           ) -> dict[str, Any]:
     from .commands import align
 
     report = align.run(ws, gps=gps, ref=ref, model=model, output=output, max_error=max_error,
                        text=text)
-    console.print(f"wrote {report['output']}: scale {report['scale']:.6g}, inlier RMSE "
-                  f"{report['errors']['inlier_rmse']:.3g} (residuals in "
-                  f"{ws.report_path('align')})", highlight=False, soft_wrap=True)
+    if not quiet:
+        console.print(f"wrote {report['output']}: scale {report['scale']:.6g}, inlier RMSE "
+                      f"{report['errors']['inlier_rmse']:.3g} (residuals in "
+                      f"{ws.report_path('align')})", highlight=False, soft_wrap=True)
     return report
 
 
