@@ -25,8 +25,11 @@ The phases (each a part of the report's ``timings``):
   links the keyframes there to those of its first visit. Every ``loop_closure_period``-th
   keyframe is queried for its ``num_neighbors`` most similar keyframes (VLAD of the RootSIFT
   descriptors, :mod:`sfm_cli.features.retrieval`) among those it shares no track with; each
-  such pair is matched by its descriptors as `sfm match` matches and verified as above, so
-  the tracks of both visits join in the mapper.
+  such pair is matched by its descriptors as `sfm match` matches and verified as above, and
+  an inlier is kept only where the two keypoints are one image point
+  (:func:`sfm_cli.features.klt.same_points`, within ``LOOP_MATCH_MAX_SHIFT``): corners
+  detected in two visits are the same corner only to a pixel or two, which the tracks of
+  both visits would carry once the mapper joins them.
 - write: features.h5 (every frame; keypoints in track order, with their ``track_ids`` and
   whether the frame is a keyframe) and matches.h5 (keyframe pairs only), in the layouts of
   detect and match, renamed into place together, so bootstrap, triangulate and register read
@@ -53,7 +56,13 @@ import cv2
 import numpy as np
 
 from ..errors import SfmError
-from ..features.klt import RANSAC_CONFIDENCE, RANSAC_ITERATIONS, KltTracker, TrackedFrame
+from ..features.klt import (
+    RANSAC_CONFIDENCE,
+    RANSAC_ITERATIONS,
+    KltTracker,
+    TrackedFrame,
+    same_points,
+)
 from ..features.matching import match_descriptors, normalized_descriptors
 from ..features.pairs import loop_closure_pairs
 from ..features.retrieval import build_index
@@ -82,6 +91,10 @@ TIMINGS = ("frames", "list", "hash", "decode", "track", "descriptors", "loop_clo
            "verification", "write")
 TRACKER = f"klt opencv {cv2.__version__}"
 DESCRIPTOR_SCALE = 0.5  # descriptors are computed on the frame resized by this
+# px: a loop-closure match is kept where its keypoints are one image point to this (the
+# 600-frame double circle of docs/DECISIONS.md: 0.3 px keeps 11 % of the inliers and gives
+# the best model; 0.6 px 27 %)
+LOOP_MATCH_MAX_SHIFT = 0.3
 
 
 def klt_options(opts: TrackOptions) -> dict[str, Any]:
@@ -172,6 +185,33 @@ def loop_closure_candidates(keyframes: list[TrackedFrame], names: list[str],
     index = build_index(names, dict(zip(names, descriptors)).__getitem__)
     return loop_closure_pairs(index, opts.num_neighbors, opts.loop_closure_period,
                               opts.keyframe_window, linked_keyframes(keyframes))
+
+
+def keep_same_points(pairs: list[PairMatches], images_dir: Path,
+                     keypoints: dict[str, np.ndarray], opts: TrackOptions) -> tuple[int, int]:
+    """The inliers of loop-closure ``pairs`` cut, in place, to those whose two keypoints
+    (``keypoints``: COLMAP pixels per keyframe) are one image point (``same_points``);
+    (inliers before, after)."""
+    before = after = 0
+    images: dict[str, np.ndarray] = {}
+
+    def gray(name: str) -> np.ndarray:
+        if name not in images:
+            if len(images) > 8:  # the pairs come in keyframe order: keep the recent ones
+                images.pop(next(iter(images)))
+            images[name] = _gray(read_image(images_dir / name)).astype(np.float32)
+        return images[name]
+
+    for pm in pairs:
+        if not len(pm.inliers):
+            continue
+        xy0 = keypoints[pm.name0][pm.inliers[:, 0], :2] - 0.5  # OpenCV pixels
+        xy1 = keypoints[pm.name1][pm.inliers[:, 1], :2] - 0.5
+        same = same_points(gray(pm.name0), xy0, gray(pm.name1), xy1, LOOP_MATCH_MAX_SHIFT,
+                           opts.anchor_min_zncc)
+        before, after = before + len(same), after + int(same.sum())
+        pm.inliers = pm.inliers[same]
+    return before, after
 
 
 def _pair_key(features_hash: str, name0: str, name1: str) -> str:
@@ -266,6 +306,11 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
         with timer("verification"):  # the wait for the verifying threads only
             verifying.sort(key=lambda job: job[:2])  # the pairs in (a, b) order
             pairs = [job.result() for _, _, job in verifying]
+    loop_names = {(key_names[a], key_names[b]) for a, b in loop_pairs}
+    with timer("loop_closure"):
+        loop_matches = keep_same_points(
+            [p for p in pairs if (p.name0, p.name1) in loop_names], images_dir,
+            {n: f.result()[0] for n, f in zip(key_names, key_pending)}, opts.track)
     if len(keyframes) < 2:
         raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
                        f"frames (the camera hardly moves?): lower --keyframe-parallax")
@@ -287,10 +332,11 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             write_matches(m_tmp, pairs, params, written_hash, attrs={"pairs_mode": "klt"})
     report = _report(ws, opts, images_dir, names, keyframes, features, key_features, pairs,
                      tracker, written_hash, cameras)
-    loop_names = {(key_names[a], key_names[b]) for a, b in loop_pairs}
     report["counts"]["loop_closure_pairs"] = len(loop_pairs)
     report["counts"]["loop_closure_verified"] = sum(
         p.verified for p in pairs if (p.name0, p.name1) in loop_names)
+    report["counts"]["loop_closure_inliers"], report["counts"]["loop_closure_kept"] = \
+        loop_matches
     report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
     report["seconds_total"] = time.perf_counter() - t_start
     ws.write_report(STAGE, report)
