@@ -28,7 +28,7 @@ from sfm_cli.commands import doctor, export
 from sfm_cli.errors import SfmError
 from sfm_cli.evaluation.metrics import evaluate_poses, trajectory_error
 from sfm_cli.features.frames import blur_scores, frame_indices
-from sfm_cli.features.klt import KltTracker, TrackedFrame, cell_medians, same_points
+from sfm_cli.features.klt import KltTracker, TrackedFrame, align_points, cell_medians
 from sfm_cli.geometry.rotation import rotation_angle_deg
 from sfm_cli.io.colmap_model import read_model
 from sfm_cli.io.features import read_features
@@ -275,46 +275,58 @@ def test_loop_closure_joins_the_end_of_a_circle_to_its_start(tmp_path):
     assert errors[True] < 0.7 * errors[False]
 
 
-def test_same_points_tells_one_image_point_from_a_corner_a_pixel_away():
+def test_align_points_finds_the_image_point_beside_a_corner():
     rng = np.random.default_rng(5)
     image = cv2.cvtColor(texture(320, 240, rng), cv2.COLOR_BGR2GRAY).astype(np.float32)
     moved = cv2.warpAffine(image, np.float32([[1, 0, 2.25], [0, 1, -1.5]]), (320, 240),
                            flags=cv2.INTER_CUBIC)
     xy0 = rng.uniform(30, 200, (200, 2)).astype(np.float32)
     xy1 = xy0 + np.float32([2.25, -1.5])  # the same image points, in the moved image
-    assert same_points(image, xy0, moved, xy1, 0.3, 0.8).mean() > 0.95
-    off = xy1 + np.float32([1.2, 0.0])  # a detection 1.2 px beside the point
-    assert same_points(image, xy0, moved, off, 0.3, 0.8).mean() < 0.05
-    assert same_points(image, xy0[:0], moved, xy1[:0], 0.3, 0.8).shape == (0,)
+    # started from a detection 1.2 px beside each point, the alignment finds the point
+    found, ok = align_points(image, xy0, moved, xy1 + np.float32([1.2, 0.0]), 0.8)
+    assert ok.mean() > 0.95
+    assert np.median(np.linalg.norm(found[ok] - xy1[ok], axis=1)) < 0.05
+    # a patch of another texture does not align
+    other = cv2.cvtColor(texture(320, 240, rng), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    assert align_points(image, xy0, other, xy1, 0.8)[1].mean() < 0.1
+    assert align_points(image, xy0[:0], moved, xy1[:0], 0.8)[1].shape == (0,)
 
 
-def test_loop_matches_are_kept_only_where_they_are_one_image_point(tmp_path, monkeypatch):
+def test_loop_matches_are_made_matches_of_one_image_point(tmp_path, monkeypatch):
     """Twice round a room: the second lap's loop pairs match corners detected anew, the same
-    corner only to a pixel or two (1.6 px median). With every verified match the tracks of
-    both laps carry that offset; with those of one image point (0.3 px) the model is more
-    accurate (100 frames: AUC@3 95.9 against 90.1, median rotation error 0.033 against
-    0.112 deg)."""
+    corner only to a pixel or two (1.6 px median). As they are, the tracks of both laps
+    carry that offset; made matches of one image point (those farther apart moved to a
+    keypoint added where the first keypoint's patch aligns) the model is more accurate
+    (100 frames: AUC@3 97.3 against 90.4, median rotation error 0.018 against 0.120 deg)."""
     n = 100
     frames, cams = render_two_laps(n)
     write_frames(tmp_path / "frames", frames)
     k_file = write_k(tmp_path / "K.txt")
     gt = {f"{k:06d}.png": pose for k, pose in enumerate(cams)}
-    results, default = {}, track.LOOP_MATCH_MAX_SHIFT
-    for max_shift in (default, 1e9):
-        monkeypatch.setattr(track, "LOOP_MATCH_MAX_SHIFT", max_shift)
-        ws = Workspace(tmp_path / f"ws-{max_shift}")
+    results = {}
+    for placed in (True, False):
+        if not placed:  # the verified matches as they are
+            monkeypatch.setattr(track, "place_loop_matches", lambda *args: {})
+        ws = Workspace(tmp_path / f"ws-{placed}")
         opts = klt_options(k_file, keyframe_parallax=20.0, loop_closure=True)
         assert pipeline.run(ws, opts, StageContext(images=tmp_path / "frames")
                             )["counts"]["registered"] == n
-        counts = ws.read_report("track")["counts"]
         rec = read_model(ws.sparse_dir(0))
-        results[max_shift] = counts, evaluate_poses(
+        results[placed] = ws.read_report("track")["counts"], evaluate_poses(
             {im.name: (im.R, im.t) for im in rec.images.values()}, gt)
-    (kept, fine), (_, every) = results[default], results[1e9]
-    assert kept["loop_closure_verified"] > 20
-    assert 0 < kept["loop_closure_kept"] < 0.5 * kept["loop_closure_inliers"]
-    assert fine["auc"][3] > every["auc"][3] + 2.0
-    assert fine["rotation_error_deg"]["median"] < 0.6 * every["rotation_error_deg"]["median"]
+    (counts, placed), (_, as_they_are) = results[True], results[False]
+    assert counts["loop_closure_verified"] > 20
+    assert counts["loop_closure_matches_moved"] > counts["loop_closure_matches_kept"] > 0
+    # the keypoints added (the tracking is the same in both runs), at most one per move
+    added = np.subtract(*(sum(im.num_keypoints for im in read_features(
+        Workspace(tmp_path / f"ws-{run}").features_path, descriptors=False).images.values())
+        for run in (True, False)))
+    assert 0 < added <= counts["loop_closure_matches_moved"]
+    checked = doctor.run(Workspace(tmp_path / "ws-True"))  # the moved matches are putative
+    assert checked["consistent"], checked["findings"]
+    assert placed["auc"][3] > as_they_are["auc"][3] + 2.0
+    assert placed["rotation_error_deg"]["median"] < 0.6 * as_they_are["rotation_error_deg"][
+        "median"]
 
 
 def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):

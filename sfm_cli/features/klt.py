@@ -409,19 +409,20 @@ def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.nda
     return A, d, zncc
 
 
-def same_points(image0: np.ndarray, xy0: np.ndarray, image1: np.ndarray, xy1: np.ndarray,
-                max_shift: float, min_zncc: float) -> np.ndarray:
-    """Which matches (xy0[k] of float32 ``image0``, xy1[k] of ``image1``, OpenCV pixels) are
-    one image point: the patch at xy0 aligned into image1 (``align_affine`` from xy1, the
-    identity warp) lands within ``max_shift`` px of xy1 with a ZNCC of at least
-    ``min_zncc``. Two corners detected apart, in different visits, are the same corner to a
-    pixel or two; a track joined through them would carry that offset."""
-    if not len(xy0):
-        return np.zeros(0, bool)
-    start = np.asarray(xy1, np.float32)
+
+def align_points(image0: np.ndarray, xy0: np.ndarray, image1: np.ndarray, xy1: np.ndarray,
+                 min_zncc: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the image points xy0 (N, 2) of float32 ``image0`` are in ``image1``: each patch
+    aligned (``align_affine``, from xy1 with the identity warp); (positions (N, 2), whether
+    the alignment holds: ZNCC at least ``min_zncc``, a warp that keeps the patch's area to
+    within half). OpenCV pixels. Two corners detected in different visits are the same
+    corner only to a pixel or two: this finds the point itself."""
+    start = np.asarray(xy1, np.float32).reshape(-1, 2)
+    if not len(start):
+        return start.copy(), np.zeros(0, bool)
     eye = np.tile(np.eye(2, dtype=np.float32), (len(start), 1, 1))
     A, d, zncc = align_affine(image1, make_templates(image0, np.asarray(xy0, np.float32)),
                               eye, start.copy())
-    shift = np.linalg.norm(d - start, axis=1)
-    return np.isfinite(shift) & (shift <= max_shift) & (zncc >= min_zncc) \
+    ok = np.all(np.isfinite(d), axis=1) & (zncc >= min_zncc) \
         & (np.abs(np.linalg.det(A) - 1) < 0.5)
+    return d, ok

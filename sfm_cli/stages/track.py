@@ -25,11 +25,11 @@ The phases (each a part of the report's ``timings``):
   links the keyframes there to those of its first visit. Every ``loop_closure_period``-th
   keyframe is queried for its ``num_neighbors`` most similar keyframes (VLAD of the RootSIFT
   descriptors, :mod:`sfm_cli.features.retrieval`) among those it shares no track with; each
-  such pair is matched by its descriptors as `sfm match` matches and verified as above, and
-  an inlier is kept only where the two keypoints are one image point
-  (:func:`sfm_cli.features.klt.same_points`, within ``LOOP_MATCH_MAX_SHIFT``): corners
-  detected in two visits are the same corner only to a pixel or two, which the tracks of
-  both visits would carry once the mapper joins them.
+  such pair is matched by its descriptors as `sfm match` matches and verified as above;
+  then each inlier is made a match of one image point (:func:`place_loop_matches`): corners
+  detected in two visits are the same corner only to a pixel or two, an offset the tracks
+  of both visits would carry once the mapper joins them, so where the two keypoints are not
+  one point the match goes to a keypoint added where the first one's patch aligns.
 - write: features.h5 (every frame; keypoints in track order, with their ``track_ids`` and
   whether the frame is a keyframe) and matches.h5 (keyframe pairs only), in the layouts of
   detect and match, renamed into place together, so bootstrap, triangulate and register read
@@ -61,7 +61,7 @@ from ..features.klt import (
     RANSAC_ITERATIONS,
     KltTracker,
     TrackedFrame,
-    same_points,
+    align_points,
 )
 from ..features.matching import match_descriptors, normalized_descriptors
 from ..features.pairs import loop_closure_pairs
@@ -91,10 +91,9 @@ TIMINGS = ("frames", "list", "hash", "decode", "track", "descriptors", "loop_clo
            "verification", "write")
 TRACKER = f"klt opencv {cv2.__version__}"
 DESCRIPTOR_SCALE = 0.5  # descriptors are computed on the frame resized by this
-# px: a loop-closure match is kept where its keypoints are one image point to this (the
-# 600-frame double circle of docs/DECISIONS.md: 0.3 px keeps 11 % of the inliers and gives
-# the best model; 0.6 px 27 %)
-LOOP_MATCH_MAX_SHIFT = 0.3
+# px: a loop-closure match whose keypoints are one image point to this stays as it is; one
+# farther apart goes to the image point (place_loop_matches)
+LOOP_MATCH_SAME_POINT = 0.3
 
 
 def klt_options(opts: TrackOptions) -> dict[str, Any]:
@@ -187,12 +186,18 @@ def loop_closure_candidates(keyframes: list[TrackedFrame], names: list[str],
                               opts.keyframe_window, linked_keyframes(keyframes))
 
 
-def keep_same_points(pairs: list[PairMatches], images_dir: Path,
-                     keypoints: dict[str, np.ndarray], opts: TrackOptions) -> tuple[int, int]:
-    """The inliers of loop-closure ``pairs`` cut, in place, to those whose two keypoints
-    (``keypoints``: COLMAP pixels per keyframe) are one image point (``same_points``);
-    (inliers before, after)."""
-    before = after = 0
+def place_loop_matches(pairs: list[PairMatches], images_dir: Path,
+                       features: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                       track_ids: dict[str, np.ndarray], opts: TrackOptions
+                       ) -> dict[str, int]:
+    """Each inlier (i, j) of the loop-closure ``pairs`` made a match of one image point, in
+    place: keypoint i of the first keyframe (track t) is found in the second by aligning
+    its patch from keypoint j (``align_points``). Within ``LOOP_MATCH_SAME_POINT`` px of j
+    the match stays; farther (up to ``anchor_max_shift``), it goes to the second keyframe's
+    keypoint of track t, appended there (``features`` and ``track_ids`` grow: kp, RootSIFT
+    and colour copied from i's) unless the track has one already; an alignment that fails
+    drops the match. Counts of the matches kept, moved and dropped."""
+    counts = {"kept": 0, "moved": 0, "dropped": 0}
     images: dict[str, np.ndarray] = {}
 
     def gray(name: str) -> np.ndarray:
@@ -205,13 +210,37 @@ def keep_same_points(pairs: list[PairMatches], images_dir: Path,
     for pm in pairs:
         if not len(pm.inliers):
             continue
-        xy0 = keypoints[pm.name0][pm.inliers[:, 0], :2] - 0.5  # OpenCV pixels
-        xy1 = keypoints[pm.name1][pm.inliers[:, 1], :2] - 0.5
-        same = same_points(gray(pm.name0), xy0, gray(pm.name1), xy1, LOOP_MATCH_MAX_SHIFT,
-                           opts.anchor_min_zncc)
-        before, after = before + len(same), after + int(same.sum())
-        pm.inliers = pm.inliers[same]
-    return before, after
+        (kp0, desc0, col0), i, j = features[pm.name0], pm.inliers[:, 0], pm.inliers[:, 1]
+        kp1 = features[pm.name1][0]
+        found, ok = align_points(gray(pm.name0), kp0[i, :2] - 0.5, gray(pm.name1),
+                                 kp1[j, :2] - 0.5, opts.anchor_min_zncc)  # OpenCV pixels
+        shift = np.linalg.norm(found + 0.5 - kp1[j, :2], axis=1)
+        ok &= shift <= opts.anchor_max_shift
+        same = ok & (shift <= LOOP_MATCH_SAME_POINT)
+        moved = ok & ~same
+        ids1 = track_ids[pm.name1]
+        slot = {int(t): k for k, t in enumerate(ids1)}
+        tracks = track_ids[pm.name0][i]
+        new_j = j.copy()
+        append = [k for k in np.flatnonzero(moved) if int(tracks[k]) not in slot]
+        for n, k in enumerate(append):
+            slot[int(tracks[k])] = len(ids1) + n
+        new_j[moved] = [slot[int(t)] for t in tracks[moved]]
+        if append:
+            kp_new = np.column_stack([found[append] + 0.5, kp0[i[append], 2:]])
+            kp1, desc1, col1 = features[pm.name1]
+            features[pm.name1] = (np.concatenate([kp1, kp_new.astype(kp1.dtype)]),
+                                  np.concatenate([desc1, desc0[i[append]]]),
+                                  np.concatenate([col1, col0[i[append]]]))
+            track_ids[pm.name1] = np.concatenate([ids1, tracks[append]])
+        pm.inliers = np.unique(np.column_stack([i, new_j])[ok], axis=0).astype(np.int32)
+        # a moved match is a putative one too (the inliers are putative matches)
+        pm.putative = np.unique(np.concatenate([pm.putative, pm.inliers]), axis=0
+                                ).astype(np.int32)
+        counts["kept"] += int(same.sum())
+        counts["moved"] += int(moved.sum())
+        counts["dropped"] += int((~ok).sum())
+    return counts
 
 
 def _pair_key(features_hash: str, name0: str, name1: str) -> str:
@@ -308,9 +337,16 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
             pairs = [job.result() for _, _, job in verifying]
     loop_names = {(key_names[a], key_names[b]) for a, b in loop_pairs}
     with timer("loop_closure"):
-        loop_matches = keep_same_points(
+        at = {name: k for k, name in enumerate(names)}
+        frame_features_of = {n: computed[at[n]] for n in key_names}
+        frame_tracks = {n: tracked_frames[at[n]].track_ids for n in key_names}
+        loop_matches = place_loop_matches(
             [p for p in pairs if (p.name0, p.name1) in loop_names], images_dir,
-            {n: f.result()[0] for n, f in zip(key_names, key_pending)}, opts.track)
+            frame_features_of, frame_tracks, opts.track)
+        for n in key_names:  # the keyframes that loop matches gave keypoints to
+            computed[at[n]] = frame_features_of[n]
+            tracked_frames[at[n]] = dataclasses.replace(tracked_frames[at[n]],
+                                                        track_ids=frame_tracks[n])
     if len(keyframes) < 2:
         raise SfmError(f"{images_dir}: only {len(keyframes)} keyframe(s) in {len(names)} "
                        f"frames (the camera hardly moves?): lower --keyframe-parallax")
@@ -335,8 +371,7 @@ def run(ws: Workspace, opts: Options, ctx: StageContext = DEFAULT_CONTEXT) -> di
     report["counts"]["loop_closure_pairs"] = len(loop_pairs)
     report["counts"]["loop_closure_verified"] = sum(
         p.verified for p in pairs if (p.name0, p.name1) in loop_names)
-    report["counts"]["loop_closure_inliers"], report["counts"]["loop_closure_kept"] = \
-        loop_matches
+    report["counts"].update({f"loop_closure_matches_{k}": v for k, v in loop_matches.items()})
     report["timings"] = {part: timer.seconds.get(part, 0.0) for part in TIMINGS}
     report["seconds_total"] = time.perf_counter() - t_start
     ws.write_report(STAGE, report)
