@@ -409,7 +409,6 @@ def align_affine(img: np.ndarray, templates: Templates, A: np.ndarray, d: np.nda
     return A, d, zncc
 
 
-
 def align_points(image0: np.ndarray, xy0: np.ndarray, image1: np.ndarray, xy1: np.ndarray,
                  min_zncc: float) -> tuple[np.ndarray, np.ndarray]:
     """Where the image points xy0 (N, 2) of float32 ``image0`` are in ``image1``: each patch
