@@ -165,9 +165,11 @@ def test_evaluate_against_a_tum_trajectory_as_against_the_same_poses_named(sampl
     assert "no pose within 0.02 s" in proc.stderr
 
 
-def test_frame_numbers_without_a_rate_are_written_as_seconds_with_a_warning(tmp_path, caplog):
+def test_frame_numbers_without_a_rate_are_written_as_seconds_with_a_warning(tmp_path, caplog,
+                                                                           sample_ws):
     """A model whose images are named by frame number, in a workspace that knows no rate:
-    the numbers are the times, and the export says to pass --fps."""
+    the numbers are the times, and the export says to pass --fps; in a workspace of other
+    images, their times are unknown: an error, and no file."""
     R, t = random_poses(3, seed=4)
     rec = Reconstruction()
     rec.cameras[1] = Camera(1, "PINHOLE", 64, 48, np.array([50.0, 50, 32, 24]))
@@ -179,6 +181,12 @@ def test_frame_numbers_without_a_rate_are_written_as_seconds_with_a_warning(tmp_
     np.testing.assert_array_equal(read_tum(tmp_path / "traj.txt")[0], [10, 20, 30])
     assert "pass --fps" in caplog.text
     caplog.clear()
+    export_trajectory(ws, rec, "tum", tmp_path / "traj.txt", fps=10.0)
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], [1, 2, 3])
+    # a model of images the workspace does not have: their times are unknown, said so
+    with pytest.raises(SfmError, match="000010.png.*not images of the workspace"):
+        export_trajectory(Workspace(sample_ws), rec, "tum", tmp_path / "other.txt")
+    assert not (tmp_path / "other.txt").exists()
     export_trajectory(ws, rec, "tum", tmp_path / "traj.txt", fps=10.0)
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], [1, 2, 3])
     assert "pass --fps" not in caplog.text

@@ -88,6 +88,10 @@ def export_trajectory(ws: Workspace, rec: Reconstruction, format: str, output: P
     R, t = np.array([im.R for im in posed]), np.array([im.t for im in posed])
     if format == "tum":
         times, rule = image_times(ws, fps, names)
+        unknown = [n for n in names if n not in times]
+        if unknown:
+            raise SfmError(f"{output}: the model's images {', '.join(unknown[:5])} are not "
+                           f"images of the workspace {ws.root}: their times are unknown")
         stamps = np.array([times[n] for n in names])
         write_tum(output, stamps, R, t)
         if rule == "name" and np.all(stamps == np.round(stamps)):
