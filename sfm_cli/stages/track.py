@@ -30,14 +30,14 @@ The phases (each a part of the report's ``timings``):
   detected in two visits are the same corner only to a pixel or two, an offset the tracks
   of both visits would carry once the mapper joins them, so where the two keypoints are not
   one point the match goes to a keypoint added where the first one's patch aligns.
-- write: features.h5 (every frame; keypoints in track order, with their ``track_ids`` and
-  whether the frame is a keyframe) and matches.h5 (keyframe pairs only), in the layouts of
-  detect and match, renamed into place together, so bootstrap, triangulate and register read
-  them unchanged and map the keyframes (the frames between them have no pairs);
-  bundle-adjust then localizes the other frames through their tracks
-  (:mod:`sfm_cli.sfm.localization`). ``detect_options`` of features.h5 are the
-  tracker's options (with ``"tracker": "klt"``), so its features_hash differs from any
-  SIFT run's.
+- write: features.h5 (every frame; keypoints in track order, then those loop matches added,
+  with their ``track_ids`` and whether the frame is a keyframe) and matches.h5 (keyframe
+  pairs only), in the layouts of detect and match, renamed into place together, so
+  bootstrap, triangulate and register read them unchanged and map the keyframes (the frames
+  between them have no pairs); bundle-adjust then localizes the other frames through their
+  tracks (:mod:`sfm_cli.sfm.localization`). ``detect_options`` of features.h5 are the
+  tracker's options (with ``"tracker": "klt"``), so its features_hash differs from any SIFT
+  run's.
 """
 
 from __future__ import annotations
