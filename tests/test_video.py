@@ -352,6 +352,10 @@ def test_run_on_a_video_writes_its_frames_first(tmp_path, sequence):
     (ws.frames_dir / TIMES_FILE).write_text(json.dumps(recorded))
     export.run(ws, None, "tum", tmp_path / "traj.txt")
     np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], irregular)
+    # frames written before frames.json was: the index over the video's rate
+    (ws.frames_dir / TIMES_FILE).unlink()
+    export.run(ws, None, "tum", tmp_path / "traj.txt")
+    np.testing.assert_allclose(read_tum(tmp_path / "traj.txt")[0], np.arange(12) / 10.0)
 
 
 def test_a_lossless_video_gives_the_model_of_its_frames(tmp_path, sequence):

@@ -107,19 +107,21 @@ def image_times(ws: Workspace, fps: float | None = None, model_names: Iterable[s
 
 def _recorded_times(ws: Workspace) -> tuple[dict[str, Any], Path | None]:
     """The ``TIMES_FILE`` beside the images `sfm track` or `sfm detect` read, and its path;
-    ({}, None) where there is none (or it does not parse)."""
+    for ``ws.frames_dir`` written before there was one, the frame rate of its report;
+    ({}, None) where there is neither (or it does not parse)."""
     try:
-        folders = [(ws.read_report(s) or {}).get("images_dir") for s in ("track", "detect")]
-    except SfmError:
-        return {}, None
-    for folder in folders:
-        path = Path(folder) / TIMES_FILE if folder else None
-        if path is not None and path.is_file():
-            try:
-                data = json.loads(path.read_text())
-            except (OSError, ValueError):
-                return {}, None
-            return (data if isinstance(data, dict) else {}), path
+        folders = [Path(f) for f in ((ws.read_report(s) or {}).get("images_dir")
+                                     for s in ("track", "detect")) if f]
+        for folder in folders:
+            if (folder / TIMES_FILE).is_file():
+                data = json.loads((folder / TIMES_FILE).read_text())
+                return (data if isinstance(data, dict) else {}), folder / TIMES_FILE
+        if ws.frames_dir.is_dir() and any(f.resolve() == ws.frames_dir.resolve()
+                                          for f in folders):
+            video = (ws.read_report("frames") or {}).get("video_info", {})
+            return {"fps": video.get("fps")}, ws.report_path("frames")
+    except (SfmError, OSError, ValueError):
+        pass
     return {}, None
 
 
