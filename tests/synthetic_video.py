@@ -4,7 +4,7 @@ textured ground plane, rendered at 320x240 with a known K and known poses (world
 
     frames, poses = render_sequence(20)       # BGR uint8 frames, [(R, t)]
     frames, poses = render_loop(90)           # a camera going round a room, back to its start
-    frames, poses = render_two_laps(160)      # twice round, the second lap a little higher
+    frames, poses = render_loop(160, laps=2, drift=0.2)   # twice, the second lap farther
     write_frames(folder, frames)              # 000000.png, ...
     write_video(path, frames)                 # mp4v through cv2.VideoWriter (or codec="FFV1")
 """
@@ -113,42 +113,25 @@ def room(rng: np.random.Generator, half_side: float = 6.0, height: float = 3.0
     return faces
 
 
-def circle_poses(n: int, radius: float = 1.5, height: float = 1.5
-                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """A camera going once round a circle, looking outwards (slightly down): its last frames
-    see what its first ones saw, and nothing in between does."""
+def circle_poses(n: int, radius: float = 1.5, height: float = 1.5, laps: int = 1,
+                 drift: float = 0.0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A camera going ``laps`` times round a circle, looking outwards (slightly down): its
+    last frames see what its first ones saw, and nothing in between does. ``drift``: m it
+    moves outwards and up over all the laps, so a later lap sees an earlier one's views from
+    a little farther."""
     out = []
     for k in range(n):
-        a = 2 * np.pi * k / n
-        centre = np.array([radius * np.cos(a), radius * np.sin(a), height])
-        out.append(look_at(centre, centre + np.array([np.cos(a), np.sin(a), -0.15])))
-    return out
-
-
-def render_loop(n: int = 90, seed: int = 3
-                ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
-    faces = room(np.random.default_rng(seed))
-    cams = circle_poses(n)
-    return [render(faces, R, t) for R, t in cams], cams
-
-
-def two_lap_poses(n: int, radius: float = 1.5, height: float = 1.5, drift: float = 0.2
-                  ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Twice round the circle of ``circle_poses``, drifting outwards and up by ``drift`` m
-    over both laps: the second lap sees the first one's views from a little farther."""
-    out = []
-    for k in range(n):
-        a = 4 * np.pi * k / n
+        a = 2 * np.pi * laps * k / n
         r, z = radius + drift * k / n, height + drift * k / n
         centre = np.array([r * np.cos(a), r * np.sin(a), z])
         out.append(look_at(centre, centre + np.array([np.cos(a), np.sin(a), -0.15])))
     return out
 
 
-def render_two_laps(n: int = 160, seed: int = 3
-                    ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+def render_loop(n: int = 90, seed: int = 3, laps: int = 1, drift: float = 0.0
+                ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
     faces = room(np.random.default_rng(seed))
-    cams = two_lap_poses(n)
+    cams = circle_poses(n, laps=laps, drift=drift)
     return [render(faces, R, t) for R, t in cams], cams
 
 

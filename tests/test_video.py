@@ -17,7 +17,6 @@ from synthetic_video import (
     poses,
     render_loop,
     render_sequence,
-    render_two_laps,
     texture,
     write_frames,
     write_k,
@@ -299,7 +298,7 @@ def test_loop_matches_are_made_matches_of_one_image_point(tmp_path, monkeypatch)
     keypoint added where the first keypoint's patch aligns) the model is more accurate
     (100 frames: AUC@3 97.3 against 90.4, median rotation error 0.018 against 0.120 deg)."""
     n = 100
-    frames, cams = render_two_laps(n)
+    frames, cams = render_loop(n, laps=2, drift=0.2)
     write_frames(tmp_path / "frames", frames)
     k_file = write_k(tmp_path / "K.txt")
     gt = {f"{k:06d}.png": pose for k, pose in enumerate(cams)}
