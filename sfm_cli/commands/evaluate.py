@@ -60,7 +60,7 @@ def run(ws: Workspace, gt: Path, fmt: str = "auto", model: Path | None = None,
     rec = read_model(model_path)
     est = {im.name: (im.R, im.t) for im in rec.images.values()}
     names = workspace_images(ws, est)
-    times = image_times(ws, model_names=est)[0] if fmt == "tum" else None
+    times = image_times(ws, names)[0] if fmt == "tum" else None
     truth = read_gt(gt, fmt, times, names)
     known = set(names)
     where = ws.features_path if ws.features_path.exists() else model_path
@@ -88,13 +88,12 @@ def workspace_images(ws: Workspace, model_names: Iterable[str] = ()) -> list[str
     return sorted(set(read_image_names(ws.features_path)) | _tracked_frames(ws))
 
 
-def image_times(ws: Workspace, fps: float | None = None, model_names: Iterable[str] = ()
+def image_times(ws: Workspace, names: list[str], fps: float | None = None
                 ) -> tuple[dict[str, float], str]:
-    """Per image of the workspace (``workspace_images``), its time in seconds, and the rule:
-    the presentation times that `sfm frames` (or `sfm run VIDEO`) recorded beside the
-    frames (``TIMES_FILE``); else, or with ``fps``, ``io.trajectory.frame_times`` (the
-    recorded frame rate by default)."""
-    names = workspace_images(ws, model_names)
+    """Per image of the workspace (``names``: ``workspace_images``), its time in seconds,
+    and the rule: the presentation times that `sfm frames` (or `sfm run VIDEO`) recorded
+    beside the frames (``TIMES_FILE``); else, or with ``fps``, ``io.trajectory.frame_times``
+    (the recorded frame rate by default)."""
     recorded, path = _recorded_times(ws)
     times = recorded.get("times") or {}
     if fps is None and names and all(n in times for n in names):

@@ -86,8 +86,9 @@ def export_trajectory(ws: Workspace, rec: Reconstruction, format: str, output: P
         raise SfmError(f"{output}: the model has no registered image to write")
     names = [im.name for im in posed]
     R, t = np.array([im.R for im in posed]), np.array([im.t for im in posed])
+    known = workspace_images(ws, names)
     if format == "tum":
-        times, rule = image_times(ws, fps, names)
+        times, rule = image_times(ws, known, fps)
         unknown = [n for n in names if n not in times]
         if unknown:
             raise SfmError(f"{output}: the model's images {', '.join(unknown[:5])} are not "
@@ -100,7 +101,7 @@ def export_trajectory(ws: Workspace, rec: Reconstruction, format: str, output: P
         else:
             log.info("%s: times from %s", output, rule)
         return
-    missing = sorted(set(workspace_images(ws, names)) - set(names))
+    missing = sorted(set(known) - set(names))
     if missing:
         log.warning("%s: %d image(s) are not in the model and have no line (KITTI's lines "
                     "have no name): %s%s", output, len(missing), ", ".join(missing[:5]),
